@@ -1,0 +1,225 @@
+"""Robot parameters: geometry, inertia, cables and limits of the nominal robot.
+
+Everything is in SI units (m, kg, rad, N). :class:`RobotParams` is immutable; derive a
+variant with ``params.model_copy(update={...})`` and re-validate with
+``RobotParams.model_validate(variant.model_dump())``, or load one from TOML.
+
+Conventions (``docs/conventions.md``): Link_0 is fixed to the base box, Link_1..Link_6 move;
+joint i (1..6) is a universal joint whose hollow ring HR_i pitches by alpha_i about the
+parent's y axis and then Link_i yaws by beta_i about the ring's z axis.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import tomli_w
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+N_JOINTS = 6
+N_LINKS = 7
+N_CABLES = 18
+N_ANGLES = 12
+GRAVITY = 9.81  # m/s^2, along -Z of the global frame
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError(f"must be a finite number, got {value!r}")
+    return value
+
+
+Finite = Annotated[float, AfterValidator(_finite)]
+Positive = Annotated[float, Field(gt=0.0), AfterValidator(_finite)]
+NonNegative = Annotated[float, Field(ge=0.0), AfterValidator(_finite)]
+Vec3 = tuple[Finite, Finite, Finite]
+Mat3 = tuple[Vec3, Vec3, Vec3]
+
+
+class BodyInertia(BaseModel):
+    """Inertial data of one rigid body, in its own body frame.
+
+    ``com`` (m, shape 3) is the centre of mass from the body frame's origin (the joint
+    centre O_mi for Link_i and HR_i, the global origin for Link_0); ``inertia`` (kg m^2,
+    shape 3x3) is the inertia tensor about the centre of mass, in body axes.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mass: Positive
+    com: Vec3 = (0.0, 0.0, 0.0)
+    inertia: Mat3
+
+    @model_validator(mode="after")
+    def _inertia_physical(self) -> "BodyInertia":
+        inertia = np.asarray(self.inertia)
+        if not np.allclose(inertia, inertia.T, rtol=1e-9, atol=1e-15):
+            raise ValueError("inertia must be a symmetric 3x3 matrix")
+        eig = np.linalg.eigvalsh(inertia)
+        if eig.min() <= 0.0:
+            raise ValueError(f"inertia must be positive definite, eigenvalues {eig.tolist()}")
+        # Triangle inequality of the principal moments: any real mass distribution obeys it.
+        if eig[0] + eig[1] < eig[2] * (1.0 - 1e-9):
+            raise ValueError(f"inertia principal moments {eig.tolist()} violate the triangle inequality")
+        return self
+
+    @property
+    def com_array(self) -> np.ndarray:
+        """Centre of mass, shape (3,), m."""
+        return np.asarray(self.com, dtype=float)
+
+    @property
+    def inertia_array(self) -> np.ndarray:
+        """Inertia about the centre of mass in body axes, shape (3, 3), kg m^2."""
+        return np.asarray(self.inertia, dtype=float)
+
+
+def cylinder_tube_inertia(mass: float, length: float, r_outer: float, r_inner: float,
+                          com_x: float) -> BodyInertia:
+    """A thick-walled tube along the body x axis, centre of mass at ``com_x`` on x."""
+    r2 = r_outer**2 + r_inner**2
+    ixx = 0.5 * mass * r2
+    iyy = mass * (3.0 * r2 + length**2) / 12.0
+    return BodyInertia(mass=mass, com=(com_x, 0.0, 0.0),
+                       inertia=((ixx, 0.0, 0.0), (0.0, iyy, 0.0), (0.0, 0.0, iyy)))
+
+
+def ring_inertia(mass: float, radius: float, width: float) -> BodyInertia:
+    """A hollow ring (short tube) centred on the joint centre, axis along body x."""
+    ixx = mass * radius**2
+    iyy = mass * (0.5 * radius**2 + width**2 / 12.0)
+    return BodyInertia(mass=mass, com=(0.0, 0.0, 0.0),
+                       inertia=((ixx, 0.0, 0.0), (0.0, iyy, 0.0), (0.0, 0.0, iyy)))
+
+
+_LINK_LENGTH = 0.0992     # m, as the comparable published 12-link design
+_LINK_MASS = 0.062        # kg
+_LINK_COM = 0.0477        # m from the joint centre
+_DISC_RADIUS = 0.024      # m, outer radius of the discs and link tubes
+
+
+def _default_links() -> tuple[BodyInertia, ...]:
+    link0 = cylinder_tube_inertia(0.080, _LINK_LENGTH, _DISC_RADIUS, 0.016, 0.5 * _LINK_LENGTH)
+    moving = cylinder_tube_inertia(_LINK_MASS, _LINK_LENGTH, _DISC_RADIUS, 0.016, _LINK_COM)
+    return (link0,) + (moving,) * N_JOINTS
+
+
+def _default_rings() -> tuple[BodyInertia, ...]:
+    return (ring_inertia(0.012, 0.010, 0.008),) * N_JOINTS
+
+
+class RobotParams(BaseModel):
+    """Nominal parameters of the cable-driven snake-like robot (SI units).
+
+    Field names follow the paper: ``link_lengths`` l_0..l_6 (m), ``disc_offset`` d (m, joint
+    centre to each adjacent disc centre), ``hole_circle_radius`` r_d (m),
+    ``friction_coefficient`` mu (capstan friction at the holes), ``pretension`` T_pre (N,
+    the smallest driving tension of each joint), ``max_tension`` T_max (N).
+    ``joint_limits`` holds (lower, upper) in rad for the 12 joint angles in the order
+    alpha_1, beta_1, ..., alpha_6, beta_6.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    link_lengths: tuple[Positive, Positive, Positive, Positive, Positive, Positive, Positive] = (
+        (_LINK_LENGTH,) * N_LINKS)
+    disc_offset: Positive = 0.012
+    hole_circle_radius: Positive = 0.019
+    disc_radius: Positive = _DISC_RADIUS
+    friction_coefficient: NonNegative = 0.14
+    pretension: Positive = 5.0
+    max_tension: Positive = 200.0
+    joint_limits: tuple[tuple[Finite, Finite], ...] = ((-0.60, 0.60),) * N_ANGLES
+    links: tuple[BodyInertia, ...] = Field(default_factory=_default_links)
+    rings: tuple[BodyInertia, ...] = Field(default_factory=_default_rings)
+    cable_diameter: Positive = 0.0008
+    cable_axial_stiffness: Positive = 4.0e4  # EA, N (7x7 steel wire rope, 0.8 mm)
+    cable_base_length: Positive = 0.35  # m, motor to the proximal end of Link_0
+    table_travel: tuple[Finite, Finite] = (0.0, 0.60)  # m, sliding-table position range
+    table_mass: Positive = 4.0  # kg, base box and carriage
+    table_max_speed: Positive = 0.05  # m/s
+
+    @model_validator(mode="after")
+    def _geometry_consistent(self) -> "RobotParams":
+        d, r_d, R = self.disc_offset, self.hole_circle_radius, self.disc_radius
+        if len(self.links) != N_LINKS:
+            raise ValueError(f"links: expected {N_LINKS} bodies (Link_0..Link_6), got {len(self.links)}")
+        if len(self.rings) != N_JOINTS:
+            raise ValueError(f"rings: expected {N_JOINTS} bodies (HR_1..HR_6), got {len(self.rings)}")
+        if len(self.joint_limits) != N_ANGLES:
+            raise ValueError(f"joint_limits: expected {N_ANGLES} (lower, upper) pairs, got {len(self.joint_limits)}")
+        if r_d + 0.5 * self.cable_diameter >= R:
+            raise ValueError(
+                f"hole_circle_radius: holes at r_d = {r_d} m with a {self.cable_diameter} m cable "
+                f"do not fit inside discs of radius {R} m")
+        if r_d <= 2.0 * self.cable_diameter:
+            raise ValueError(f"hole_circle_radius: r_d = {r_d} m is too small for {N_CABLES} holes")
+        for i, length in enumerate(self.link_lengths):
+            need = d if i in (0, N_LINKS - 1) else 2.0 * d
+            if length <= need:
+                raise ValueError(
+                    f"link_lengths[{i}]: Link_{i} of {length} m cannot hold its discs "
+                    f"{d} m from the joint centre (needs more than {need} m)")
+        # Discs of radius R at distance d from the joint centre touch at a tilt of 2 atan(d/R).
+        max_tilt = 2.0 * math.atan(d / R)
+        for k, (lo, hi) in enumerate(self.joint_limits):
+            name = f"{'alpha' if k % 2 == 0 else 'beta'}_{k // 2 + 1}"
+            if not lo < hi:
+                raise ValueError(f"joint_limits[{k}] ({name}): lower {lo} must be below upper {hi}")
+            if max(abs(lo), abs(hi)) >= 0.5 * math.pi:
+                raise ValueError(f"joint_limits[{k}] ({name}): |limit| must be below pi/2 rad")
+        lim = self.joint_limit_array()
+        worst = np.arccos(np.cos(np.abs(lim).max(axis=2)[:, 0]) * np.cos(np.abs(lim).max(axis=2)[:, 1]))
+        if worst.max() >= max_tilt:
+            j = int(worst.argmax()) + 1
+            raise ValueError(
+                f"joint_limits: joint {j} may tilt {math.degrees(worst.max()):.1f} deg, but its discs "
+                f"(radius {R} m, {d} m from the centre) collide at {math.degrees(max_tilt):.1f} deg")
+        lo_t, hi_t = self.table_travel
+        if not lo_t < hi_t:
+            raise ValueError(f"table_travel: lower {lo_t} must be below upper {hi_t}")
+        if not self.pretension < self.max_tension:
+            raise ValueError(f"pretension {self.pretension} N must be below max_tension {self.max_tension} N")
+        return self
+
+    # ------------------------------------------------------------------ derived arrays
+    def link_length_array(self) -> np.ndarray:
+        """l_0..l_6, shape (7,), m."""
+        return np.asarray(self.link_lengths, dtype=float)
+
+    def joint_limit_array(self) -> np.ndarray:
+        """Joint limits, shape (6, 2, 2): [joint, (alpha, beta), (lower, upper)], rad."""
+        return np.asarray(self.joint_limits, dtype=float).reshape(N_JOINTS, 2, 2)
+
+    # ------------------------------------------------------------------ TOML
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "RobotParams":
+        """Load parameters from a TOML file; absent fields take their defaults."""
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+        return cls.model_validate(data.get("robot", data))
+
+    def to_toml(self, path: str | Path | None = None) -> str:
+        """The parameters as TOML text (under a ``[robot]`` table); write it if ``path``."""
+        text = tomli_w.dumps({"robot": self.model_dump(mode="json")})
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+
+def cable_joint(j: int) -> int:
+    """Joint (1..6) whose link the cable C_(j+1) ends on, for a 0-based cable index j."""
+    return j % N_JOINTS + 1
+
+
+#: For each 0-based cable index, the 1-based joint it drives: 1..6, 1..6, 1..6.
+CABLE_JOINT = np.array([cable_joint(j) for j in range(N_CABLES)])
+#: 0-based indices of the three cables that drive joint i, row i-1: (i-1, i+5, i+11).
+JOINT_CABLES = np.array([[i, i + 6, i + 12] for i in range(N_JOINTS)])
+#: Hole angle psi_j of eq 3 for each 0-based cable index, rad.
+HOLE_ANGLES = np.arange(N_CABLES) * (2.0 * np.pi / N_CABLES)
+ANGLE_NAMES = tuple(f"{n}_{i}" for i in range(1, N_JOINTS + 1) for n in ("alpha", "beta"))
