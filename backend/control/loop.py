@@ -1,0 +1,394 @@
+"""The real-time control loop: sense -> estimate -> reference -> control -> actuate -> publish.
+
+One :class:`ControlLoop` owns one driver. It runs either
+
+- in its own thread at a fixed rate paced by the monotonic clock (:meth:`start`), measuring
+  its own period, jitter and overruns (the console), or
+- in lockstep with a simulated driver (:meth:`run_for`): each tick is followed by
+  ``driver.advance(period)``, so batch work (experiments, tests) runs faster than real time.
+
+Other threads never touch the loop's state: their commands are validated where they are
+called (a bad target raises there, and nothing moves) and then queued; the loop applies them
+at the start of its next tick. The e-stop is the exception: it reaches the driver at once.
+Readers take :attr:`snapshot`, an immutable object replaced once per tick.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import deque
+from typing import Callable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from backend.control.reference import HoldReference, SetpointMove, TrajectoryReference
+from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
+from backend.control.supervisor import Supervisor, SupervisorLimits, Trip
+from model import dynamics, kinematics
+from model.control import GAIN_PRESETS, CableController, ControlGains, ControlMode
+from model.params import N_CABLES, RobotParams
+
+
+class LoopConfig(BaseModel):
+    """Settings of the control loop (SI units)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    rate_hz: float = Field(500.0, gt=0.0, le=5000.0, description="control rate")
+    mode: ControlMode = ControlMode.DUAL
+    gains: str = Field("tuned", description="gain preset: " + ", ".join(GAIN_PRESETS))
+    max_joint_rate: float = Field(0.35, gt=0.0, description="rad/s, operator setpoint moves")
+    max_joint_accel: float = Field(1.5, gt=0.0, description="rad/s^2, operator setpoint moves")
+    table_rate: float = Field(0.04, gt=0.0, description="m/s, table moves")
+    table_accel: float = Field(0.2, gt=0.0, description="m/s^2, table moves")
+    supervisor: SupervisorLimits = Field(default_factory=SupervisorLimits)
+    stats_window: int = Field(2000, ge=10, description="ticks kept for the period statistics")
+
+
+class LoopCommandError(ValueError):
+    """A command the loop refuses (bad target, wrong state); nothing was changed."""
+
+
+class ControlLoop:
+    """The control loop around one driver; see the module docstring."""
+
+    def __init__(self, driver, params: RobotParams, config: LoopConfig | None = None):
+        self.driver = driver
+        self.params = params
+        self.config = config or LoopConfig()
+        self.period = 1.0 / self.config.rate_hz
+        self.controller = CableController(params, GAIN_PRESETS[self.config.gains], self.config.mode)
+        self.supervisor = Supervisor(params, self.config.supervisor)
+        self._zero_lengths = kinematics.cable_zero_lengths(params)
+        self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._reference = None
+        self._state = LoopState.IDLE
+        self._trips: tuple[Trip, ...] = ()
+        self._hold_command: np.ndarray | None = None
+        self._last_command: np.ndarray | None = None
+        self._tick = 0
+        self._overruns = 0
+        self._consecutive_overruns = 0
+        self._periods: deque[float] = deque(maxlen=self.config.stats_window)
+        self._computes: deque[float] = deque(maxlen=self.config.stats_window)
+        self._stats = LoopStats(self.period)
+        self._last_start: float | None = None
+        self._snapshot: Snapshot | None = None
+        self._tick_event = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self._listeners: list[Callable[[Snapshot], None]] = []
+        self._time = 0.0
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def snapshot(self) -> Snapshot | None:
+        """The latest snapshot (None before the first tick)."""
+        return self._snapshot
+
+    @property
+    def state(self) -> LoopState:
+        return self._state
+
+    def add_listener(self, fn: Callable[[Snapshot], None]) -> None:
+        """Call ``fn(snapshot)`` from the loop thread after every tick; it must not block."""
+        self._listeners.append(fn)
+
+    def wait_for_tick(self, after: int, timeout: float = 1.0) -> Snapshot | None:
+        """Block until a snapshot with ``tick > after`` exists (or timeout); return it."""
+        with self._tick_event:
+            self._tick_event.wait_for(lambda: self._snapshot is not None and self._snapshot.tick > after, timeout)
+        return self._snapshot
+
+    # ------------------------------------------------------------------ lifecycle
+    def activate(self) -> None:
+        """Enable the drives and start from the measured state (hold where the robot is)."""
+        self.driver.enable()
+        frame = self.driver.read()
+        self._restart_from(frame)
+        self._state = LoopState.RUNNING
+
+    def start(self) -> None:
+        """Run the loop in a background thread, paced to the monotonic clock."""
+        if self._thread is not None:
+            raise LoopCommandError("the loop is already running")
+        if self._state is LoopState.IDLE:
+            self.activate()
+        self._running.set()
+        self._thread = threading.Thread(target=self._run_realtime, name="control-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self, disable: bool = True) -> None:
+        """End the loop thread (if any) and disable the drives."""
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if disable:
+            try:
+                self.driver.disable()
+            except Exception:  # noqa: BLE001 - a driver already closed or faulted stays so
+                pass
+        self._state = LoopState.STOPPED
+
+    def run_for(self, duration: float, on_tick: Callable[[Snapshot], None] | None = None) -> Snapshot:
+        """Lockstep with a simulated driver: tick, advance the plant one period, repeat."""
+        if self._state is LoopState.IDLE:
+            self.activate()
+        n = int(round(duration / self.period))
+        for _ in range(n):
+            self.tick()
+            self.driver.advance(self.period)
+            if on_tick is not None:
+                on_tick(self._snapshot)
+        return self._snapshot
+
+    def run_until(self, predicate: Callable[[Snapshot], bool], timeout: float) -> Snapshot:
+        """Lockstep until ``predicate(snapshot)`` holds or ``timeout`` s of simulated time pass."""
+        if self._state is LoopState.IDLE:
+            self.activate()
+        for _ in range(int(round(timeout / self.period))):
+            self.tick()
+            self.driver.advance(self.period)
+            if predicate(self._snapshot):
+                break
+        return self._snapshot
+
+    def _run_realtime(self) -> None:
+        clock = time.monotonic
+        next_tick = clock()
+        while self._running.is_set():
+            now = clock()
+            if now < next_tick:
+                time.sleep(next_tick - now)
+            late = clock() - next_tick
+            if late > self.period:
+                self._overruns += 1
+                self._consecutive_overruns += 1
+                next_tick = clock()           # do not try to catch up a backlog
+            else:
+                self._consecutive_overruns = 0
+            next_tick += self.period
+            try:
+                self.tick()
+            except Exception as exc:  # noqa: BLE001 - the loop must stop safely, not die silently
+                self._trip_now([Trip("loop.exception", f"control loop error: {exc!r}", self._time)])
+
+    # ------------------------------------------------------------------ commands (any thread)
+    def _post(self, fn: Callable[[], None]) -> None:
+        self._commands.put(fn)
+
+    def set_mode(self, mode: ControlMode | str) -> None:
+        try:
+            mode = ControlMode(mode)
+        except ValueError:
+            raise LoopCommandError(f"unknown control mode {mode!r}; use one of "
+                                   f"{', '.join(m.value for m in ControlMode)}") from None
+        self._post(lambda: self._apply_mode(mode))
+
+    def set_gains(self, gains: ControlGains) -> None:
+        self._post(lambda: self.controller.set_gains(gains))
+
+    def set_joint_target(self, angles, table: float | None = None) -> None:
+        """Move to ``angles`` (6, 2) rad (and the table to ``table`` m) by a synchronised smooth move."""
+        try:
+            target = kinematics.check_within_limits(angles, self.params, name="joint target")
+        except kinematics.KinematicsError as exc:
+            raise LoopCommandError(str(exc)) from None
+        if target.shape != (6, 2):
+            raise LoopCommandError(f"joint target must have shape (6, 2); got {target.shape}")
+        if table is not None:
+            self._check_table(table)
+        self._post(lambda: self._start_move(target, table))
+
+    def run_trajectory(self, times, angles, table) -> None:
+        """Follow a time-parameterised trajectory, starting now; it must start at the reference."""
+        angles = np.asarray(angles, dtype=float)
+        try:
+            kinematics.check_within_limits(angles, self.params, name="trajectory")
+        except kinematics.KinematicsError as exc:
+            raise LoopCommandError(str(exc)) from None
+        for value in np.asarray(table, dtype=float)[[0, -1]]:
+            self._check_table(float(value))
+        try:
+            probe = TrajectoryReference(times, angles, table, 0.0)
+        except ValueError as exc:
+            raise LoopCommandError(str(exc)) from None
+        self._post(lambda: self._start_trajectory(probe))
+
+    def hold(self) -> None:
+        """Stop the current motion smoothly where the reference is."""
+        self._post(self._hold_here)
+
+    def estop(self, reason: str = "e-stop pressed") -> None:
+        """Emergency stop: drives off now (from the calling thread), latched until :meth:`reset`."""
+        try:
+            self.driver.estop()
+        finally:
+            self._post(lambda: self._latch_estop(reason))
+
+    def reset(self) -> None:
+        """Clear a protective stop or an e-stop once its cause is gone; resume from the measured state."""
+        self._post(self._apply_reset)
+
+    def _check_table(self, table: float) -> None:
+        lo, hi = self.params.table_travel
+        if not np.isfinite(table) or not lo <= table <= hi:
+            raise LoopCommandError(f"table target {table!r} m is outside the table travel [{lo:g}, {hi:g}] m")
+
+    # ------------------------------------------------------------------ command handlers (loop thread)
+    def _apply_mode(self, mode: ControlMode) -> None:
+        snap = self._snapshot
+        if snap is None:
+            self.controller.mode = mode
+            return
+        self.controller.set_mode(mode, snap.motor_command, snap.theory_lengths, snap.desired_tensions)
+
+    def _current_reference_point(self) -> tuple[np.ndarray, float]:
+        if self._reference is None:
+            frame = self.driver.read()
+            return np.array(frame.joint_angles), float(frame.table_position)
+        sample = self._reference.sample(self._time)
+        return sample.angles, sample.table
+
+    def _start_move(self, target: np.ndarray, table: float | None) -> None:
+        if self._state is not LoopState.RUNNING:
+            return
+        start, start_table = self._current_reference_point()
+        self._reference = SetpointMove(start, target, self._time, max_rate=self.config.max_joint_rate,
+                                       max_accel=self.config.max_joint_accel, start_table=start_table,
+                                       goal_table=table, table_rate=self.config.table_rate,
+                                       table_accel=self.config.table_accel)
+
+    def _start_trajectory(self, probe: TrajectoryReference) -> None:
+        if self._state is not LoopState.RUNNING:
+            return
+        self._reference = TrajectoryReference(probe.times, probe.angles, probe.table, self._time)
+
+    def _hold_here(self) -> None:
+        angles, table = self._current_reference_point()
+        self._reference = HoldReference(angles, table)
+
+    def _latch_estop(self, reason: str) -> None:
+        self._state = LoopState.ESTOP
+        self._trips = self._trips + (Trip("estop", reason, self._time),)
+
+    def _apply_reset(self) -> None:
+        if self._state not in (LoopState.ESTOP, LoopState.PROTECTIVE_STOP):
+            return
+        self.driver.reset()
+        if self.driver.faults():
+            return                          # the cause is still there: stay stopped
+        self.driver.enable()
+        frame = self.driver.read()
+        self.supervisor.reset()
+        self._restart_from(frame)
+        self._trips = ()
+        self._state = LoopState.RUNNING
+
+    def _restart_from(self, frame) -> None:
+        """Reference and integrators restart from the measured state: nothing jumps."""
+        angles = np.array(frame.joint_angles, dtype=float)
+        table = float(frame.table_position)
+        self._reference = HoldReference(angles, table)
+        self._hold_command = None
+        theory = kinematics.cable_lengths(angles, self.params) - self._zero_lengths
+        tensions = dynamics.static_tensions(angles, self.params).tensions
+        self.controller.reset_from(np.array(frame.motor_positions, dtype=float), theory, tensions)
+        self._last_command = np.array(frame.motor_positions, dtype=float)
+
+    def _trip_now(self, trips: list[Trip]) -> None:
+        """Protective stop: hold the motors where they are measured, reference at the measured pose."""
+        if self._state is LoopState.RUNNING:
+            self._state = LoopState.PROTECTIVE_STOP
+            try:
+                frame = self.driver.read()
+                self._hold_command = np.array(frame.motor_positions, dtype=float)
+                self._reference = HoldReference(np.array(frame.joint_angles), float(frame.table_position))
+            except Exception:  # noqa: BLE001
+                self._hold_command = self._last_command
+        self._trips = self._trips + tuple(trips)
+
+    # ------------------------------------------------------------------ one tick
+    def tick(self) -> Snapshot:
+        """One control period. Returns the snapshot it published."""
+        start = time.perf_counter()
+        if self._last_start is not None:
+            self._periods.append(start - self._last_start)
+        self._last_start = start
+        while True:
+            try:
+                self._commands.get_nowait()()
+            except queue.Empty:
+                break
+        # sense
+        frame = self.driver.read()
+        self._time = float(frame.time)
+        measured = np.asarray(frame.joint_angles, dtype=float)
+        forces = np.asarray(frame.cable_forces, dtype=float)
+        # estimate: D_F from the measured angles
+        distances = kinematics.cable_lengths(measured, self.params) - self._zero_lengths
+        # reference
+        if self._reference is None:
+            self._reference = HoldReference(measured, float(frame.table_position))
+        ref = self._reference.sample(self._time)
+        # control: T_T by the inverse dynamics at the desired state, L_T, the law
+        inv = dynamics.inverse_dynamics(ref.angles, ref.rates, ref.accels, self.params)
+        theory = kinematics.cable_lengths(ref.angles, self.params) - self._zero_lengths
+        command = self.controller.update(theory, distances, inv.tensions, forces)
+        # supervise
+        faults = tuple(self.driver.faults())
+        if self._state is LoopState.RUNNING:
+            trips = self.supervisor.check(frame, self._time, self._consecutive_overruns, faults)
+            if trips:
+                self._trip_now(trips)
+        # actuate
+        if self._state is LoopState.RUNNING:
+            self._write(command, ref.table)
+            self._last_command = command
+        elif self._state is LoopState.PROTECTIVE_STOP and self._hold_command is not None and not faults:
+            self._write(self._hold_command, float(frame.table_position))
+            command = self._hold_command
+        else:
+            command = self._last_command if self._last_command is not None else command
+        self._computes.append(time.perf_counter() - start)
+        self._tick += 1
+        if self._tick % 50 == 0:
+            self._stats = self._compute_stats()
+        snap = Snapshot(
+            tick=self._tick, time=self._time, state=self._state, mode=self.controller.mode.value,
+            desired_angles=frozen(ref.angles), measured_angles=frozen(measured),
+            desired_tensions=frozen(inv.tensions), measured_tensions=frozen(forces),
+            theory_lengths=frozen(theory), measured_distances=frozen(distances),
+            motor_command=frozen(command), motor_positions=frozen(frame.motor_positions),
+            table_desired=float(ref.table), table_measured=float(frame.table_position),
+            reference_done=bool(ref.done), trips=self._trips, faults=faults, stats=self._stats,
+            tension_problems=tuple(inv.problems))
+        self._snapshot = snap
+        with self._tick_event:
+            self._tick_event.notify_all()
+        for fn in self._listeners:
+            fn(snap)
+        return snap
+
+    def _write(self, command: np.ndarray, table: float) -> None:
+        from drivers.base import MotorCommand
+
+        try:
+            self.driver.write(MotorCommand(motor_displacements=command, table_target=table))
+        except Exception as exc:  # noqa: BLE001 - a refused command is a reason to stop
+            self._trip_now([Trip("driver.write", f"driver refused the command: {exc}", self._time)])
+
+    def _compute_stats(self) -> LoopStats:
+        periods = np.fromiter(self._periods, float) if self._periods else np.zeros(1)
+        computes = np.fromiter(self._computes, float) if self._computes else np.zeros(1)
+        return LoopStats(period=self.period, period_p50=float(np.median(periods)),
+                         period_p99=float(np.percentile(periods, 99)), period_max=float(periods.max()),
+                         jitter_p99=float(np.percentile(np.abs(periods - self.period), 99)),
+                         compute_p50=float(np.median(computes)), compute_p99=float(np.percentile(computes, 99)),
+                         overruns=self._overruns, ticks=self._tick)
+
+

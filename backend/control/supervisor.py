@@ -1,0 +1,106 @@
+"""Safety supervisor: checked every tick, before anything is written to the drives.
+
+It watches each cable's measured tension against [T_min, T_max] (slack and overload), the
+measured joint angles against the joint limits, the age of every sensor reading, the loop's
+overruns and the driver's faults. A trip asks the loop for a protective stop (hold the
+current pose, motors held where they are); an e-stop is latched until an explicit reset.
+Brief excursions are tolerated only for as many consecutive ticks as ``debounce_ticks``
+says, so one noisy sample does not stop the robot but a real fault does within a few
+periods.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from model.params import ANGLE_NAMES, RobotParams
+
+
+class SupervisorLimits(BaseModel):
+    """Thresholds of the supervisor (SI units)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min_tension: float = Field(0.5, ge=0.0, description="N; below it a cable counts as slack")
+    max_tension: float | None = Field(None, gt=0.0, description="N; defaults to the robot's T_max")
+    joint_limit_margin: float = Field(0.02, ge=0.0, description="rad beyond the joint limits that trips")
+    max_sensor_age: float = Field(0.02, gt=0.0, description="s; an older or invalid reading trips")
+    max_consecutive_overruns: int = Field(10, ge=1, description="loop periods in a row that ran late")
+    debounce_ticks: int = Field(3, ge=1, description="consecutive ticks a tension/limit excursion may last")
+
+
+@dataclass(frozen=True)
+class Trip:
+    """One reason to stop: a code for programs, a message for operators."""
+
+    code: str
+    message: str
+    time: float
+
+
+@dataclass
+class Supervisor:
+    params: RobotParams
+    limits: SupervisorLimits = field(default_factory=SupervisorLimits)
+
+    def __post_init__(self):
+        self._counts: dict[str, int] = {}
+        lim = self.params.joint_limit_array()
+        self._low = lim[..., 0] - self.limits.joint_limit_margin
+        self._high = lim[..., 1] + self.limits.joint_limit_margin
+        self._t_max = self.limits.max_tension or self.params.max_tension
+
+    def reset(self) -> None:
+        self._counts.clear()
+
+    def _debounced(self, key: str, active: bool) -> bool:
+        if not active:
+            self._counts.pop(key, None)
+            return False
+        n = self._counts.get(key, 0) + 1
+        self._counts[key] = n
+        return n >= self.limits.debounce_ticks
+
+    def check(self, frame, now: float, consecutive_overruns: int, driver_faults, *,
+              check_tension: bool = True) -> list[Trip]:
+        """Every reason to stop now, from a sensor frame and the loop's own state."""
+        trips: list[Trip] = []
+        for fault in driver_faults:
+            trips.append(Trip(f"driver.{fault.code}", f"driver fault {fault.code}: {fault.message}", now))
+        ages = {"angle": (frame.joint_angles_valid, frame.joint_angles_age),
+                "force": (frame.cable_forces_valid, frame.cable_forces_age),
+                "encoder": (frame.motor_positions_valid, frame.motor_positions_age)}
+        for name, (valid, age) in ages.items():
+            valid = np.asarray(valid)
+            age = np.asarray(age, dtype=float)
+            stale = (~valid) | (age > self.limits.max_sensor_age)
+            if np.any(stale):
+                k = int(np.flatnonzero(stale.ravel())[0])
+                what = "invalid" if not valid.ravel()[k] else f"{age.ravel()[min(k, age.size - 1)] * 1e3:.1f} ms old"
+                trips.append(Trip(f"sensor.{name}.stale",
+                                  f"{name} sensor reading {k} is {what} (limit {self.limits.max_sensor_age * 1e3:.0f} ms)",
+                                  now))
+        angles = np.asarray(frame.joint_angles)
+        outside = (angles < self._low) | (angles > self._high)
+        if self._debounced("limits", bool(np.any(outside))):
+            i, k = np.argwhere(outside)[0]
+            trips.append(Trip("joint.limit", f"{ANGLE_NAMES[2 * i + k]} measured {np.degrees(angles[i, k]):.2f} deg "
+                              f"is beyond its limit", now))
+        if check_tension:
+            forces = np.asarray(frame.cable_forces)
+            slack = forces < self.limits.min_tension
+            if self._debounced("slack", bool(np.any(slack))):
+                j = int(np.flatnonzero(slack)[0])
+                trips.append(Trip("cable.slack", f"cable C{j + 1} slack: {forces[j]:.2f} N below "
+                                  f"T_min = {self.limits.min_tension:g} N", now))
+            over = forces > self._t_max
+            if self._debounced("overload", bool(np.any(over))):
+                j = int(np.flatnonzero(over)[0])
+                trips.append(Trip("cable.overload", f"cable C{j + 1} overload: {forces[j]:.1f} N above "
+                                  f"T_max = {self._t_max:g} N", now))
+        if consecutive_overruns >= self.limits.max_consecutive_overruns:
+            trips.append(Trip("loop.overrun", f"control loop late {consecutive_overruns} periods in a row", now))
+        return trips
