@@ -101,7 +101,7 @@ PAPER_GAINS = ControlGains()
 #: action), a force loop strong enough to hold each joint's common-mode tension, and the
 #: derivative terms reduced (inside an integrator a D term on e acts as a proportional
 #: term, and on the noisy force signal it would inject the transducer noise).
-TUNED_GAINS = ControlGains(k_pf=2.0e-7, k_df=0.0, e1_clamp=2.0e-5, k_pp=0.04, k_dp=0.0, e2_clamp=2.0e-5,
+TUNED_GAINS = ControlGains(k_pf=4.0e-8, k_df=0.0, e1_clamp=2.0e-5, k_pp=0.02, k_dp=0.0, e2_clamp=2.0e-5,
                            k_pa=1.0, k_da=0.0, k_ia=0.99, rho=0.01)
 
 GAIN_PRESETS: dict[str, ControlGains] = {"paper": PAPER_GAINS, "tuned": TUNED_GAINS}
@@ -179,6 +179,12 @@ class CableController:
         self._prev_es = np.zeros(N_CABLES)
         self.last_e1 = np.zeros(N_CABLES)
         self.last_e2 = np.zeros(N_CABLES)
+
+    def hold_correction(self, correction: np.ndarray) -> None:
+        """Open loop only: set the held correction E (18,) m, e.g. to ramp it out at start-up."""
+        if self.mode is not ControlMode.OPEN:
+            raise ValueError("a held correction applies to open-loop mode only")
+        self._correction = np.asarray(correction, dtype=float).copy()
 
     def _feedforward(self, theory_lengths, desired_tensions) -> np.ndarray:
         if self.gains.preload:

@@ -46,6 +46,10 @@ class LoopConfig(BaseModel):
     table_accel: float = Field(0.2, gt=0.0, description="m/s^2, table moves")
     supervisor: SupervisorLimits = Field(default_factory=SupervisorLimits)
     stats_window: int = Field(2000, ge=10, description="ticks kept for the period statistics")
+    tension_up_time: float = Field(1.0, ge=0.0, description="s; at start-up the motors move smoothly "
+                                   "from where they are to the model's command for the measured pose")
+    tension_up_timeout: float = Field(1.0, gt=0.0, description="s after the ramp for every cable to "
+                                      "reach T_min before the slack check trips")
 
 
 class LoopCommandError(ValueError):
@@ -82,6 +86,11 @@ class ControlLoop:
         self._running = threading.Event()
         self._listeners: list[Callable[[Snapshot], None]] = []
         self._time = 0.0
+        self._last_good_values: dict[str, np.ndarray] = {}
+        self._tension_up: tuple[float, np.ndarray, ControlMode] | None = None   # (start, E0, mode)
+        self._slack_armed = True
+        self._pending_mode: ControlMode | None = None
+        self._ramp_end: float | None = None
 
     # ------------------------------------------------------------------ reading
     @property
@@ -105,11 +114,44 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ lifecycle
     def activate(self) -> None:
-        """Enable the drives and start from the measured state (hold where the robot is)."""
+        """Enable the drives, hold the measured pose and tension the cables up.
+
+        The reference holds the measured angles; over ``tension_up_time`` the motor command
+        moves smoothly (minimum jerk) from the measured motor positions to the model's
+        open-loop command for that pose, which gives every cable its model tension. Then the
+        configured mode takes over bumplessly. The slack check is armed once every cable
+        reads at least T_min (or trips ``tension_up_timeout`` after the ramp).
+        """
         self.driver.enable()
         frame = self.driver.read()
         self._restart_from(frame)
+        mode = self.controller.mode
+        self.controller.mode = ControlMode.OPEN
+        self._tension_up = (float(frame.time), self.controller.correction, mode)
+        self._slack_armed = False
         self._state = LoopState.RUNNING
+
+    def _tension_up_tick(self) -> None:
+        """Ramp the held correction out; hand over to the configured mode at the end."""
+        start, e0, mode = self._tension_up
+        duration = self.config.tension_up_time
+        tau = 1.0 if duration <= 0 else (self._time - start) / duration
+        if tau < 1.0:
+            s = tau**3 * (10 - 15 * tau + 6 * tau**2) if tau > 0 else 0.0
+            self.controller.hold_correction(e0 * (1.0 - s))
+            return
+        self.controller.hold_correction(np.zeros(N_CABLES))
+        self._tension_up = None
+        self._ramp_end = self._time
+        self._pending_mode = mode
+
+    def _armed_deadline_start(self) -> float:
+        return self._time if self._ramp_end is None else self._ramp_end
+
+    @property
+    def tensioning(self) -> bool:
+        """True while the start-up tension ramp runs or the slack check is not armed yet."""
+        return self._tension_up is not None or not self._slack_armed
 
     def start(self) -> None:
         """Run the loop in a background thread, paced to the monotonic clock."""
@@ -241,6 +283,10 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ command handlers (loop thread)
     def _apply_mode(self, mode: ControlMode) -> None:
+        if self._tension_up is not None:          # takes over when the start-up ramp ends
+            start, e0, _ = self._tension_up
+            self._tension_up = (start, e0, mode)
+            return
         snap = self._snapshot
         if snap is None:
             self.controller.mode = mode
@@ -291,7 +337,7 @@ class ControlLoop:
 
     def _restart_from(self, frame) -> None:
         """Reference and integrators restart from the measured state: nothing jumps."""
-        angles = np.array(frame.joint_angles, dtype=float)
+        angles = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         table = float(frame.table_position)
         self._reference = HoldReference(angles, table)
         self._hold_command = None
@@ -300,15 +346,22 @@ class ControlLoop:
         self.controller.reset_from(np.array(frame.motor_positions, dtype=float), theory, tensions)
         self._last_command = np.array(frame.motor_positions, dtype=float)
 
+    def _table_hold(self) -> float:
+        snap = self._snapshot
+        return snap.table_measured if snap is not None else 0.0
+
     def _trip_now(self, trips: list[Trip]) -> None:
         """Protective stop: hold the motors where they are measured, reference at the measured pose."""
         if self._state is LoopState.RUNNING:
             self._state = LoopState.PROTECTIVE_STOP
             try:
                 frame = self.driver.read()
-                self._hold_command = np.array(frame.motor_positions, dtype=float)
-                self._reference = HoldReference(np.array(frame.joint_angles), float(frame.table_position))
-            except Exception:  # noqa: BLE001
+                motors = self._last_good("motors", frame.motor_positions, frame.motor_positions_valid)
+                angles = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
+                table = frame.table_position if np.isfinite(frame.table_position) else self._table_hold()
+                self._hold_command = motors
+                self._reference = HoldReference(angles, float(table))
+            except Exception:  # noqa: BLE001 - no reading: hold the last command
                 self._hold_command = self._last_command
         self._trips = self._trips + tuple(trips)
 
@@ -327,10 +380,17 @@ class ControlLoop:
         # sense
         frame = self.driver.read()
         self._time = float(frame.time)
-        measured = np.asarray(frame.joint_angles, dtype=float)
-        forces = np.asarray(frame.cable_forces, dtype=float)
+        measured = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
+        forces = self._last_good("forces", frame.cable_forces, frame.cable_forces_valid)
         # estimate: D_F from the measured angles
         distances = kinematics.cable_lengths(measured, self.params) - self._zero_lengths
+        if self._tension_up is not None and self._state is LoopState.RUNNING:
+            self._tension_up_tick()
+        if not self._slack_armed and self._tension_up is None:
+            if np.all(forces >= self.config.supervisor.min_tension):
+                self._slack_armed = True
+            elif self._time - self._armed_deadline_start() > self.config.tension_up_timeout:
+                self._slack_armed = True          # the supervisor will now trip on the slack cable
         # reference
         if self._reference is None:
             self._reference = HoldReference(measured, float(frame.table_position))
@@ -338,11 +398,18 @@ class ControlLoop:
         # control: T_T by the inverse dynamics at the desired state, L_T, the law
         inv = dynamics.inverse_dynamics(ref.angles, ref.rates, ref.accels, self.params)
         theory = kinematics.cable_lengths(ref.angles, self.params) - self._zero_lengths
-        command = self.controller.update(theory, distances, inv.tensions, forces)
+        if self._state is LoopState.RUNNING:
+            command = self.controller.update(theory, distances, inv.tensions, forces)
+        else:                                   # stopped: the integrators stay where they were
+            command = self._last_command if self._last_command is not None else np.asarray(frame.motor_positions)
+        if self._pending_mode is not None:
+            self.controller.set_mode(self._pending_mode, command, theory, inv.tensions)
+            self._pending_mode = None
         # supervise
         faults = tuple(self.driver.faults())
         if self._state is LoopState.RUNNING:
-            trips = self.supervisor.check(frame, self._time, self._consecutive_overruns, faults)
+            trips = self.supervisor.check(frame, self._time, self._consecutive_overruns, faults,
+                                          check_tension=self._slack_armed)
             if trips:
                 self._trip_now(trips)
         # actuate
@@ -373,6 +440,22 @@ class ControlLoop:
         for fn in self._listeners:
             fn(snap)
         return snap
+
+    def _last_good(self, key: str, values, valid) -> np.ndarray:
+        """The reading with invalid or non-finite channels replaced by their last good value.
+
+        The supervisor trips on the invalid channel; this keeps the estimate finite meanwhile.
+        """
+        values = np.asarray(values, dtype=float)
+        good = np.asarray(valid, dtype=bool) & np.isfinite(values)
+        last = self._last_good_values.get(key)
+        if good.all():
+            out = values.copy()
+        else:
+            fallback = last if last is not None else np.zeros_like(values)
+            out = np.where(good, values, fallback)
+        self._last_good_values[key] = out
+        return out
 
     def _write(self, command: np.ndarray, table: float) -> None:
         from drivers.base import MotorCommand

@@ -80,9 +80,11 @@ class Supervisor:
             if np.any(stale):
                 k = int(np.flatnonzero(stale.ravel())[0])
                 what = "invalid" if not valid.ravel()[k] else f"{age.ravel()[min(k, age.size - 1)] * 1e3:.1f} ms old"
+                channel = {"angle": lambda: f"angle sensor of {ANGLE_NAMES[k]}",
+                           "force": lambda: f"force transducer of cable C{k + 1}",
+                           "encoder": lambda: f"encoder of motor {k + 1} (cable C{k + 1})"}[name]()
                 trips.append(Trip(f"sensor.{name}.stale",
-                                  f"{name} sensor reading {k} is {what} (limit {self.limits.max_sensor_age * 1e3:.0f} ms)",
-                                  now))
+                                  f"{channel} is {what} (limit {self.limits.max_sensor_age * 1e3:.0f} ms)", now))
         angles = np.asarray(frame.joint_angles)
         outside = (angles < self._low) | (angles > self._high)
         if self._debounced("limits", bool(np.any(outside))):
