@@ -131,7 +131,7 @@ class RobotParams(BaseModel):
     hole_circle_radius: Positive = 0.019
     disc_radius: Positive = _DISC_RADIUS
     friction_coefficient: NonNegative = 0.14
-    pretension: Positive = 5.0
+    pretension: Positive = 10.0
     max_tension: Positive = 200.0
     joint_limits: tuple[tuple[Finite, Finite], ...] = ((-0.60, 0.60),) * N_ANGLES
     links: tuple[BodyInertia, ...] = Field(default_factory=_default_links)

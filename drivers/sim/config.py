@@ -188,15 +188,20 @@ DEFAULT_PRESET = "prototype"
 def preset_path(name: str) -> Path:
     """Path of the preset TOML ``name`` (``ideal``, ``prototype``)."""
     if name not in PRESETS:
-        raise ValueError(f"unknown simulator preset {name!r}; choose one of {', '.join(PRESETS)}")
+        raise ValueError(f"unknown simulator preset {name!r}; choose one of {', '.join(PRESETS)} "
+                         f"or give a TOML file path")
     return Path(str(resources.files("drivers.sim") / "presets" / f"{name}.toml"))
 
 
 def load_config(source: str | Path = DEFAULT_PRESET, *, seed: int | None = None) -> SimConfig:
     """A :class:`SimConfig` from a preset name or a TOML file path; ``seed`` overrides the file's."""
-    path = preset_path(source) if isinstance(source, str) and source in PRESETS else Path(source)
-    if not path.is_file():
-        raise FileNotFoundError(f"simulator config {source!r}: no such preset or file")
+    looks_like_path = isinstance(source, Path) or "/" in str(source) or str(source).endswith(".toml")
+    if not looks_like_path:
+        path = preset_path(str(source))               # ValueError naming the presets if unknown
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"simulator config {str(source)!r}: no such file")
     with open(path, "rb") as f:
         data = tomllib.load(f)
     if seed is not None:

@@ -228,8 +228,8 @@ def test_table_travel_and_tension_limits_are_reported(params, fast_limits):
     with pytest.raises(pl.PlanningError, match="outside its travel") as err:
         pl.plan_tip_path(pl.paper_continuous_path(params, 0.45), STRAIGHT, 0.45, params, fast_limits)
     assert err.value.reason == "table_travel" and err.value.time > 0.0
-    weak = params.model_copy(update={"max_tension": 25.0})
-    with pytest.raises(pl.PlanningError, match=r"cable C\d+ needs .* N, outside \[5, 25\] N") as err:
+    weak = params.model_copy(update={"max_tension": 30.0})
+    with pytest.raises(pl.PlanningError, match=r"cable C\d+ needs .* N, outside \[10, 30\] N") as err:
         pl.plan_tip_path(pl.paper_continuous_path(weak), STRAIGHT, 0.0, weak, fast_limits)
     assert err.value.reason == "tension" and err.value.problems[0].cable is not None
 
