@@ -29,11 +29,12 @@ describes, with gains chosen for the simulated robot (docs/control.md has the re
 from __future__ import annotations
 
 from enum import Enum
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from model.params import N_CABLES, RobotParams
+from model.params import JOINT_CABLES, N_CABLES, RobotParams
 
 CableVector = tuple[float, ...]
 
@@ -75,6 +76,9 @@ class ControlGains(BaseModel):
     k_ia: float | CableVector = Field(0.2, description="PID integral gain (0.1-0.3)")
     rho: float | CableVector = Field(0.01, description="weight of the history in S_E (eq 33)")
     preload: bool = Field(True, description="haul in each cable by its expected elastic stretch")
+    force_error: Literal["cable", "joint_common"] = Field(
+        "cable", description="what the force loop acts on: each cable's own error (eq 29 as written), "
+        "or the mean error of the three cables that drive a joint (its common mode)")
 
     @field_validator("k_pf", "k_df", "e1_clamp", "k_pp", "k_dp", "e2_clamp", "k_pa", "k_da", "k_ia", "rho",
                      mode="before")
@@ -101,8 +105,8 @@ PAPER_GAINS = ControlGains()
 #: action), a force loop strong enough to hold each joint's common-mode tension, and the
 #: derivative terms reduced (inside an integrator a D term on e acts as a proportional
 #: term, and on the noisy force signal it would inject the transducer noise).
-TUNED_GAINS = ControlGains(k_pf=4.0e-8, k_df=0.0, e1_clamp=2.0e-5, k_pp=0.02, k_dp=0.0, e2_clamp=2.0e-5,
-                           k_pa=1.0, k_da=0.0, k_ia=0.99, rho=0.01)
+TUNED_GAINS = ControlGains(k_pf=1.0e-7, k_df=0.0, e1_clamp=2.0e-5, k_pp=0.02, k_dp=0.0, e2_clamp=2.0e-5,
+                           k_pa=1.0, k_da=0.0, k_ia=0.99, rho=0.01, force_error="joint_common")
 
 GAIN_PRESETS: dict[str, ControlGains] = {"paper": PAPER_GAINS, "tuned": TUNED_GAINS}
 
@@ -205,6 +209,10 @@ class CableController:
         self._prev_pose_error = pose_error
         if self.mode is ControlMode.DUAL:
             force_error = np.asarray(measured_tensions) - np.asarray(desired_tensions)  # Delta T
+            if self.gains.force_error == "joint_common":
+                common = force_error[JOINT_CABLES].mean(axis=1)          # (6,), one per joint
+                force_error = np.empty(N_CABLES)
+                force_error[JOINT_CABLES] = common[:, None]
             prev_f = force_error if self._prev_force_error is None else self._prev_force_error
             e1 = np.clip(g["k_pf"] * force_error + g["k_df"] * (force_error - prev_f),
                          -g["e1_clamp"], g["e1_clamp"])

@@ -109,12 +109,12 @@ def _build_param_arrays(params: RobotParams) -> dict:
 
 
 def _vector(value, shape: tuple[int, ...], name: str, unit: str) -> np.ndarray:
-    a = np.asarray(value, dtype=float)
+    a = np.ascontiguousarray(value, dtype=float)
     if a.shape != shape:
         raise KinematicsError(f"{name} must have shape {shape} in {unit}; got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a.sum()) and not np.all(np.isfinite(a)):   # one reduction in the common case
         raise KinematicsError(f"{name} contains a non-finite value")
-    return np.ascontiguousarray(a)
+    return a
 
 
 def inverse_dynamics(angles, rates, accels, params: RobotParams, tip_wrench=None,
@@ -155,11 +155,14 @@ def inverse_dynamics(angles, rates, accels, params: RobotParams, tip_wrench=None
                            holdable)
     peak = np.maximum(seg.max(axis=0), motor)
     overloaded = peak > params.max_tension
-    unholdable = tuple(int(i) + 1 for i in np.flatnonzero(~holdable))
-    problems = [f"cable C{j + 1} needs {peak[j]:.1f} N, above T_max = {params.max_tension:g} N"
-                for j in np.flatnonzero(overloaded)]
-    problems += [f"joint {i}: its three cables cannot hold it with all of them at or above "
-                 f"T_pre = {params.pretension:g} N" for i in unholdable]
+    unholdable: tuple[int, ...] = ()
+    problems: list[str] = []
+    if not holdable.all() or overloaded.any():          # the common case costs nothing more
+        unholdable = tuple(int(i) + 1 for i in np.flatnonzero(~holdable))
+        problems = [f"cable C{j + 1} needs {peak[j]:.1f} N, above T_max = {params.max_tension:g} N"
+                    for j in np.flatnonzero(overloaded)]
+        problems += [f"joint {i}: its three cables cannot hold it with all of them at or above "
+                     f"T_pre = {params.pretension:g} N" for i in unholdable]
     result = InverseDynamicsResult(motor, anchor, seg, tau, react_f, react_m, overloaded, unholdable, problems)
     if strict:
         result.raise_if_infeasible()

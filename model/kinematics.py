@@ -88,7 +88,9 @@ def check_angles(angles, *, name: str = "angles") -> np.ndarray:
     if a.ndim < 2 or a.shape[-2:] != (N_JOINTS, 2):
         raise KinematicsError(
             f"{name} must have shape (..., 6, 2) holding [alpha_i, beta_i] in rad; got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a.sum()):        # one reduction; an overflowing sum of finite values is caught below
+        if np.all(np.isfinite(a)):
+            return a
         bad = np.argwhere(~np.isfinite(a))[0]
         raise KinematicsError(f"{name} contains a non-finite value at {ANGLE_NAMES[2 * bad[-2] + bad[-1]]}"
                               f" (index {tuple(int(x) for x in bad)})")

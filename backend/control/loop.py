@@ -188,13 +188,16 @@ class ControlLoop:
                 on_tick(self._snapshot)
         return self._snapshot
 
-    def run_until(self, predicate: Callable[[Snapshot], bool], timeout: float) -> Snapshot:
+    def run_until(self, predicate: Callable[[Snapshot], bool], timeout: float,
+                  on_tick: Callable[[Snapshot], None] | None = None) -> Snapshot:
         """Lockstep until ``predicate(snapshot)`` holds or ``timeout`` s of simulated time pass."""
         if self._state is LoopState.IDLE:
             self.activate()
         for _ in range(int(round(timeout / self.period))):
             self.tick()
             self.driver.advance(self.period)
+            if on_tick is not None:
+                on_tick(self._snapshot)
             if predicate(self._snapshot):
                 break
         return self._snapshot

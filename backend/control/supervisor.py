@@ -25,6 +25,8 @@ class SupervisorLimits(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     min_tension: float = Field(0.5, ge=0.0, description="N; below it a cable counts as slack")
+    slack_trip: bool = Field(True, description="trip on a slack cable (off only for studies on the "
+                             "simulated robot, where a slack cable harms nothing)")
     max_tension: float | None = Field(None, gt=0.0, description="N; defaults to the robot's T_max")
     joint_limit_margin: float = Field(0.02, ge=0.0, description="rad beyond the joint limits that trips")
     max_sensor_age: float = Field(0.02, gt=0.0, description="s; an older or invalid reading trips")
@@ -70,21 +72,22 @@ class Supervisor:
         trips: list[Trip] = []
         for fault in driver_faults:
             trips.append(Trip(f"driver.{fault.code}", f"driver fault {fault.code}: {fault.message}", now))
-        ages = {"angle": (frame.joint_angles_valid, frame.joint_angles_age),
-                "force": (frame.cable_forces_valid, frame.cable_forces_age),
-                "encoder": (frame.motor_positions_valid, frame.motor_positions_age)}
-        for name, (valid, age) in ages.items():
+        max_age = self.limits.max_sensor_age
+        groups = (("angle", frame.joint_angles_valid, frame.joint_angles_age),
+                  ("force", frame.cable_forces_valid, frame.cable_forces_age),
+                  ("encoder", frame.motor_positions_valid, frame.motor_positions_age))
+        for name, valid, age in groups:
             valid = np.asarray(valid)
             age = np.asarray(age, dtype=float)
-            stale = (~valid) | (age > self.limits.max_sensor_age)
-            if np.any(stale):
-                k = int(np.flatnonzero(stale.ravel())[0])
-                what = "invalid" if not valid.ravel()[k] else f"{age.ravel()[min(k, age.size - 1)] * 1e3:.1f} ms old"
-                channel = {"angle": lambda: f"angle sensor of {ANGLE_NAMES[k]}",
-                           "force": lambda: f"force transducer of cable C{k + 1}",
-                           "encoder": lambda: f"encoder of motor {k + 1} (cable C{k + 1})"}[name]()
-                trips.append(Trip(f"sensor.{name}.stale",
-                                  f"{channel} is {what} (limit {self.limits.max_sensor_age * 1e3:.0f} ms)", now))
+            if valid.all() and age.max() <= max_age:      # the common case: one look per group
+                continue
+            stale = (~valid) | (age > max_age)
+            k = int(np.flatnonzero(stale.ravel())[0])
+            what = "invalid" if not valid.ravel()[k] else f"{age.ravel()[min(k, age.size - 1)] * 1e3:.1f} ms old"
+            channel = {"angle": lambda: f"angle sensor of {ANGLE_NAMES[k]}",
+                       "force": lambda: f"force transducer of cable C{k + 1}",
+                       "encoder": lambda: f"encoder of motor {k + 1} (cable C{k + 1})"}[name]()
+            trips.append(Trip(f"sensor.{name}.stale", f"{channel} is {what} (limit {max_age * 1e3:.0f} ms)", now))
         angles = np.asarray(frame.joint_angles)
         outside = (angles < self._low) | (angles > self._high)
         if self._debounced("limits", bool(np.any(outside))):
@@ -94,7 +97,7 @@ class Supervisor:
         if check_tension:
             forces = np.asarray(frame.cable_forces)
             slack = forces < self.limits.min_tension
-            if self._debounced("slack", bool(np.any(slack))):
+            if self.limits.slack_trip and self._debounced("slack", bool(np.any(slack))):
                 j = int(np.flatnonzero(slack)[0])
                 trips.append(Trip("cable.slack", f"cable C{j + 1} slack: {forces[j]:.2f} N below "
                                   f"T_min = {self.limits.min_tension:g} N", now))

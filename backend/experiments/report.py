@@ -33,6 +33,13 @@ def steady_table(protocol: str, results: list[CaseResult], modes: tuple[str, ...
                 paper = res.paper_feedback_deg.get(m, np.full((6, 2), np.nan))[i]
                 row += f" | {_fmt(sim[0])} {_fmt(sim[1])}  {_fmt(paper[0])} {_fmt(paper[1])}  "
             lines.append(row)
+        for m in modes:
+            if m in res.aborted:
+                lines.append(f"  {m}-loop: {res.aborted[m]}")
+        slack = [f"{m} C{int(np.argmin(res.min_tension[m])) + 1} {res.min_tension[m].min():.2f} N"
+                 for m in modes if m in res.min_tension]
+        if slack:
+            lines.append("  smallest true tension during the move and settle: " + ", ".join(slack))
         err = "  max |error| deg:"
         for m in modes:
             sim_err = np.abs(res.feedback_deg[m] - res.reference_deg).max()
@@ -61,9 +68,14 @@ def ise_table(result: ContinuousResult, modes: tuple[str, ...]) -> str:
 
 
 def steady_json(results: list[CaseResult]) -> dict:
+    def clean(a):
+        return [[None if not np.isfinite(v) else float(v) for v in row] for row in np.asarray(a)]
+
     return {"cases": [{"reference_deg": r.reference_deg.tolist(),
-                       "feedback_deg": {m: v.tolist() for m, v in r.feedback_deg.items()},
-                       "truth_deg": {m: v.tolist() for m, v in r.truth_deg.items()}} for r in results]}
+                       "feedback_deg": {m: clean(v) for m, v in r.feedback_deg.items()},
+                       "truth_deg": {m: clean(v) for m, v in r.truth_deg.items()},
+                       "min_tension_n": {m: v.tolist() for m, v in r.min_tension.items()},
+                       "aborted": dict(r.aborted)} for r in results]}
 
 
 def continuous_json(result: ContinuousResult) -> dict:
@@ -81,12 +93,12 @@ def plot_continuous(result: ContinuousResult, directory: Path) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
     t = result.times
-    modes = list(result.measured)
+    modes = list(result.measured_deg)
     fig, axes = plt.subplots(len(modes), 1, figsize=(9, 3.2 * len(modes)), sharex=True, squeeze=False)
     for ax, mode in zip(axes[:, 0], modes):
         for i in (3, 4, 5):
             line, = ax.plot(t, result.desired_deg[:, i, 0], lw=1.2, label=f"alpha_{i + 1} desired")
-            ax.plot(t, result.measured[mode][:, i, 0], lw=1.0, ls="--", color=line.get_color(),
+            ax.plot(t, result.measured_deg[mode][:, i, 0], lw=1.0, ls="--", color=line.get_color(),
                     label=f"alpha_({i + 1}) measured")
         ax.set_title(f"{mode}-loop: joint angles (Figure 12)")
         ax.set_ylabel("angle (deg)")
@@ -99,19 +111,22 @@ def plot_continuous(result: ContinuousResult, directory: Path) -> list[Path]:
     plt.close(fig)
     paths.append(p)
 
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6.4), sharex=True)
-    for k, name in enumerate(("alpha", "beta")):
-        ax = axes[k]
-        for mode in modes:
-            err = result.measured[mode][:, :, k] - result.desired_deg[:, :, k]
+    fig, axes = plt.subplots(len(modes), 2, figsize=(11, 2.8 * len(modes)), sharex=True, sharey=True,
+                             squeeze=False)
+    colours = plt.cm.tab10(np.arange(6))
+    for row, mode in enumerate(modes):
+        err = result.measured_deg[mode] - result.desired_deg
+        for k, name in enumerate(("alpha", "beta")):
+            ax = axes[row, k]
             for i in range(6):
-                ax.plot(t, err[:, i], lw=0.9, ls="-" if mode == "dual" else ":",
-                        label=f"{mode} {name}_{i + 1}")
-        ax.set_ylabel(f"{name} error (deg)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, ncol=6)
-    axes[0].set_title("Angle errors against time (Figure 13)")
-    axes[-1].set_xlabel("time (s)")
+                ax.plot(t, err[:, i, k], lw=0.9, color=colours[i], label=f"{name}_{i + 1}")
+            ax.set_title(f"{mode}-loop: {name} error (Figure 13)", fontsize=9)
+            ax.set_ylabel("measured - desired (deg)")
+            ax.grid(alpha=0.3)
+            if row == 0:
+                ax.legend(fontsize=7, ncol=3)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
     fig.tight_layout()
     p = directory / "continuous_errors.png"
     fig.savefig(p, dpi=110)
@@ -131,7 +146,7 @@ def plot_steady(protocol: str, results: list[CaseResult], directory: Path) -> Pa
     fig, axes = plt.subplots(1, len(results), figsize=(4.2 * len(results), 3.6), squeeze=False)
     labels = [f"{n}{i}" for i in range(1, 7) for n in ("a", "b")]
     x = np.arange(12)
-    for ax, res in zip(axes[0], results):
+    for k_case, (ax, res) in enumerate(zip(axes[0], results)):
         modes = list(res.feedback_deg)
         w = 0.8 / len(modes)
         for k, m in enumerate(modes):
@@ -139,7 +154,7 @@ def plot_steady(protocol: str, results: list[CaseResult], directory: Path) -> Pa
             ax.bar(x + k * w, err, w, label=f"{m} sim")
         ax.set_xticks(x + 0.4 - w / 2, labels, fontsize=7)
         ax.set_ylabel("feedback - reference (deg)")
-        ax.set_title(f"case {results.index(res) + 1}", fontsize=9)
+        ax.set_title(f"case {k_case + 1}", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)
     fig.suptitle(caption(protocol), fontsize=10)

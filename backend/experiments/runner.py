@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 
 from backend.control.loop import ControlLoop, LoopConfig
+from backend.control.supervisor import SupervisorLimits
 from backend.experiments.protocols import MODES, SteadyCase, steady_cases
 from model.control import ControlMode
 from model.params import RobotParams
@@ -30,10 +31,13 @@ class ExperimentSettings:
     seed: int = 0
     rate_hz: float = 500.0
     gains: str = "tuned"
-    start_settle: float = 0.5      # s at the straight pose before moving
+    start_settle: float = 1.5      # s of start-up tensioning and settling before moving
     settle: float = 2.5            # s after the move ends
     average: float = 0.5           # s of sensor samples averaged at the end
     max_joint_rate: float = 0.35   # rad/s
+    # The slack trip is off: on the simulated robot a slack cable harms nothing, and the open
+    # and single loops' slack cables are one of the findings. Overload and the rest stay armed.
+    slack_trip: bool = False
 
 
 @dataclass
@@ -42,6 +46,8 @@ class CaseResult:
     feedback_deg: dict[str, np.ndarray] = field(default_factory=dict)
     truth_deg: dict[str, np.ndarray] = field(default_factory=dict)
     paper_feedback_deg: dict[str, np.ndarray] = field(default_factory=dict)
+    aborted: dict[str, str] = field(default_factory=dict)      # mode -> why the robot stopped
+    min_tension: dict[str, np.ndarray] = field(default_factory=dict)   # mode -> (18,) N
 
 
 def make_loop(mode: str, settings: ExperimentSettings, params: RobotParams | None = None):
@@ -52,29 +58,70 @@ def make_loop(mode: str, settings: ExperimentSettings, params: RobotParams | Non
     driver = SimDriver.from_preset(settings.preset, seed=settings.seed)
     driver.connect(owner="experiment")
     config = LoopConfig(rate_hz=settings.rate_hz, mode=ControlMode(mode), gains=settings.gains,
-                        max_joint_rate=settings.max_joint_rate)
+                        max_joint_rate=settings.max_joint_rate,
+                        supervisor=SupervisorLimits(slack_trip=settings.slack_trip))
     loop = ControlLoop(driver, params, config)
     loop.activate()
     return driver, loop
 
 
-def run_steady_case(case: SteadyCase, mode: str, settings: ExperimentSettings) -> tuple[np.ndarray, np.ndarray]:
-    """Mean sensor angles and mean true angles (6, 2) deg at steady state for one case and mode."""
+class ExperimentAborted(RuntimeError):
+    """The robot stopped (a supervisor trip) before the experiment ended."""
+
+
+def move_and_wait(loop, angles, table: float | None = None, timeout: float = 30.0, on_tick=None) -> None:
+    """Synchronised move to ``angles`` (6, 2) rad in lockstep; raise if the robot stops."""
+    loop.set_joint_target(angles, table=table)
+    loop.run_for(loop.period, on_tick=on_tick)          # the move starts at the next tick
+    snap = loop.run_until(lambda s: s.reference_done or s.state.value != "running", timeout=timeout,
+                          on_tick=on_tick)
+    check_running(snap)
+
+
+def check_running(snap) -> None:
+    if snap.state.value != "running":
+        reasons = "; ".join(t.message for t in snap.trips) or snap.state.value
+        raise ExperimentAborted(f"the robot stopped at t = {snap.time:.2f} s: {reasons}")
+
+
+def home(loop, settings: ExperimentSettings) -> None:
+    """Tension up, straighten the arm, settle: every experiment starts here."""
+    check_running(loop.run_for(settings.start_settle))
+    move_and_wait(loop, np.zeros((6, 2)))
+    check_running(loop.run_for(0.5))
+
+
+@dataclass(frozen=True)
+class SteadyOutcome:
+    feedback_deg: np.ndarray      # (6, 2) mean sensor angles at steady state
+    truth_deg: np.ndarray         # (6, 2) mean true angles
+    min_tension: np.ndarray       # (18,) N, smallest true tension during the move and settle
+
+
+def run_steady_case(case: SteadyCase, mode: str, settings: ExperimentSettings) -> SteadyOutcome:
+    """Steady-state angles of one case in one mode, and the smallest tension of each cable.
+
+    Raises :class:`ExperimentAborted` when the supervisor stops the robot.
+    """
     driver, loop = make_loop(mode, settings)
+    low = np.full(18, np.inf)
+
+    def track(_snap):
+        np.minimum(low, driver.truth().tensions, out=low)
+
     try:
-        loop.run_for(settings.start_settle)
-        loop.set_joint_target(np.radians(case.reference_deg))
-        loop.run_for(loop.period)                       # the move starts at the next tick
-        loop.run_until(lambda s: s.reference_done, timeout=30.0)
-        loop.run_for(settings.settle - settings.average)
+        home(loop, settings)
+        move_and_wait(loop, np.radians(case.reference_deg), on_tick=track)
+        check_running(loop.run_for(settings.settle - settings.average, on_tick=track))
         sensed, truth = [], []
 
         def collect(snap):
             sensed.append(snap.measured_angles)
             truth.append(driver.truth().angles)
+            track(snap)
 
-        loop.run_for(settings.average, on_tick=collect)
-        return np.degrees(np.mean(sensed, axis=0)), np.degrees(np.mean(truth, axis=0))
+        check_running(loop.run_for(settings.average, on_tick=collect))
+        return SteadyOutcome(np.degrees(np.mean(sensed, axis=0)), np.degrees(np.mean(truth, axis=0)), low.copy())
     finally:
         loop.stop()
         driver.close()
@@ -89,7 +136,15 @@ def run_steady_protocol(protocol: str, modes: tuple[str, ...], settings: Experim
         for mode in modes:
             if progress:
                 progress(f"{protocol} case {case.index + 1}/{len(cases)} {mode}-loop")
-            res.feedback_deg[mode], res.truth_deg[mode] = run_steady_case(case, mode, settings)
+            try:
+                outcome = run_steady_case(case, mode, settings)
+                res.feedback_deg[mode], res.truth_deg[mode] = outcome.feedback_deg, outcome.truth_deg
+                res.min_tension[mode] = outcome.min_tension
+            except ExperimentAborted as exc:
+                res.feedback_deg[mode] = res.truth_deg[mode] = np.full((6, 2), np.nan)
+                res.aborted[mode] = str(exc)
+                if progress:
+                    progress(f"  {mode}-loop aborted: {exc}")
         results.append(res)
     return results
 
@@ -132,11 +187,9 @@ def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
             progress(f"continuous {mode}-loop ({times[-1]:.1f} s of motion)")
         driver, loop = make_loop(mode, settings, params)
         try:
-            loop.run_for(settings.start_settle)
-            loop.set_joint_target(angles[0], table=float(table[0]))
-            loop.run_for(loop.period)
-            loop.run_until(lambda s: s.reference_done, timeout=30.0)
-            loop.run_for(0.5)
+            home(loop, settings)
+            move_and_wait(loop, angles[0], table=float(table[0]))
+            check_running(loop.run_for(0.5))
             loop.run_trajectory(times, angles, table)
             rec_t, rec_d, rec_m = [], [], []
 

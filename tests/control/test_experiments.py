@@ -1,0 +1,88 @@
+"""The paper's section 6 findings, reproduced on the default prototype simulator.
+
+Each case runs on a fresh as-built robot (the same seed for every mode) in lockstep.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from backend.cli import main
+from backend.experiments import runner
+from backend.experiments.protocols import STEADY_PROTOCOLS, steady_cases
+from model.params import JOINT_CABLES
+
+SETTINGS = runner.ExperimentSettings()
+
+
+@pytest.mark.parametrize("protocol", STEADY_PROTOCOLS)
+def test_dual_loop_holds_every_joint_within_0_05_deg_and_open_loop_is_clearly_worse(protocol):
+    for case in steady_cases(protocol):
+        dual = runner.run_steady_case(case, "dual", SETTINGS)
+        opened = runner.run_steady_case(case, "open", SETTINGS)
+        dual_err = np.abs(dual.feedback_deg - case.reference_deg)
+        open_err = np.abs(opened.feedback_deg - case.reference_deg)
+        assert dual_err.max() <= 0.05, (protocol, case.index, dual_err.round(3))
+        assert open_err.max() >= 0.15 and open_err.max() >= 5 * dual_err.max(), (protocol, case.index)
+        # the sensors report the truth to within their resolution and noise
+        assert np.abs(dual.truth_deg - dual.feedback_deg).max() < 0.02
+        # and the force loop keeps every cable tensioned
+        assert dual.min_tension.min() > 1.0
+
+
+def test_dual_loop_ise_is_below_open_loop_on_the_continuous_tip_following_motion():
+    result = runner.run_continuous(("open", "dual"), SETTINGS)
+    assert result.times[-1] > 5.0
+    assert result.ise["dual"].sum() < 0.2 * result.ise["open"].sum()
+    # joint by joint, where the open loop has a noticeable error
+    big = result.ise["open"] > 0.05
+    assert big.any() and np.all(result.ise["dual"][big] < result.ise["open"][big])
+
+
+def joint_common_mode_tensions(mode: str, cycles: int) -> np.ndarray:
+    """Mean true tension of each joint's three cables at home, after each back-and-forth cycle (cycles, 6)."""
+    pose = np.radians(np.array([[0, 0], [0, 0], [10, -10], [10, 10], [-10, 10], [-10, -10]]))
+    driver, loop = runner.make_loop(mode, SETTINGS)
+    rows = []
+    try:
+        runner.home(loop, SETTINGS)
+        for _ in range(cycles):
+            for target in (pose, -pose, np.zeros((6, 2))):
+                runner.move_and_wait(loop, target)
+                loop.run_for(0.3)
+            rows.append(driver.truth().tensions[JOINT_CABLES].mean(axis=1))
+    finally:
+        loop.stop()
+        driver.close()
+    return np.array(rows)
+
+
+def test_single_loop_lets_the_common_mode_tension_drift_and_the_force_loop_holds_it():
+    single = joint_common_mode_tensions("single", 5)
+    dual = joint_common_mode_tensions("dual", 5)
+    # pose loop alone: the distal joint's cables lose their tension cycle after cycle (slack)
+    assert single[-1, 5] < 0.5 * single[0, 5]
+    assert single[-1, 5] < 2.0
+    # with the force loop the common mode stays put (and near the model's tensions)
+    assert np.abs(dual[-1] - dual[0]).max() < 0.05 * dual[0].min()
+    assert dual.min() > 8.0
+
+
+def test_cli_writes_the_json_and_plots(tmp_path, capsys):
+    out = tmp_path / "res.json"
+    assert main(["experiment", "single-joint", "--mode", "dual", "--json", str(out), "--plots", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "Table 2. Single joint test of Joint 6" in printed and "dual-loop paper" in printed
+    data = json.loads(out.read_text())
+    cases = data["protocols"]["single-joint"]["cases"]
+    assert len(cases) == 3
+    assert np.array(cases[2]["reference_deg"]).shape == (6, 2)
+    assert np.array(cases[2]["feedback_deg"]["dual"]).shape == (6, 2)
+    assert (tmp_path / "single-joint_errors.png").stat().st_size > 10_000
+
+
+def test_cli_refuses_an_unknown_protocol(capsys):
+    with pytest.raises(SystemExit):
+        main(["experiment", "quadruple-joint"])
+    assert "invalid choice" in capsys.readouterr().err
