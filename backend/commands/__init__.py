@@ -1,3 +1,3 @@
 """Subcommands of ``csr``; each module registers itself with :func:`backend.cli.command`."""
 
-from backend.commands import experiment, export  # noqa: F401
+from backend.commands import experiment, export, serve  # noqa: F401

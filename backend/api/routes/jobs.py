@@ -1,0 +1,83 @@
+"""Jobs: move-to, tip-following path (plan, preview, execute), the section 6 experiments.
+
+Submitting answers 202 with the job (id, state ``queued``); poll ``GET /api/jobs/{id}`` for
+its state, progress and result. Jobs on the robot run one at a time in submission order;
+planning and experiments run in a second lane. Submitting and cancelling need the token and
+the lease; reading does not.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Path, Query, status
+
+from backend.api.deps import Operator, RuntimeDep, require_running
+from backend.api.schemas import (ExperimentRequest, Job, JobList, JobState, MoveToRequest, TipPathRequest)
+from backend.control.loop import LoopCommandError
+from model import kinematics
+
+router = APIRouter(prefix="/api/jobs", tags=["jobs"])
+JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{12}$", description="job id")]
+
+
+def _submit(runtime, kind: str, params: dict, operator: str) -> Job:
+    return runtime.jobs.submit(kind, params, operator)
+
+
+@router.post("/move-to", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
+             summary="move the robot to joint angles", responses={422: {"description": "outside the limits"}})
+def move_to(body: MoveToRequest, runtime: RuntimeDep, lease: Operator) -> Job:
+    """Validated now (a target outside the limits is a 422 and nothing is queued), run in turn."""
+    angles = np.asarray(body.radians(), dtype=float)
+    try:
+        kinematics.check_within_limits(angles, runtime.params, name="joint target")
+    except kinematics.KinematicsError as exc:
+        raise LoopCommandError(str(exc)) from None
+    if body.table is not None:
+        lo, hi = runtime.params.table_travel
+        if not lo <= body.table <= hi:
+            raise LoopCommandError(f"table target {body.table!r} m is outside the table travel [{lo:g}, {hi:g}] m")
+    require_running(runtime, "queue a move")
+    params = {"angles": angles.tolist(), "table": body.table, "settle_s": body.settle_s, "timeout_s": body.timeout_s}
+    return _submit(runtime, "move_to", params, lease.operator)
+
+
+@router.post("/tip-path", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
+             summary="plan, preview or execute a tip-following path")
+def tip_path(body: TipPathRequest, runtime: RuntimeDep, lease: Operator) -> Job:
+    """Plans from the reference the loop holds when the job runs; ``execute`` then follows it."""
+    if body.action == "execute":
+        require_running(runtime, "queue a path")
+    return _submit(runtime, "tip_path", body.model_dump(mode="json"), lease.operator)
+
+
+@router.post("/experiment", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
+             summary="run a section 6 experiment (on fresh simulated robots, not the live one)")
+def experiment(body: ExperimentRequest, runtime: RuntimeDep, lease: Operator) -> Job:
+    return _submit(runtime, "experiment", body.model_dump(mode="json"), lease.operator)
+
+
+@router.get("", response_model=JobList, summary="list jobs, newest first")
+def list_jobs(runtime: RuntimeDep, state: JobState | None = None,
+              kind: Annotated[str | None, Query(max_length=32)] = None,
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> JobList:
+    return JobList(jobs=runtime.store.list(state=state, kind=kind, limit=limit))
+
+
+@router.get("/{job_id}", response_model=Job, summary="one job: state, progress, result")
+def get_job(job_id: JobId, runtime: RuntimeDep) -> Job:
+    job = runtime.store.get(job_id)
+    if job is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
+    return job
+
+
+@router.post("/{job_id}/cancel", response_model=Job, summary="cancel a queued or running job")
+def cancel_job(job_id: JobId, runtime: RuntimeDep, lease: Operator) -> Job:
+    """A queued job is cancelled at once; a running one stops (the robot holds where it is)."""
+    job = runtime.jobs.cancel(job_id)
+    if job is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
+    return job

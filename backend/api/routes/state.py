@@ -1,0 +1,130 @@
+"""Read-only state: the latest snapshot, the robot's limits, the loop's timing, live telemetry."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+
+from backend.api.deps import RuntimeDep, origin_allowed
+from backend.api.schemas import LeaseInfo, LoopTiming, RobotInfo, StateResponse
+from backend.telemetry import snapshot_message
+from model.control import GAIN_PRESETS, ControlMode
+from model.params import ANGLE_NAMES
+
+router = APIRouter(tags=["state"])
+
+
+def lease_info(runtime) -> LeaseInfo | None:
+    holder = runtime.leases.holder
+    return None if holder is None else LeaseInfo(operator=holder.operator, since=holder.since)
+
+
+@router.get("/api/state", response_model=StateResponse, summary="latest snapshot of the control loop")
+def get_state(runtime: RuntimeDep) -> StateResponse:
+    """Desired and measured angles (rad), tensions (N), motor positions (m), table (m), mode,
+    trips and faults, loop statistics; plus who holds the lease and what runs."""
+    snap = runtime.loop.snapshot
+    data = None
+    if snap is not None:
+        data = snapshot_message(snap, runtime.telemetry.wall_time_of(snap))
+    recorder = runtime.recorder
+    return StateResponse(snapshot=data, lease=lease_info(runtime),
+                         active_jobs=runtime.jobs.active() if runtime.jobs else [],
+                         recording=None if recorder is None else recorder.current)
+
+
+@router.get("/api/robot", response_model=RobotInfo, summary="the robot's limits and the loop's settings")
+def get_robot(runtime: RuntimeDep) -> RobotInfo:
+    p = runtime.params
+    return RobotInfo(angle_names=list(ANGLE_NAMES), joint_limits=p.joint_limit_array().tolist(),
+                     table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
+                     loop_rate_hz=runtime.loop.config.rate_hz, modes=[m.value for m in ControlMode],
+                     gain_presets=list(GAIN_PRESETS), driver=runtime.settings.driver)
+
+
+@router.get("/api/state/timing", response_model=LoopTiming, summary="period error of the control loop")
+def get_timing(runtime: RuntimeDep,
+               seconds: Annotated[float, Query(gt=0.0, le=60.0, description="window, s")] = 10.0) -> LoopTiming:
+    """|measured period - nominal| between consecutive ticks (taken as each tick publishes)."""
+    err = runtime.timing.errors(seconds)
+    stats = runtime.loop.snapshot.stats if runtime.loop.snapshot else None
+    if len(err) == 0:
+        err = np.zeros(1)
+    return LoopTiming(window_s=seconds, ticks=int(len(err)), period=runtime.loop.period,
+                      error_p50=float(np.median(err)), error_p99=float(np.percentile(err, 99)),
+                      error_max=float(err.max()), overruns=0 if stats is None else stats.overruns)
+
+
+@router.get("/api/health", summary="liveness")
+def health(runtime: RuntimeDep) -> dict:
+    snap = runtime.loop.snapshot
+    return {"ok": True, "state": None if snap is None else snap.state.value,
+            "tick": None if snap is None else snap.tick,
+            "tensioning": bool(getattr(runtime.loop, "tensioning", False)), "telemetry_clients": runtime.telemetry.client_count,
+            "viser_port": None if runtime.scene is None else runtime.scene.port,
+            "foxglove_port": None if runtime.foxglove is None else runtime.foxglove.port}
+
+
+@router.websocket("/api/telemetry")
+async def telemetry(websocket: WebSocket, rate: float | None = None):
+    """Snapshots as JSON text frames at ``rate`` Hz (default and most: the telemetry rate).
+
+    A client that reads slowly skips frames; it never slows the loop or the other clients.
+    Read-only: no token needed. Connections from foreign origins are refused.
+    """
+    runtime = getattr(websocket.app.state, "runtime", None)
+    if runtime is None or not runtime.telemetry.attached:
+        await websocket.close(code=1013)
+        return
+    if not origin_allowed(websocket.headers.get("origin"), websocket.headers.get("host"), runtime):
+        await websocket.close(code=1008)          # before accept: the handshake gets HTTP 403
+        return
+    if rate is not None and not (0.0 < rate <= 1000.0):
+        await websocket.close(code=1008)
+        return
+    await websocket.accept()
+    hub = runtime.telemetry
+    client = hub.add_client(rate)
+
+    async def send():
+        while True:
+            text = await hub.next_frame(client)
+            if text is None:
+                return
+            await websocket.send_text(text)
+
+    async def receive():
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text = message.get("text")
+            if text:
+                try:
+                    new_rate = float(json.loads(text).get("rate"))
+                    if 0.0 < new_rate <= 1000.0:
+                        client.min_interval = 1.0 / min(new_rate, hub.rate_hz)
+                except (ValueError, TypeError, AttributeError):
+                    pass
+
+    tasks = [asyncio.create_task(send()), asyncio.create_task(receive())]
+    try:
+        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for t in pending:
+            t.cancel()
+        for t in done:
+            exc = t.exception()
+            if exc is not None and not isinstance(exc, (WebSocketDisconnect, RuntimeError, OSError)):
+                raise exc
+    finally:
+        for t in tasks:
+            t.cancel()
+        hub.remove_client(client)
+        try:
+            await websocket.close()
+        except Exception:  # noqa: BLE001 - already closed
+            pass

@@ -1,0 +1,314 @@
+"""Request and response models of the HTTP API and the telemetry stream: one schema for the wire.
+
+The API is SI: angles in rad, lengths in m, tensions in N, times in s. A field in degrees says
+so in its name (``_deg``). Joint angles are 6 rows ``[alpha_i, beta_i]``, joint 1 first; cable
+vectors have 18 entries, C1 first.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Row = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+JointAngles = Annotated[list[Row], Field(min_length=6, max_length=6, description="6 rows [alpha_i, beta_i], rad")]
+JointAnglesDeg = Annotated[list[Row], Field(min_length=6, max_length=6, description="6 rows [alpha_i, beta_i], deg")]
+CableVector = Annotated[list[float | None], Field(min_length=18, max_length=18)]
+Point3 = Annotated[list[Finite], Field(min_length=3, max_length=3, description="x, y, z in m")]
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[\w .@\-]+$")]
+
+
+class Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ============================================================================ state
+class Trip(BaseModel):
+    code: str = Field(description="machine-readable reason, e.g. 'estop', 'cable.slack'")
+    message: str = Field(description="for operators")
+    time: float | None = Field(None, description="loop time of the trip, s")
+
+
+class LoopStats(BaseModel):
+    period: float = Field(description="nominal period, s")
+    period_p50: float = Field(description="median measured period, s")
+    period_p99: float
+    period_max: float
+    jitter_p99: float = Field(description="p99 of |period - nominal|, s")
+    compute_p50: float = Field(description="median time spent in a tick, s")
+    compute_p99: float
+    overruns: int = Field(description="ticks that started more than a period late")
+    ticks: int
+
+
+class Snapshot(BaseModel):
+    """The control loop's state after one tick (SI units)."""
+
+    tick: int
+    time: float = Field(description="driver time of the tick, s")
+    wall_time: float | None = Field(None, description="wall clock when the tick was published, s since the epoch")
+    state: str = Field(description="idle, running, protective_stop, estop, stopped")
+    mode: str = Field(description="control mode: open, single, dual")
+    desired_angles: list[list[float | None]] = Field(description="reference angles, 6 x [alpha, beta], rad")
+    measured_angles: list[list[float | None]] = Field(description="sensor angles, 6 x [alpha, beta], rad")
+    desired_tensions: CableVector = Field(description="driving tensions T_T from the inverse dynamics, N")
+    measured_tensions: CableVector = Field(description="force transducer readings T_F, N")
+    theory_lengths: CableVector = Field(description="cable theory lengths L_T, m")
+    measured_distances: CableVector = Field(description="cable lengths from the measured angles D_F, m")
+    motor_command: CableVector = Field(description="motor displacements L_s commanded, m")
+    motor_positions: CableVector = Field(description="motor displacements measured by the encoders, m")
+    table_desired: float | None = Field(description="sliding-table reference, m")
+    table_measured: float | None = Field(description="sliding-table position, m")
+    reference_done: bool = Field(description="the current move or trajectory has ended")
+    trips: list[Trip] = Field(description="why the loop stopped (empty while running)")
+    faults: list[Trip] = Field(description="active driver faults")
+    stats: LoopStats
+    tension_problems: list[str] = Field(description="tensions the inverse dynamics could not meet")
+
+
+class LeaseInfo(BaseModel):
+    operator: str = Field(description="who holds the control lease")
+    since: float = Field(description="when it was taken, s since the epoch")
+
+
+class StateResponse(BaseModel):
+    snapshot: Snapshot | None = Field(description="latest snapshot (null before the first tick)")
+    lease: LeaseInfo | None = Field(description="who holds the control lease (null: free)")
+    active_jobs: list[str] = Field(description="ids of the running jobs")
+    recording: str | None = Field(description="name of the recording being written, if any")
+
+
+class RobotInfo(BaseModel):
+    angle_names: list[str] = Field(description="alpha_1, beta_1, ..., beta_6")
+    joint_limits: list[list[list[float]]] = Field(description="6 x 2 x [lower, upper], rad")
+    table_travel: list[float] = Field(description="[lower, upper], m")
+    link_lengths: list[float] = Field(description="l_0..l_6, m")
+    loop_rate_hz: float
+    modes: list[str]
+    gain_presets: list[str]
+    driver: str
+
+
+class LoopTiming(BaseModel):
+    """Period error |measured period - nominal| of the control loop over a recent window."""
+
+    window_s: float = Field(description="length of the window, s")
+    ticks: int
+    period: float = Field(description="nominal period, s")
+    error_p50: float = Field(description="median period error, s")
+    error_p99: float
+    error_max: float
+    overruns: int
+
+
+# ============================================================================ commands
+class ModeRequest(Request):
+    mode: Literal["open", "single", "dual"]
+
+
+class JointTargetRequest(Request):
+    """A joint target, in rad (``angles``) or in degrees (``angles_deg``); exactly one of them."""
+
+    angles: JointAngles | None = None
+    angles_deg: JointAnglesDeg | None = None
+    table: Finite | None = Field(None, description="sliding-table target, m (unchanged if null)")
+
+    @model_validator(mode="after")
+    def _one(self) -> "JointTargetRequest":
+        if (self.angles is None) == (self.angles_deg is None):
+            raise ValueError("give exactly one of 'angles' (rad) and 'angles_deg' (deg)")
+        return self
+
+    def radians(self) -> list[list[float]]:
+        import math
+
+        if self.angles is not None:
+            return self.angles
+        return [[math.radians(a), math.radians(b)] for a, b in self.angles_deg]
+
+
+class TipTargetRequest(Request):
+    position: Point3 = Field(description="tip target in the world frame (x_arm + table X), m")
+    table: Finite | None = Field(None, description="sliding-table position to solve at, m (current if null)")
+    direction: Point3 | None = Field(None, description="tip direction (the last link's axis), any length; "
+                                     "free if null")
+
+
+class EstopRequest(Request):
+    reason: str = Field("e-stop pressed", max_length=200)
+
+
+class CommandResponse(BaseModel):
+    accepted: bool = True
+    message: str = ""
+    tick: int | None = Field(None, description="tick of the snapshot when the command was queued")
+
+
+class GainsModel(Request):
+    """Gains of eqs 29-34; each one value for all cables or a list of 18 (m/N for k_pf, k_df; m for clamps)."""
+
+    k_pf: float | list[float] | None = None
+    k_df: float | list[float] | None = None
+    e1_clamp: float | list[float] | None = None
+    k_pp: float | list[float] | None = None
+    k_dp: float | list[float] | None = None
+    e2_clamp: float | list[float] | None = None
+    k_pa: float | list[float] | None = None
+    k_da: float | list[float] | None = None
+    k_ia: float | list[float] | None = None
+    rho: float | list[float] | None = None
+    preload: bool | None = None
+
+
+class GainsRequest(Request):
+    """Either a preset by name, or gains (fields left out keep their current values)."""
+
+    preset: str | None = Field(None, description="gain preset name (see GET /api/gains)")
+    gains: GainsModel | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> "GainsRequest":
+        if (self.preset is None) == (self.gains is None):
+            raise ValueError("give exactly one of 'preset' and 'gains'")
+        return self
+
+
+class GainsResponse(BaseModel):
+    gains: dict[str, Any] = Field(description="the gains in use")
+    presets: dict[str, dict[str, Any]]
+
+
+# ============================================================================ auth
+class LeaseRequest(Request):
+    operator: Name = Field(description="who takes the lease (shown to the others)")
+    takeover: bool = Field(False, description="take the lease even if another operator holds it")
+
+
+class LeaseResponse(BaseModel):
+    operator: str
+    lease_id: str = Field(description="send it as the X-CSR-Lease header with every command")
+    since: float
+
+
+class LeaseStatus(BaseModel):
+    held: bool
+    holder: LeaseInfo | None
+
+
+class WhoAmI(BaseModel):
+    authenticated: bool
+    holds_lease: bool
+    lease: LeaseInfo | None
+
+
+# ============================================================================ jobs
+class JobState(str, Enum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class Job(BaseModel):
+    id: str
+    kind: str = Field(description="move_to, tip_path, experiment")
+    params: dict[str, Any]
+    state: JobState
+    progress: float = Field(description="0..1")
+    message: str = Field("", description="what it is doing now")
+    result: Any = None
+    error: str | None = None
+    operator: str | None = None
+    recording: str | None = Field(None, description="name of its recording")
+    created: float = Field(description="s since the epoch")
+    started: float | None = None
+    finished: float | None = None
+
+
+class JobList(BaseModel):
+    jobs: list[Job]
+
+
+class MoveToRequest(Request):
+    """Move every joint (and the table) to a target by a synchronised smooth move, then settle."""
+
+    angles: JointAngles | None = None
+    angles_deg: JointAnglesDeg | None = None
+    table: Finite | None = Field(None, description="sliding-table target, m (unchanged if null)")
+    settle_s: float = Field(0.5, ge=0.0, le=30.0, description="time to wait after the move ends, s")
+    timeout_s: float | None = Field(None, gt=0.0, le=3600.0, description="fail after this long, s")
+
+    @model_validator(mode="after")
+    def _one(self) -> "MoveToRequest":
+        if (self.angles is None) == (self.angles_deg is None):
+            raise ValueError("give exactly one of 'angles' (rad) and 'angles_deg' (deg)")
+        return self
+
+    def radians(self) -> list[list[float]]:
+        return JointTargetRequest(angles=self.angles, angles_deg=self.angles_deg).radians()
+
+
+class SphereObstacle(Request):
+    center: Point3
+    radius: Annotated[float, Field(gt=0.0, le=10.0, allow_inf_nan=False, description="m")]
+    name: Name = "sphere"
+
+
+class PathLimits(Request):
+    path_speed: float | None = Field(None, gt=0.0, le=1.0, description="tip speed along the path, m/s")
+    path_accel: float | None = Field(None, gt=0.0, le=10.0, description="m/s^2")
+    joint_rate: float | None = Field(None, gt=0.0, le=10.0, description="rad/s")
+    table_speed: float | None = Field(None, gt=0.0, le=1.0, description="m/s")
+    table_accel: float | None = Field(None, gt=0.0, le=10.0, description="m/s^2")
+    min_clearance: float | None = Field(None, ge=-1.0, le=1.0, description="m")
+    max_deviation: float | None = Field(None, gt=0.0, le=0.1, description="m")
+
+
+class TipPathRequest(Request):
+    """Follow-the-leader path through ``waypoints`` (world frame, m), fed by the sliding table."""
+
+    action: Literal["plan", "preview", "execute"] = Field(
+        "plan", description="plan: feasibility report only; preview: also the sampled trajectory; "
+        "execute: plan and run it on the robot")
+    waypoints: Annotated[list[Point3], Field(min_length=1, max_length=200)]
+    directions: Annotated[list[Point3 | None], Field(max_length=200)] | None = Field(
+        None, description="tip direction at each waypoint (unit vector) or null")
+    obstacles: Annotated[list[SphereObstacle], Field(max_length=50)] = Field(default_factory=list)
+    limits: PathLimits = Field(default_factory=PathLimits)
+    preview_samples: int = Field(200, ge=2, le=5000, description="samples in a preview")
+    timeout_s: float | None = Field(None, gt=0.0, le=3600.0)
+
+    @model_validator(mode="after")
+    def _directions(self) -> "TipPathRequest":
+        if self.directions is not None and len(self.directions) != len(self.waypoints):
+            raise ValueError(f"directions: give one per waypoint ({len(self.waypoints)}), "
+                             f"got {len(self.directions)}")
+        return self
+
+
+class ExperimentRequest(Request):
+    """A section 6 experiment on fresh simulated robots (never the live one), in a subprocess."""
+
+    protocol: Literal["single-joint", "multi-pitch", "multi-yaw", "composite", "continuous", "all"]
+    mode: Literal["open", "single", "dual", "all"] = "all"
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    preset: Literal["prototype", "ideal"] = "prototype"
+    gains: Literal["tuned", "paper"] = "tuned"
+    timeout_s: float | None = Field(None, gt=0.0, le=86400.0)
+
+
+# ============================================================================ recordings
+class Recording(BaseModel):
+    name: str
+    size: int = Field(description="bytes")
+    modified: float = Field(description="s since the epoch")
+    active: bool = Field(description="being written now")
+    complete: bool = Field(description="closed properly (has its summary); an incomplete file is still readable")
+
+
+class RecordingList(BaseModel):
+    recordings: list[Recording]

@@ -1,0 +1,176 @@
+"""The service's settings: one pydantic-settings object, from a TOML file and ``CSR_*`` variables.
+
+Sources, strongest first: keyword arguments (the ``csr serve`` flags), environment variables
+``CSR_<FIELD>`` (``CSR_PORT=8001``, ``CSR_TOKEN=...``; lists as JSON), the TOML file named by
+``config_file`` or ``CSR_CONFIG`` (top-level keys are the field names), the defaults below.
+Every field is documented by its ``description`` (``csr serve --print-config`` shows them all).
+SI units; rates in Hz, durations in s.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import (BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict,
+                               TomlConfigSettingsSource)
+
+from model.control import GAIN_PRESETS, ControlMode
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+LOOPBACK_NAMES = ("localhost",)
+
+
+class Settings(BaseSettings):
+    """Everything ``csr serve`` needs; see the module docstring for where values come from."""
+
+    model_config = SettingsConfigDict(env_prefix="CSR_", extra="forbid", frozen=True,
+                                      validate_default=True)
+
+    config_file: Path | None = Field(None, description="TOML file these settings were read from "
+                                     "(also from CSR_CONFIG)")
+    # --- network
+    host: str = Field("127.0.0.1", description="address the HTTP API binds to; a non-loopback "
+                      "address requires `token` to be set")
+    port: int = Field(8000, ge=1, le=65535, description="TCP port of the HTTP API and the console")
+    allowed_origins: list[str] = Field(default_factory=list, description="extra browser origins "
+                                       "(e.g. 'http://robot.lab:8000') allowed to open WebSockets; the "
+                                       "server's own origin and loopback origins always are")
+    # --- robot
+    driver: str = Field("sim", description="robot driver: 'sim' (the simulated robot), 'can' (the CAN "
+                        "hardware), or 'package.module:factory' (a callable settings -> driver)")
+    sim_preset: str = Field("prototype", description="simulator preset (prototype, ideal)")
+    sim_seed: int = Field(0, description="seed of the simulated as-built robot and its sensor noise")
+    robot_params: Path | None = Field(None, description="TOML file of the robot model used by the "
+                                      "controller (RobotParams); the nominal model if unset")
+    # --- control loop
+    loop_rate_hz: float = Field(500.0, gt=0.0, le=5000.0, description="control loop rate, Hz")
+    control_mode: ControlMode = Field(ControlMode.DUAL, description="control mode at start: open, single, dual")
+    gains: str = Field("tuned", description="gain preset at start: " + ", ".join(GAIN_PRESETS))
+    switch_interval_s: float | None = Field(0.0005, gt=0.0, le=0.1, description="Python's thread switch "
+                                            "interval (sys.setswitchinterval), s: a short one lets the "
+                                            "loop thread take the GIL sooner; None leaves Python's 5 ms")
+    gc_freeze: bool = Field(True, description="after start-up, move every object to the garbage collector's "
+                            "permanent generation (gc.freeze): a full collection then takes ~1 ms, not ~150 ms "
+                            "that would stall the loop")
+    move_timeout_s: float = Field(120.0, gt=0.0, description="longest a move-to or path job may take "
+                                  "before it fails, s")
+    # --- telemetry and recordings
+    telemetry_rate_hz: float = Field(50.0, gt=0.0, le=500.0, description="WebSocket telemetry rate, Hz "
+                                     "(a client may ask for less with ?rate=)")
+    recording_rate_hz: float = Field(100.0, gt=0.0, le=1000.0, description="rate of the snapshots written "
+                                     "to the MCAP recordings, Hz")
+    recording_flush_s: float = Field(0.5, gt=0.0, le=1.0, description="a recording is flushed to disk at "
+                                     "least this often, s: a killed server loses at most this much")
+    record_motion: bool = Field(True, description="record every stretch of motion outside jobs")
+    motion_idle_s: float = Field(1.5, ge=0.0, description="a motion recording ends this long after the "
+                                 "motion stopped, s")
+    data_dir: Path = Field(REPO_ROOT / "var", description="where the job database (jobs.sqlite), the "
+                           "recordings (recordings/*.mcap) and the generated token (token) live")
+    # --- 3D scene and Foxglove
+    viser: bool = Field(True, description="start the viser 3D scene server")
+    viser_port: int = Field(8080, ge=1, le=65535, description="port of the viser server (the next free "
+                            "one is taken if it is busy)")
+    foxglove_port: int | None = Field(8765, ge=0, le=65535, description="port of the Foxglove WebSocket "
+                                      "server with the recording channels live; None disables it")
+    # --- access control
+    token: SecretStr | None = Field(None, description="operator token; if unset, one is generated at "
+                                    "first start, stored in data_dir/token and printed once")
+    lease_timeout_s: float | None = Field(None, gt=0.0, description="a control lease not used for this "
+                                          "long lapses, s; None: it lasts until released or taken over")
+
+    @field_validator("gains")
+    @classmethod
+    def _known_gains(cls, value: str) -> str:
+        if value not in GAIN_PRESETS:
+            raise ValueError(f"unknown gain preset {value!r}; use one of {', '.join(GAIN_PRESETS)}")
+        return value
+
+    @field_validator("driver")
+    @classmethod
+    def _known_driver(cls, value: str) -> str:
+        if value not in ("sim", "can") and ":" not in value:
+            raise ValueError(f"unknown driver {value!r}; use 'sim', 'can' or 'package.module:factory'")
+        return value
+
+    @model_validator(mode="after")
+    def _rates(self) -> "Settings":
+        if self.telemetry_rate_hz > self.loop_rate_hz:
+            raise ValueError(f"telemetry_rate_hz ({self.telemetry_rate_hz:g}) cannot exceed "
+                             f"loop_rate_hz ({self.loop_rate_hz:g})")
+        return self
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def is_loopback(self) -> bool:
+        """True when ``host`` only accepts connections from this machine."""
+        if self.host in LOOPBACK_NAMES:
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+    def check_safe_to_serve(self) -> None:
+        """Refuse a non-loopback bind without a configured token (raises ValueError)."""
+        if not self.is_loopback and self.token is None:
+            raise ValueError(f"refusing to bind to {self.host}: listening beyond this machine requires an "
+                             f"operator token to be configured (set CSR_TOKEN or `token` in the config file)")
+
+    @property
+    def recordings_dir(self) -> Path:
+        return self.data_dir / "recordings"
+
+    @property
+    def database_path(self) -> Path:
+        return self.data_dir / "jobs.sqlite"
+
+    @property
+    def token_path(self) -> Path:
+        return self.data_dir / "token"
+
+    # ------------------------------------------------------------------ sources
+    @classmethod
+    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource,
+                                   dotenv_settings: PydanticBaseSettingsSource,
+                                   file_secret_settings: PydanticBaseSettingsSource):
+        init = getattr(init_settings, "init_kwargs", {}) or {}
+        path = init.get("config_file") or os.environ.get("CSR_CONFIG")
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if path:
+            path = Path(path)
+            if not path.is_file():
+                raise FileNotFoundError(f"config file {path} does not exist")
+            sources.append(_TomlWithPath(settings_cls, path))
+        return tuple(sources)
+
+
+class _TomlWithPath(TomlConfigSettingsSource):
+    """The TOML file source, which also records the file's path in ``config_file``."""
+
+    def __init__(self, settings_cls: type[BaseSettings], path: Path):
+        super().__init__(settings_cls, toml_file=path)
+        self._path = path
+
+    def __call__(self) -> dict[str, Any]:
+        data = dict(super().__call__())
+        data.setdefault("config_file", str(self._path))
+        return data
+
+
+def describe_settings() -> str:
+    """Every field with its default and description, as TOML comments (for --print-config)."""
+    lines = ["# csr serve settings: TOML keys, or environment variables CSR_<KEY>"]
+    for name, info in Settings.model_fields.items():
+        default = info.get_default(call_default_factory=True)
+        if isinstance(default, Path):
+            default = str(default)
+        if hasattr(default, "value"):
+            default = default.value
+        lines.append(f"# {info.description}")
+        lines.append(f"# {name} = {default!r}" if default is not None else f"# {name} = (unset)")
+    return "\n".join(lines)

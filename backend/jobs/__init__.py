@@ -1,0 +1,1 @@
+"""Jobs: queue, runner threads, SQLite persistence and the handlers of each kind."""

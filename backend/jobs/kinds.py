@@ -1,0 +1,288 @@
+"""What each kind of job does: move-to, tip-following path, the section 6 experiments.
+
+Handlers run in a lane thread of the :class:`~backend.jobs.runner.JobRunner`. They talk to the
+control loop only through its public command methods and its ``snapshot``. Parameters come
+validated by the API's request models (``backend.api.schemas``) and are stored as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from backend.control.loop import LoopCommandError
+from backend.control.reference import synchronised_duration
+from backend.control.snapshot import LoopState
+from backend.jobs.runner import JobCancelled, JobContext, JobFailed
+from backend.telemetry import jsonable
+
+POLL = 0.02   # s between looks at the snapshot while a job waits for the robot
+
+
+# ============================================================================ helpers
+def _running_snapshot(ctx: JobContext):
+    snap = ctx.runtime.loop.snapshot
+    if snap is None or snap.state is not LoopState.RUNNING:
+        state = "not started" if snap is None else snap.state.value
+        why = "" if snap is None or not snap.trips else ": " + "; ".join(t.message for t in snap.trips)
+        raise JobFailed(f"the control loop is {state}{why}")
+    return snap
+
+
+def _wait_tensioned(ctx: JobContext, timeout: float = 10.0) -> None:
+    """Wait for the loop's start-up tension ramp to end before moving."""
+    end = time.monotonic() + timeout
+    while getattr(ctx.runtime.loop, "tensioning", False):
+        if time.monotonic() > end:
+            raise JobFailed("the cables did not tension up at start-up")
+        ctx.wait(POLL)
+
+
+def _follow(ctx: JobContext, posted_tick: int, duration: float, timeout: float, what: str):
+    """Wait until the reference posted after ``posted_tick`` is done; progress by elapsed time."""
+    loop = ctx.runtime.loop
+    started = time.monotonic()
+    while True:
+        try:
+            ctx.check()
+        except (JobCancelled, JobFailed):
+            loop.hold()
+            raise
+        snap = _running_snapshot(ctx)
+        if snap.tick > posted_tick + 1 and snap.reference_done:
+            return snap
+        elapsed = time.monotonic() - started
+        if elapsed > timeout:
+            loop.hold()
+            raise JobFailed(f"{what} did not finish within {timeout:g} s")
+        if duration > 0:
+            ctx.progress(0.95 * min(elapsed / duration, 1.0), what)
+        time.sleep(POLL)
+
+
+def _settle(ctx: JobContext, seconds: float):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        ctx.check()
+        _running_snapshot(ctx)
+        time.sleep(POLL)
+    return _running_snapshot(ctx)
+
+
+def _arrival(snap, target: np.ndarray, table: float | None) -> dict:
+    err = np.asarray(snap.measured_angles) - target
+    out = {"measured_angles": snap.measured_angles, "desired_angles": snap.desired_angles,
+           "max_angle_error": float(np.abs(err).max()), "max_angle_error_deg": float(np.degrees(np.abs(err).max())),
+           "table_measured": snap.table_measured, "table_desired": snap.table_desired, "tick": snap.tick}
+    if table is not None:
+        out["table_error"] = float(snap.table_measured - table)
+    return jsonable(out)
+
+
+# ============================================================================ move-to
+def move_to(ctx: JobContext):
+    """Synchronised smooth move to ``angles`` (6, 2) rad (and ``table`` m), then settle."""
+    rt = ctx.runtime
+    loop = rt.loop
+    target = np.asarray(ctx.params["angles"], dtype=float)
+    table = ctx.params.get("table")
+    _wait_tensioned(ctx)
+    snap = _running_snapshot(ctx)
+    cfg = loop.config
+    goal_table = snap.table_desired if table is None else float(table)
+    duration = synchronised_duration(np.asarray(snap.desired_angles), target, cfg.max_joint_rate, cfg.max_joint_accel,
+                                     snap.table_desired, goal_table, cfg.table_rate, cfg.table_accel)
+    timeout = float(ctx.params.get("timeout_s") or rt.settings.move_timeout_s)
+    try:
+        loop.set_joint_target(target, table)
+    except LoopCommandError as exc:
+        raise JobFailed(str(exc)) from None
+    ctx.progress(0.0, f"moving ({duration:.1f} s)", force=True)
+    _follow(ctx, snap.tick, duration, timeout, "the move")
+    ctx.progress(0.95, "settling", force=True)
+    final = _settle(ctx, float(ctx.params.get("settle_s", 0.5)))
+    return {"duration": duration, **_arrival(final, target, table)}
+
+
+# ============================================================================ tip path
+def _limits(params: dict):
+    from model.planning import PlanLimits
+
+    given = {k: v for k, v in (params.get("limits") or {}).items() if v is not None}
+    return PlanLimits(**given)
+
+
+def _obstacles(params: dict):
+    from model.obstacles import Sphere
+
+    return [Sphere(tuple(o["center"]), float(o["radius"]), o.get("name", "sphere"))
+            for o in params.get("obstacles") or []]
+
+
+def _report_dict(report) -> dict:
+    return jsonable({"feasible": bool(report.ok), "summary": report.summary(),
+                     "problems": [p.__dict__ for p in report.problems], "max_deviation": report.max_deviation,
+                     "min_clearance": report.min_clearance, "tension_min": report.tension_min,
+                     "tension_max": report.tension_max, "peak_joint_rate": report.peak_joint_rate,
+                     "peak_table_speed": report.peak_table_speed, "peak_path_speed": report.peak_path_speed,
+                     "notes": list(report.notes)})
+
+
+def _preview(plan, params, samples: int) -> dict:
+    from model.kinematics import pose_from_angles
+
+    idx = np.unique(np.linspace(0, len(plan.times) - 1, samples).round().astype(int))
+    angles = plan.angles[idx]
+    centres = pose_from_angles(angles, params).joint_centers          # (n, 7, 3) arm frame
+    centres = centres + plan.table[idx, None, None] * np.array([1.0, 0.0, 0.0])
+    return jsonable({"times": plan.times[idx], "angles": angles, "table": plan.table[idx],
+                     "tip": centres[:, -1, :], "joint_centers": centres})
+
+
+def tip_path_lane(params: dict) -> str:
+    return "robot" if params.get("action") == "execute" else "compute"
+
+
+def tip_path(ctx: JobContext):
+    """Plan a follow-the-leader path from the current reference; preview it; or execute it."""
+    from model.planning import PlanningError, plan_tip_path
+
+    rt = ctx.runtime
+    loop = rt.loop
+    p = ctx.params
+    action = p.get("action", "plan")
+    if action == "execute":
+        _wait_tensioned(ctx)
+    snap = _running_snapshot(ctx) if action == "execute" else loop.snapshot
+    if snap is None:
+        raise JobFailed("the control loop has not started")
+    if action == "execute" and not snap.reference_done:
+        raise JobFailed("the robot is moving: wait for the current motion to end")
+    ctx.progress(0.0, "planning", force=True)
+    directions = p.get("directions")
+    try:
+        plan = plan_tip_path(np.asarray(p["waypoints"], dtype=float), np.asarray(snap.desired_angles),
+                             float(snap.table_desired), rt.params, _limits(p),
+                             directions=None if directions is None else [None if d is None else np.asarray(d)
+                                                                         for d in directions],
+                             obstacles=_obstacles(p), dt=loop.period, check=(action == "execute"))
+    except PlanningError as exc:
+        detail = {"reason": exc.reason, "waypoint": exc.waypoint, "time": exc.time}
+        raise JobFailed(f"{exc} ({', '.join(f'{k}={v}' for k, v in detail.items() if v is not None)})") from None
+    except ValueError as exc:
+        raise JobFailed(f"cannot plan: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a planner bug on odd input fails the job, with its reason
+        raise JobFailed(f"the planner failed on this input: {exc!r}") from None
+    ctx.check()
+    result = {"duration": plan.duration, "samples": len(plan.times), "start_table": float(plan.table[0]),
+              "end_table": float(plan.table[-1]), "report": _report_dict(plan.report)}
+    if action == "preview":
+        result["preview"] = _preview(plan, rt.params, int(p.get("preview_samples", 200)))
+    if action != "execute":
+        return result
+    # execute: the plan starts at the reference the loop holds now
+    now = _running_snapshot(ctx)
+    if np.abs(np.asarray(now.desired_angles) - plan.angles[0]).max() > 1e-6 or not now.reference_done:
+        raise JobFailed("the robot moved while the path was planned; submit it again")
+    timeout = float(p.get("timeout_s") or max(rt.settings.move_timeout_s, 2.0 * plan.duration + 10.0))
+    try:
+        loop.run_trajectory(plan.times, plan.angles, plan.table)
+    except LoopCommandError as exc:
+        raise JobFailed(str(exc)) from None
+    ctx.progress(0.0, f"following the path ({plan.duration:.1f} s)", force=True)
+    _follow(ctx, now.tick, plan.duration, timeout, "the path")
+    final = _settle(ctx, 0.3)
+    result.update(_arrival(final, plan.angles[-1], float(plan.table[-1])))
+    return result
+
+
+# ============================================================================ experiments
+_PROGRESS_LINE = re.compile(r"\]\s+(?P<what>.+)$")
+
+
+def _experiment_steps(protocol: str, mode: str) -> int:
+    from backend.experiments.protocols import MODES, PROTOCOLS, STEADY_PROTOCOLS, steady_cases
+
+    n_modes = len(MODES) if mode == "all" else 1
+    protocols = PROTOCOLS if protocol == "all" else (protocol,)
+    return sum((len(steady_cases(p)) if p in STEADY_PROTOCOLS else 1) * n_modes for p in protocols)
+
+
+def experiment(ctx: JobContext):
+    """Run ``csr experiment`` in a subprocess (the GIL stays free for the loop); progress from stderr."""
+    rt = ctx.runtime
+    p = ctx.params
+    out_dir = Path(rt.settings.data_dir) / "experiments"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / f"{ctx.job.id}.json"
+    # not ``-m backend.cli``: run as __main__ the module would not see the registered subcommands
+    cmd = [sys.executable, "-c", "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))", "experiment", p["protocol"], "--mode", p.get("mode", "all"),
+           "--seed", str(p.get("seed", 0)), "--preset", p.get("preset", "prototype"),
+           "--gains", p.get("gains", "tuned"), "--json", str(out)]
+    total = max(1, _experiment_steps(p["protocol"], p.get("mode", "all")))
+    timeout = float(p.get("timeout_s") or 6 * 3600)
+    log = out_dir / f"{ctx.job.id}.log"
+    with open(log, "w") as stdout:
+        proc = subprocess.Popen(cmd, stdout=stdout, stderr=subprocess.PIPE, text=True, bufsize=1,
+                                cwd=str(Path(__file__).resolve().parents[2]))
+    started = time.monotonic()
+    steps = 0
+    tail: list[str] = []
+    import threading
+
+    def read_stderr():
+        nonlocal steps
+        for line in proc.stderr:
+            line = line.rstrip()
+            tail.append(line)
+            del tail[:-20]
+            m = _PROGRESS_LINE.search(line)
+            if m and ("case" in line or "continuous" in line) and "written" not in line:
+                steps += 1
+                ctx.progress((steps - 1) / total, m.group("what"), force=True)
+
+    reader = threading.Thread(target=read_stderr, name=f"experiment-{ctx.job.id}", daemon=True)
+    reader.start()
+    try:
+        while proc.poll() is None:
+            if ctx.cancelled.is_set() or time.monotonic() - started > timeout:
+                proc.terminate()
+                try:
+                    proc.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+                if ctx.cancelled.is_set():
+                    ctx.check()
+                raise JobFailed(f"the experiment did not finish within {timeout:g} s")
+            time.sleep(0.1)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        reader.join(timeout=2.0)
+    if proc.returncode != 0:
+        raise JobFailed(f"csr experiment exited with {proc.returncode}: " + " | ".join(tail[-3:]))
+    try:
+        text = out.read_text()
+        data = json.loads(text)
+    except (OSError, ValueError) as exc:
+        raise JobFailed(f"the experiment wrote no readable results: {exc}") from None
+    result = {"results_file": str(out), "report_file": str(log), "report": log.read_text()[-20000:]}
+    if len(text) <= 1_000_000:                  # larger results stay in their file only
+        result["results"] = data
+    return result
+
+
+# kind -> (lane or lane(params), handler)
+HANDLERS = {
+    "move_to": ("robot", move_to),
+    "tip_path": (tip_path_lane, tip_path),
+    "experiment": ("compute", experiment),
+}

@@ -1,0 +1,164 @@
+"""Live telemetry: the loop's snapshots fanned out to WebSocket clients at the telemetry rate.
+
+The loop thread does almost nothing for it: its listener (:meth:`TelemetryHub.on_tick`) keeps a
+reference to the newest snapshot and, every ``loop_rate / telemetry_rate`` ticks, asks the
+asyncio loop to publish (``call_soon_threadsafe``, which never blocks). On the asyncio side the
+snapshot is encoded once and put in every client's one-slot mailbox; each client's sender task
+sends whatever its mailbox holds when it is ready. A slow or stalled client therefore only
+skips frames (the slot is overwritten); it never delays the loop or the other clients.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backend.control.snapshot import Snapshot
+
+
+def _clean(value):
+    """JSON-safe: arrays to lists, non-finite floats to None."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            return np.where(np.isfinite(value), value, None).tolist()
+        return value.tolist()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return _clean(value.item())
+    return value
+
+
+def snapshot_message(snap: Snapshot, wall_time: float | None = None) -> dict:
+    """The snapshot as the JSON object of :class:`backend.api.schemas.Snapshot`."""
+    out = _clean(snap.to_dict())
+    out["tension_problems"] = [str(p) for p in snap.tension_problems]
+    out["wall_time"] = wall_time
+    return out
+
+
+def jsonable(value):
+    """Any result (numpy arrays, dataclasses of them) as JSON-safe Python values."""
+    if hasattr(value, "__dataclass_fields__"):
+        return {k: jsonable(getattr(value, k)) for k in value.__dataclass_fields__}
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    return _clean(value)
+
+
+@dataclass(eq=False)
+class _Client:
+    min_interval: float
+    slot: tuple[int, str] | None = None       # (tick, JSON text): the one-frame mailbox
+    last_tick: int = -1
+    last_sent: float = 0.0
+    sent: int = 0
+    dropped: int = 0
+    event: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+class TelemetryHub:
+    """Fan-out of snapshots to WebSocket clients; see the module docstring."""
+
+    def __init__(self, loop_rate_hz: float, telemetry_rate_hz: float):
+        self.rate_hz = telemetry_rate_hz
+        self._every = max(1, int(round(loop_rate_hz / telemetry_rate_hz)))
+        self._latest: tuple[Snapshot, float] | None = None
+        self._aio: asyncio.AbstractEventLoop | None = None
+        self._wake_pending = False
+        self._clients: set[_Client] = set()
+        self.frames = 0
+
+    # ------------------------------------------------------------------ loop thread
+    def on_tick(self, snap: Snapshot) -> None:
+        """The loop's listener: O(1), never blocks."""
+        self._latest = (snap, time.time())
+        if snap.tick % self._every == 0 and self._aio is not None and not self._wake_pending:
+            self._wake_pending = True
+            try:
+                self._aio.call_soon_threadsafe(self._publish)
+            except RuntimeError:          # the asyncio loop is closing
+                self._wake_pending = False
+
+    # ------------------------------------------------------------------ asyncio side
+    def attach(self, aio: asyncio.AbstractEventLoop) -> None:
+        self._aio = aio
+
+    def detach(self) -> None:
+        self._aio = None
+        for client in list(self._clients):
+            client.slot = None
+            client.event.set()          # next_frame returns None: the sender ends
+
+    def _publish(self) -> None:
+        self._wake_pending = False
+        latest = self._latest
+        if latest is None or not self._clients:
+            return
+        tick = latest[0].tick
+        text = json.dumps(snapshot_message(*latest), separators=(",", ":"))
+        self.frames += 1
+        now = time.monotonic()
+        slack = 0.5 / self.rate_hz           # publishes come with the loop's jitter: half a frame of slack
+        for client in self._clients:
+            if client.min_interval > slack * 2.0 and now - client.last_sent < client.min_interval - slack:
+                continue
+            if client.last_tick >= tick:
+                continue
+            if client.slot is not None:
+                client.dropped += 1
+            client.slot = (tick, text)
+            client.event.set()
+
+    def wall_time_of(self, snap: Snapshot) -> float | None:
+        """Wall clock at which ``snap`` was published, if it is the latest one."""
+        latest = self._latest
+        return latest[1] if latest is not None and latest[0] is snap else None
+
+
+    @property
+    def client_count(self) -> int:
+        return len(self._clients)
+
+    def add_client(self, rate_hz: float | None) -> _Client:
+        rate = self.rate_hz if rate_hz is None else min(rate_hz, self.rate_hz)
+        client = _Client(min_interval=1.0 / rate)
+        latest = self._latest
+        if latest is not None:                    # the first frame at once
+            client.slot = (latest[0].tick, json.dumps(snapshot_message(*latest), separators=(",", ":")))
+            client.event.set()
+        self._clients.add(client)
+        return client
+
+    def remove_client(self, client: _Client) -> None:
+        self._clients.discard(client)
+
+    async def next_frame(self, client: _Client) -> str | None:
+        """Wait for the client's next frame (None when the hub is shutting down)."""
+        while True:
+            await client.event.wait()
+            client.event.clear()
+            slot, client.slot = client.slot, None
+            if slot is None:
+                return None
+            tick, text = slot
+            if tick > client.last_tick:
+                client.last_tick = tick
+                client.last_sent = time.monotonic()
+                client.sent += 1
+                return text
+
+    @property
+    def attached(self) -> bool:
+        return self._aio is not None

@@ -1,0 +1,64 @@
+"""Live telemetry over WebSocket: rate, slow clients drop frames, foreign origins are refused."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
+
+
+def _ws(server, query: str = "", **kwargs):
+    return connect(server.url.replace("http", "ws") + "/api/telemetry" + query, open_timeout=5, **kwargs)
+
+
+def _receive_for(ws, seconds: float) -> list[dict]:
+    frames = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            frames.append(json.loads(ws.recv(timeout=max(0.01, end - time.monotonic()))))
+        except TimeoutError:
+            break
+    return frames
+
+
+def test_stream_at_the_telemetry_rate_and_a_slower_one(server):
+    with _ws(server) as ws:
+        frames = _receive_for(ws, 2.0)
+    assert 80 <= len(frames) <= 110, len(frames)                  # 50 Hz default
+    ticks = [f["tick"] for f in frames]
+    assert ticks == sorted(ticks) and len(set(ticks)) == len(ticks)
+    f = frames[-1]
+    assert len(f["measured_angles"]) == 6 and len(f["motor_positions"]) == 18 and "stats" in f
+    assert time.time() - f["wall_time"] < 1.0
+    with _ws(server, "?rate=10") as ws:
+        slow = _receive_for(ws, 2.0)
+    assert 15 <= len(slow) <= 25, len(slow)
+
+
+def test_a_stalled_client_does_not_slow_the_others(server):
+    stalled = _ws(server, close_timeout=0.2)          # never reads: its socket buffers fill, then it only skips frames
+    try:
+        time.sleep(1.0)
+        with _ws(server) as ws:
+            frames = _receive_for(ws, 2.0)
+        assert len(frames) >= 80, len(frames)
+        timing = server.client().get("/api/state/timing", params={"seconds": 2}).json()
+        assert timing["error_p50"] < 0.5e-3, timing
+    finally:
+        stalled.close()
+
+
+def test_foreign_origins_are_refused(server):
+    with pytest.raises(InvalidStatus) as info:
+        with _ws(server, origin="http://evil.example.com"):
+            pass
+    assert info.value.response.status_code == 403
+    with _ws(server, origin=server.url) as ws:                  # the console's own origin
+        assert json.loads(ws.recv(timeout=2))["tick"] > 0
+    with pytest.raises(InvalidStatus):
+        with _ws(server, "?rate=-1"):
+            pass
