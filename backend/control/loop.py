@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.control.reference import HoldReference, SetpointMove, TrajectoryReference
+from backend.control.reference import PEAK_RATE, HoldReference, SetpointMove, TrajectoryReference
 from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
 from backend.control.supervisor import Supervisor, SupervisorLimits, Trip
 from model import dynamics, kinematics
@@ -42,6 +42,9 @@ class LoopConfig(BaseModel):
     gains: str = Field("tuned", description="gain preset: " + ", ".join(GAIN_PRESETS))
     max_joint_rate: float = Field(0.35, gt=0.0, description="rad/s, operator setpoint moves")
     max_joint_accel: float = Field(1.5, gt=0.0, description="rad/s^2, operator setpoint moves")
+    max_cable_speed: float = Field(0.03, gt=0.0, description="m/s of cable at the motors; moves and "
+                                   "trajectories are slowed or refused so no cable needs more (the drives "
+                                   "of the simulated robot top out at 0.05 m/s)")
     table_rate: float = Field(0.04, gt=0.0, description="m/s, table moves")
     table_accel: float = Field(0.2, gt=0.0, description="m/s^2, table moves")
     supervisor: SupervisorLimits = Field(default_factory=SupervisorLimits)
@@ -65,7 +68,7 @@ class ControlLoop:
         self.config = config or LoopConfig()
         self.period = 1.0 / self.config.rate_hz
         self.controller = CableController(params, GAIN_PRESETS[self.config.gains], self.config.mode)
-        self.supervisor = Supervisor(params, self.config.supervisor)
+        self.supervisor = Supervisor(params, self.config.supervisor, period=self.period)
         self._zero_lengths = kinematics.cable_zero_lengths(params)
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._reference = None
@@ -262,6 +265,12 @@ class ControlLoop:
             probe = TrajectoryReference(times, angles, table, 0.0)
         except ValueError as exc:
             raise LoopCommandError(str(exc)) from None
+        speeds = np.abs(np.diff(kinematics.cable_lengths(probe.angles, self.params), axis=0)) / np.diff(probe.times)[:, None]
+        if speeds.max() > self.config.max_cable_speed * 1.0001:
+            k, j = np.unravel_index(int(speeds.argmax()), speeds.shape)
+            raise LoopCommandError(
+                f"trajectory needs cable C{j + 1} at {speeds[k, j] * 1e3:.1f} mm/s at t = {probe.times[k]:.2f} s, "
+                f"above the {self.config.max_cable_speed * 1e3:.0f} mm/s cable speed limit; slow it down")
         self._post(lambda: self._start_trajectory(probe))
 
     def hold(self) -> None:
@@ -310,7 +319,16 @@ class ControlLoop:
         self._reference = SetpointMove(start, target, self._time, max_rate=self.config.max_joint_rate,
                                        max_accel=self.config.max_joint_accel, start_table=start_table,
                                        goal_table=table, table_rate=self.config.table_rate,
-                                       table_accel=self.config.table_accel)
+                                       table_accel=self.config.table_accel,
+                                       min_duration=self._cable_limited_duration(start, target))
+
+    def _cable_limited_duration(self, start: np.ndarray, goal: np.ndarray, samples: int = 25) -> float:
+        """Shortest minimum-jerk duration (s) for which no cable exceeds ``max_cable_speed``."""
+        s = np.linspace(0.0, 1.0, samples)
+        path = start[None] + s[:, None, None] * (goal - start)[None]
+        lengths = kinematics.cable_lengths(path, self.params)           # (samples, 18)
+        slope = np.abs(np.diff(lengths, axis=0)).max() * (samples - 1)  # max |dC/ds|, m
+        return PEAK_RATE * slope / self.config.max_cable_speed
 
     def _start_trajectory(self, probe: TrajectoryReference) -> None:
         if self._state is not LoopState.RUNNING:
@@ -328,10 +346,14 @@ class ControlLoop:
     def _apply_reset(self) -> None:
         if self._state not in (LoopState.ESTOP, LoopState.PROTECTIVE_STOP):
             return
-        self.driver.reset()
-        if self.driver.faults():
-            return                          # the cause is still there: stay stopped
-        self.driver.enable()
+        try:
+            self.driver.reset()
+            if self.driver.faults():
+                return                      # the cause is still there: stay stopped
+            self.driver.enable()
+        except Exception as exc:  # noqa: BLE001 - a refused reset leaves the robot stopped, and says why
+            self._trips = self._trips + (Trip("reset.refused", f"reset refused: {exc}", self._time),)
+            return
         frame = self.driver.read()
         self.supervisor.reset()
         self._restart_from(frame)
@@ -342,6 +364,7 @@ class ControlLoop:
         """Reference and integrators restart from the measured state: nothing jumps."""
         angles = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         table = float(frame.table_position)
+        self._time = float(frame.time)          # a move posted before the next tick starts now
         self._reference = HoldReference(angles, table)
         self._hold_command = None
         theory = kinematics.cable_lengths(angles, self.params) - self._zero_lengths

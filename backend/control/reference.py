@@ -41,7 +41,7 @@ def _min_jerk(tau: float) -> tuple[float, float, float]:
 
 
 # Peak |s'| and |s''| of the minimum-jerk blend: 15/8 and 10/sqrt(3).
-_PEAK_RATE = 15.0 / 8.0
+PEAK_RATE = _PEAK_RATE = 15.0 / 8.0
 _PEAK_ACCEL = 10.0 / np.sqrt(3.0)
 
 
@@ -61,14 +61,15 @@ class SetpointMove:
 
     def __init__(self, start: np.ndarray, goal: np.ndarray, t0: float, *, max_rate: float, max_accel: float,
                  start_table: float = 0.0, goal_table: float | None = None, table_rate: float = 0.05,
-                 table_accel: float = 0.2):
+                 table_accel: float = 0.2, min_duration: float = 0.0):
         self.start = np.array(start, dtype=float)
         self.goal = np.array(goal, dtype=float)
         self.start_table = float(start_table)
         self.goal_table = float(start_table if goal_table is None else goal_table)
         self.t0 = float(t0)
-        self.duration = synchronised_duration(self.start, self.goal, max_rate, max_accel,
-                                              self.start_table, self.goal_table, table_rate, table_accel)
+        self.duration = max(min_duration, synchronised_duration(self.start, self.goal, max_rate, max_accel,
+                                                                self.start_table, self.goal_table, table_rate,
+                                                                table_accel))
 
     @property
     def end_time(self) -> float:

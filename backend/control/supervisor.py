@@ -29,7 +29,8 @@ class SupervisorLimits(BaseModel):
                              "simulated robot, where a slack cable harms nothing)")
     max_tension: float | None = Field(None, gt=0.0, description="N; defaults to the robot's T_max")
     joint_limit_margin: float = Field(0.02, ge=0.0, description="rad beyond the joint limits that trips")
-    max_sensor_age: float = Field(0.02, gt=0.0, description="s; an older or invalid reading trips")
+    max_sensor_age: float = Field(0.02, gt=0.0, description="s; an older or invalid reading trips "
+                                  "(never less than 3 loop periods)")
     max_consecutive_overruns: int = Field(10, ge=1, description="loop periods in a row that ran late")
     debounce_ticks: int = Field(3, ge=1, description="consecutive ticks a tension/limit excursion may last")
 
@@ -47,8 +48,10 @@ class Trip:
 class Supervisor:
     params: RobotParams
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
+    period: float = 0.002        # s, the loop period: sensor ages are judged against it too
 
     def __post_init__(self):
+        self._max_age = max(self.limits.max_sensor_age, 3.0 * self.period)
         self._counts: dict[str, int] = {}
         lim = self.params.joint_limit_array()
         self._low = lim[..., 0] - self.limits.joint_limit_margin
@@ -72,7 +75,7 @@ class Supervisor:
         trips: list[Trip] = []
         for fault in driver_faults:
             trips.append(Trip(f"driver.{fault.code}", f"driver fault {fault.code}: {fault.message}", now))
-        max_age = self.limits.max_sensor_age
+        max_age = self._max_age
         groups = (("angle", frame.joint_angles_valid, frame.joint_angles_age),
                   ("force", frame.cable_forces_valid, frame.cable_forces_age),
                   ("encoder", frame.motor_positions_valid, frame.motor_positions_age))
