@@ -51,4 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m backend.cli``: the subcommands register on the importable module, so run that one.
+    from backend.cli import main as _main
+
+    sys.exit(_main())

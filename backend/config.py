@@ -42,6 +42,11 @@ class Settings(BaseSettings):
     # --- robot
     driver: str = Field("sim", description="robot driver: 'sim' (the simulated robot), 'can' (the CAN "
                         "hardware), or 'package.module:factory' (a callable settings -> driver)")
+    can_config: Path | None = Field(None, description="CAN driver: its TOML configuration (channels, node ids, "
+                                    "PDO mappings, units); the default is drivers/can/robot.toml")
+    can_emulate: bool = Field(False, description="CAN driver: emulate every device on python-can's virtual bus, "
+                              "backed by the simulated robot (no hardware needed; use a loop rate of 100-200 Hz)")
+    can_bus_log: Path | None = Field(None, description="CAN driver: write the raw bus traffic to this .blf/.asc file")
     sim_preset: str = Field("prototype", description="simulator preset (prototype, ideal)")
     sim_seed: int = Field(0, description="seed of the simulated as-built robot and its sensor noise")
     robot_params: Path | None = Field(None, description="TOML file of the robot model used by the "

@@ -818,6 +818,30 @@ def _end_table_position(path: TipPath, tau0: float, params: RobotParams) -> floa
     return hi
 
 
+def _check_waypoints_reachable(waypoints, angles: np.ndarray, table: float, params: RobotParams) -> None:
+    """Refuse waypoints behind the tip or beyond what the arm plus the table's travel can reach."""
+    w = np.asarray(waypoints, dtype=float)
+    if w.ndim != 2 or w.shape[1] != 3 or len(w) == 0 or not np.all(np.isfinite(w)):
+        return                                   # tip_path names the shape or value problem
+    pose = pose_from_angles(angles, params)
+    tip = pose.tip + np.array([table, 0.0, 0.0])
+    ahead = pose.link_frames[-1, :, 0]
+    if float((w[0] - tip) @ ahead) <= 0.0:
+        raise PlanningError(f"waypoint 0 at {w[0].round(4).tolist()} m is not ahead of the tip at "
+                            f"{tip.round(4).tolist()} m: the arm only feeds forward", reason="waypoint behind tip",
+                            waypoint=0)
+    lengths = params.link_length_array()
+    # A coarse bound only (the planner reports the table leaving its travel precisely): nothing
+    # farther than the arm's length plus the whole table travel from the ground origin is reachable.
+    reach = max(abs(params.table_travel[0]), abs(params.table_travel[1])) + lengths.sum()
+    far = np.linalg.norm(w, axis=1)
+    if np.any(far > 1.5 * reach):
+        k = int(np.argmax(far > 1.5 * reach))
+        raise PlanningError(f"waypoint {k} is {np.linalg.norm(w[k]):.3f} m from the ground origin, beyond the "
+                            f"reach of the arm ({lengths.sum():.3f} m) fed by the table "
+                            f"(up to {params.table_travel[1]:g} m)", reason="waypoint out of reach", waypoint=k)
+
+
 def plan_tip_path(waypoints, current_angles, table_position: float, params: RobotParams,
                   limits: PlanLimits | None = None, directions=None, obstacles=(), dt: float = 0.001,
                   *, check: bool = True, grid_step: float = 5e-4) -> Plan:
@@ -849,6 +873,7 @@ def plan_tip_path(waypoints, current_angles, table_position: float, params: Robo
     if not lo_t - 1e-12 <= tau0 <= hi_t + 1e-12:
         raise PlanningError(f"table position {tau0:.4f} m is outside the table travel [{lo_t:g}, {hi_t:g}] m",
                             reason="start outside table travel", time=0.0)
+    _check_waypoints_reachable(waypoints, a0, tau0, params)
     path = tip_path(waypoints, a0, tau0, params, directions)
     start = follow_the_leader(path, [tau0], params)
     mismatch = float(np.abs(start.angles[0] - a0).max())
@@ -856,7 +881,12 @@ def plan_tip_path(waypoints, current_angles, table_position: float, params: Robo
         raise PlanningError("the path cannot thread the current pose (the current joint centres are not its "
                             f"first intersections; angle mismatch {mismatch:.2e} rad): straighten the arm first",
                             reason="start not on path", time=0.0, waypoint=0)
-    tau_end = _end_table_position(path, tau0, params)
+    try:
+        tau_end = _end_table_position(path, tau0, params)
+    except (ZeroDivisionError, FloatingPointError):
+        raise PlanningError("the arm cannot follow this path to its last waypoint (the chain has no "
+                            "intersection with it): move the waypoints closer or ahead of the tip",
+                            reason="path", waypoint=len(np.atleast_2d(waypoints)) - 1) from None
     # Geometry on a grid of table positions.
     n_int = max(2, int(math.ceil((tau_end - tau0) / grid_step)))
     tau_nodes = np.linspace(tau0, tau_end, n_int + 1)

@@ -12,6 +12,10 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--host", help="address to bind (default 127.0.0.1; others need a configured token)")
     parser.add_argument("--port", type=int, help="HTTP port (default 8000)")
     parser.add_argument("--driver", help="sim (default), can, or package.module:factory")
+    parser.add_argument("--emulate", dest="can_emulate", action="store_const", const=True,
+                        help="with --driver can: emulate the CAN devices on a virtual bus, backed by the simulator")
+    parser.add_argument("--can-config", dest="can_config", metavar="FILE", help="CAN driver configuration (TOML)")
+    parser.add_argument("--rate", dest="loop_rate_hz", type=float, help="control loop rate, Hz (default 500)")
     parser.add_argument("--preset", dest="sim_preset", help="simulator preset (prototype, ideal)")
     parser.add_argument("--seed", dest="sim_seed", type=int, help="simulator seed")
     parser.add_argument("--data-dir", dest="data_dir", help="jobs database, recordings and token (default var/)")
@@ -33,7 +37,8 @@ def configure(parser: argparse.ArgumentParser):
             print(describe_settings())
             return 0
         overrides = {k: getattr(args, k) for k in ("host", "port", "driver", "sim_preset", "sim_seed", "data_dir",
-                                                     "viser_port", "viser", "foxglove_port")
+                                                     "viser_port", "viser", "foxglove_port", "can_emulate",
+                                                     "can_config", "loop_rate_hz")
                      if getattr(args, k) is not None}
         if args.config:
             overrides["config_file"] = args.config

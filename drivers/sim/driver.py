@@ -216,6 +216,8 @@ class SimDriver(RobotDriver):
                                            self.plant.time))
                     return
                 n -= k
+                if n > 0:
+                    _time.sleep(0)          # let a waiting read()/write() take the lock between chunks
             self._stop.wait(dt / self._rate)
 
     # ------------------------------------------------------------------ simulator extras

@@ -349,3 +349,14 @@ def test_the_deviation_oracle_sees_a_small_angle_error(params, fast_limits):
     wrong[:, 1, 0] += 0.01                                   # 0.01 rad on alpha_2 moves O_m3.. off the path
     dev = path_deviation(plan.path, world_centres(wrong, plan.table, params))
     assert dev[:, 2:].max() > 0.5e-3
+
+
+@pytest.mark.parametrize("waypoints, message", [
+    ([[0.0, 0.0, 0.0]], "waypoint 0 .* is not ahead of the tip"),
+    ([[-5.0, 0.0, 0.0]], "waypoint 0 .* is not ahead of the tip"),
+    ([[1e6, 0.0, 0.0]], "waypoint 0 is 1000000.000 m from the ground origin, beyond the reach"),
+])
+def test_waypoints_behind_the_tip_or_out_of_reach_are_refused(params, waypoints, message):
+    with pytest.raises(pl.PlanningError, match=message) as err:
+        pl.plan_tip_path(np.array(waypoints), STRAIGHT, 0.0, params)
+    assert err.value.waypoint == 0
