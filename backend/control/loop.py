@@ -90,6 +90,8 @@ class ControlLoop:
         self._listeners: list[Callable[[Snapshot], None]] = []
         self._time = 0.0
         self._last_good_values: dict[str, np.ndarray] = {}
+        self._reference_posted = 0            # id of the last reference a command asked for
+        self._reference_id = 0                # id of the reference the loop follows now
         self._tension_up: tuple[float, np.ndarray, ControlMode] | None = None   # (start, E0, mode)
         self._slack_armed = True
         self._pending_mode: ControlMode | None = None
@@ -240,8 +242,16 @@ class ControlLoop:
     def set_gains(self, gains: ControlGains) -> None:
         self._post(lambda: self.controller.set_gains(gains))
 
-    def set_joint_target(self, angles, table: float | None = None) -> None:
-        """Move to ``angles`` (6, 2) rad (and the table to ``table`` m) by a synchronised smooth move."""
+    def _next_reference_id(self) -> int:
+        self._reference_posted += 1
+        return self._reference_posted
+
+    def set_joint_target(self, angles, table: float | None = None) -> int:
+        """Move to ``angles`` (6, 2) rad (and the table to ``table`` m) by a synchronised smooth move.
+
+        Returns the move's reference id: it is done when a snapshot has ``reference_id`` at
+        least that and ``reference_done``.
+        """
         try:
             target = kinematics.check_within_limits(angles, self.params, name="joint target")
         except kinematics.KinematicsError as exc:
@@ -250,10 +260,12 @@ class ControlLoop:
             raise LoopCommandError(f"joint target must have shape (6, 2); got {target.shape}")
         if table is not None:
             self._check_table(table)
-        self._post(lambda: self._start_move(target, table))
+        ref_id = self._next_reference_id()
+        self._post(lambda: self._start_move(target, table, ref_id))
+        return ref_id
 
-    def run_trajectory(self, times, angles, table) -> None:
-        """Follow a time-parameterised trajectory, starting now; it must start at the reference."""
+    def run_trajectory(self, times, angles, table) -> int:
+        """Follow a time-parameterised trajectory, starting now; returns its reference id."""
         angles = np.asarray(angles, dtype=float)
         try:
             kinematics.check_within_limits(angles, self.params, name="trajectory")
@@ -271,11 +283,15 @@ class ControlLoop:
             raise LoopCommandError(
                 f"trajectory needs cable C{j + 1} at {speeds[k, j] * 1e3:.1f} mm/s at t = {probe.times[k]:.2f} s, "
                 f"above the {self.config.max_cable_speed * 1e3:.0f} mm/s cable speed limit; slow it down")
-        self._post(lambda: self._start_trajectory(probe))
+        ref_id = self._next_reference_id()
+        self._post(lambda: self._start_trajectory(probe, ref_id))
+        return ref_id
 
-    def hold(self) -> None:
-        """Stop the current motion smoothly where the reference is."""
-        self._post(self._hold_here)
+    def hold(self) -> int:
+        """Stop the current motion where the reference is; returns the hold's reference id."""
+        ref_id = self._next_reference_id()
+        self._post(lambda: self._hold_here(ref_id))
+        return ref_id
 
     def estop(self, reason: str = "e-stop pressed") -> None:
         """Emergency stop: drives off now (from the calling thread), latched until :meth:`reset`."""
@@ -312,7 +328,8 @@ class ControlLoop:
         sample = self._reference.sample(self._time)
         return sample.angles, sample.table
 
-    def _start_move(self, target: np.ndarray, table: float | None) -> None:
+    def _start_move(self, target: np.ndarray, table: float | None, ref_id: int) -> None:
+        self._reference_id = ref_id             # even when not acted on: a waiter must not hang
         if self._state is not LoopState.RUNNING:
             return
         start, start_table = self._current_reference_point()
@@ -330,12 +347,14 @@ class ControlLoop:
         slope = np.abs(np.diff(lengths, axis=0)).max() * (samples - 1)  # max |dC/ds|, m
         return PEAK_RATE * slope / self.config.max_cable_speed
 
-    def _start_trajectory(self, probe: TrajectoryReference) -> None:
+    def _start_trajectory(self, probe: TrajectoryReference, ref_id: int) -> None:
+        self._reference_id = ref_id
         if self._state is not LoopState.RUNNING:
             return
         self._reference = TrajectoryReference(probe.times, probe.angles, probe.table, self._time)
 
-    def _hold_here(self) -> None:
+    def _hold_here(self, ref_id: int) -> None:
+        self._reference_id = ref_id
         angles, table = self._current_reference_point()
         self._reference = HoldReference(angles, table)
 
@@ -458,7 +477,7 @@ class ControlLoop:
             theory_lengths=frozen(theory), measured_distances=frozen(distances),
             motor_command=frozen(command), motor_positions=frozen(frame.motor_positions),
             table_desired=float(ref.table), table_measured=float(frame.table_position),
-            reference_done=bool(ref.done), trips=self._trips, faults=faults, stats=self._stats,
+            reference_done=bool(ref.done), reference_id=self._reference_id, trips=self._trips, faults=faults, stats=self._stats,
             tension_problems=tuple(inv.problems))
         self._snapshot = snap
         with self._tick_event:

@@ -53,6 +53,7 @@ class Snapshot:
     table_desired: float
     table_measured: float
     reference_done: bool
+    reference_id: int = 0          # id returned by the command that started the current reference
     trips: tuple = ()
     faults: tuple = ()
     stats: LoopStats = field(default_factory=lambda: LoopStats(0.0))

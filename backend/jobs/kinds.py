@@ -44,8 +44,8 @@ def _wait_tensioned(ctx: JobContext, timeout: float = 10.0) -> None:
         ctx.wait(POLL)
 
 
-def _follow(ctx: JobContext, posted_tick: int, duration: float, timeout: float, what: str):
-    """Wait until the reference posted after ``posted_tick`` is done; progress by elapsed time."""
+def _follow(ctx: JobContext, ref_id: int, duration: float, timeout: float, what: str):
+    """Wait until the loop's reference ``ref_id`` (or a later one) is done; progress by elapsed time."""
     loop = ctx.runtime.loop
     started = time.monotonic()
     while True:
@@ -55,7 +55,7 @@ def _follow(ctx: JobContext, posted_tick: int, duration: float, timeout: float, 
             loop.hold()
             raise
         snap = _running_snapshot(ctx)
-        if snap.tick > posted_tick + 1 and snap.reference_done:
+        if snap.reference_id >= ref_id and snap.reference_done:
             return snap
         elapsed = time.monotonic() - started
         if elapsed > timeout:
@@ -100,11 +100,11 @@ def move_to(ctx: JobContext):
                                      snap.table_desired, goal_table, cfg.table_rate, cfg.table_accel)
     timeout = float(ctx.params.get("timeout_s") or rt.settings.move_timeout_s)
     try:
-        loop.set_joint_target(target, table)
+        ref_id = loop.set_joint_target(target, table)
     except LoopCommandError as exc:
         raise JobFailed(str(exc)) from None
     ctx.progress(0.0, f"moving ({duration:.1f} s)", force=True)
-    _follow(ctx, snap.tick, duration, timeout, "the move")
+    _follow(ctx, ref_id, duration, timeout, "the move")
     ctx.progress(0.95, "settling", force=True)
     final = _settle(ctx, float(ctx.params.get("settle_s", 0.5)))
     return {"duration": duration, **_arrival(final, target, table)}
@@ -192,11 +192,11 @@ def tip_path(ctx: JobContext):
         raise JobFailed("the robot moved while the path was planned; submit it again")
     timeout = float(p.get("timeout_s") or max(rt.settings.move_timeout_s, 2.0 * plan.duration + 10.0))
     try:
-        loop.run_trajectory(plan.times, plan.angles, plan.table)
+        ref_id = loop.run_trajectory(plan.times, plan.angles, plan.table)
     except LoopCommandError as exc:
         raise JobFailed(str(exc)) from None
     ctx.progress(0.0, f"following the path ({plan.duration:.1f} s)", force=True)
-    _follow(ctx, now.tick, plan.duration, timeout, "the path")
+    _follow(ctx, ref_id, plan.duration, timeout, "the path")
     final = _settle(ctx, 0.3)
     result.update(_arrival(final, plan.angles[-1], float(plan.table[-1])))
     return result
