@@ -20,19 +20,19 @@ _COS = np.cos(HOLE_ANGLES)
 _SIN = np.sin(HOLE_ANGLES)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cross_v(a, b, out):
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _body_wrench(mass, rot, com_body, inertia_body, origin, a_origin, w, dw, gz,
                  c_out, f_out, n_out):
     """COM position, force m (a_c - g) and moment I dw + w x I w of one body (about its COM)."""
@@ -56,7 +56,7 @@ def _body_wrench(mass, rot, com_body, inertia_body, origin, a_origin, w, dw, gz,
         n_out[k] = idw[k] + u[k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve(q, qd, qdd, lengths, link_mass, link_com, link_inertia, ring_mass, ring_com, ring_inertia,
           d, r, mu, gravity, k0, g, tip_wrench, cable_vel, use_cable_vel, slide_eps, t_pre,
           tau_out, seg_tension_out, motor_tension_out, anchor_out, reaction_f_out, reaction_m_out,

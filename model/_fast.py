@@ -37,7 +37,7 @@ def hole_coefficients(d: float, r: float) -> tuple[float, np.ndarray]:
 _T = CABLE_JOINT.astype(np.int64)
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, nogil=True)
 def features(alpha: float, beta: float, f: np.ndarray) -> None:
     ca, sa, cb, sb = math.cos(alpha), math.sin(alpha), math.cos(beta), math.sin(beta)
     f[0] = ca * cb
@@ -50,7 +50,7 @@ def features(alpha: float, beta: float, f: np.ndarray) -> None:
     f[7] = ca
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def features_with_derivatives(alpha: float, beta: float, f, fa, fb) -> None:
     ca, sa, cb, sb = math.cos(alpha), math.sin(alpha), math.cos(beta), math.sin(beta)
     f[0] = ca * cb;  fa[0] = -sa * cb;  fb[0] = -ca * sb
@@ -63,7 +63,7 @@ def features_with_derivatives(alpha: float, beta: float, f, fa, fb) -> None:
     f[7] = ca;       fa[7] = -sa;       fb[7] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def segment_lengths_batch(angles: np.ndarray, k0: float, g: np.ndarray, out: np.ndarray) -> None:
     """angles (n, 6, 2) -> out (n, 6, 18): every hole distance s_ij."""
     f = np.empty(8)
@@ -77,7 +77,7 @@ def segment_lengths_batch(angles: np.ndarray, k0: float, g: np.ndarray, out: np.
                 out[b, i, j] = math.sqrt(acc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cable_lengths_batch(angles: np.ndarray, k0: float, g: np.ndarray, out: np.ndarray) -> None:
     """angles (n, 6, 2) -> out (n, 18): pseudo total lengths C_s (eq 7), present segments only."""
     f = np.empty(8)
@@ -94,7 +94,7 @@ def cable_lengths_batch(angles: np.ndarray, k0: float, g: np.ndarray, out: np.nd
                     out[b, j] += math.sqrt(acc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def segment_derivatives_batch(angles, k0, g, s_out, ds_out) -> None:
     """angles (n, 6, 2) -> s (n, 6, 18) and ds/d(alpha_i, beta_i) (n, 6, 18, 2)."""
     f = np.empty(8)
@@ -117,7 +117,7 @@ def segment_derivatives_batch(angles, k0, g, s_out, ds_out) -> None:
                 ds_out[b, i, j, 1] = 0.5 * db / s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_joint(target: np.ndarray, cables: np.ndarray, x0: np.ndarray, k0: float, g: np.ndarray,
                 tol: float, max_iter: int, x_out: np.ndarray) -> tuple:
     """Gauss-Newton for one joint: (alpha, beta) whose hole distances of ``cables`` equal ``target``.
@@ -185,7 +185,7 @@ def solve_joint(target: np.ndarray, cables: np.ndarray, x0: np.ndarray, k0: floa
     return worst, it
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def joint_segment_lengths(x: np.ndarray, k0: float, g: np.ndarray, out: np.ndarray) -> None:
     """Hole distances of all 18 holes across one joint at angles x (2,) -> out (18,)."""
     f = np.empty(8)
@@ -197,7 +197,7 @@ def joint_segment_lengths(x: np.ndarray, k0: float, g: np.ndarray, out: np.ndarr
         out[j] = math.sqrt(acc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_all_joints(lengths: np.ndarray, x0: np.ndarray, k0: float, g: np.ndarray,
                      tol: float, max_iter: int, angles_out: np.ndarray,
                      residuals_out: np.ndarray, iterations_out: np.ndarray) -> None:
