@@ -492,6 +492,10 @@ class ControlLoop:
         The supervisor trips on the invalid channel; this keeps the estimate finite meanwhile.
         """
         values = np.asarray(values, dtype=float)
+        if np.all(valid) and np.isfinite(values.sum()):        # the common case: two reductions
+            out = values.copy()
+            self._last_good_values[key] = out
+            return out
         good = np.asarray(valid, dtype=bool) & np.isfinite(values)
         last = self._last_good_values.get(key)
         if good.all():
