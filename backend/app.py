@@ -19,7 +19,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel
 
-from backend.api.routes import auth, commands, jobs, recordings, state
+from backend.api.routes import auth, commands, console, jobs, recordings, state
 from backend.config import REPO_ROOT, Settings
 from backend.control.loop import LoopCommandError
 from backend.runtime import Runtime
@@ -69,6 +69,8 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
     app.include_router(recordings.router, responses={404: {"model": Message, "description": "no such recording"},
                                                      **_READ_ERRORS})
     app.include_router(auth.router, responses={**_ERRORS, **_READ_ERRORS})
+    app.include_router(console.router, responses={**_ERRORS, 404: {"model": Message, "description": "no such waypoint"},
+                                                  **_READ_ERRORS})
 
     @app.exception_handler(LoopCommandError)
     async def _refused(request: Request, exc: LoopCommandError):
@@ -80,10 +82,24 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
 
 
 def _mount_console(app: FastAPI) -> None:
-    """The browser console at ``/``: the built frontend if there is one, else a placeholder page."""
+    """The browser console at ``/`` (``frontend/``), else a placeholder page.
+
+    ``index.html`` is served with the 3D scene's real port filled in (viser may have taken the
+    next free one), the rest of ``frontend/`` as static files.
+    """
     for candidate in (REPO_ROOT / "frontend" / "dist", REPO_ROOT / "frontend"):
         if (candidate / "index.html").is_file():
             from fastapi.staticfiles import StaticFiles
+
+            page = candidate / "index.html"
+
+            @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+            @app.get("/index.html", response_class=HTMLResponse, include_in_schema=False)
+            def console_page(request: Request) -> HTMLResponse:
+                runtime = request.app.state.runtime
+                port = runtime.scene.port if runtime is not None and runtime.scene is not None else ""
+                html = page.read_text().replace("__VISER_PORT__", str(port))
+                return HTMLResponse(html, headers={"Cache-Control": "no-cache"})
 
             app.mount("/", StaticFiles(directory=str(candidate), html=True), name="console")
             return

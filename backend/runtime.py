@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from backend.auth import LeaseManager, load_or_create_token
+from backend.console_state import ConsoleState
 from backend.config import Settings
 from backend.control.loop import ControlLoop, LoopConfig
 from backend.control.snapshot import Snapshot
@@ -107,6 +108,8 @@ class Runtime:
         self.jobs: JobRunner | None = None
         self.recorder: Recorder | None = None
         self.scene = None
+        self.console = ConsoleState()          # the console's tip path draft, obstacles, scene mode
+        self.teleop = None                     # backend.teleop.Teleop, once started
         self.foxglove: FoxgloveLive | None = None
         self.timing: TimingMonitor | None = None
         self.started_at: float | None = None
@@ -140,11 +143,14 @@ class Runtime:
             self.recorder.start()
             self.jobs = JobRunner(self, self.store, HANDLERS, on_start=self._job_started, on_end=self._job_ended)
             self.jobs.start()
+            from backend.teleop import Teleop
+
+            self.teleop = Teleop(self)
             if s.viser:
-                from backend.scene import Scene
+                from backend.console_scene import ConsoleScene
 
                 try:
-                    self.scene = Scene(self, s.host, s.viser_port)
+                    self.scene = ConsoleScene(self, s.host, s.viser_port)
                 except Exception as exc:  # noqa: BLE001
                     self.warnings.append(f"3D scene not started: {exc}")
             if s.gc_freeze:
@@ -159,6 +165,8 @@ class Runtime:
     def stop(self) -> None:
         """Everything down, in reverse order; safe to call twice and after a failed start."""
         with self._lock:
+            if self.teleop is not None:
+                self.teleop.close()            # ends a session and holds; refuses new ones
             if self.jobs is not None:
                 self.jobs.stop()
                 self.jobs = None
@@ -201,6 +209,8 @@ class Runtime:
     def estop(self, reason: str) -> None:
         """Drives off now; the running robot job fails and queued robot jobs are cancelled."""
         self.loop.estop(reason)
+        if self.teleop is not None:
+            self.teleop.end(f"e-stop: {reason}", hold=False)
         if self.jobs is not None:
             self.jobs.abort_robot_jobs(f"e-stop: {reason}")
         if self.recorder is not None:

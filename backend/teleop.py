@@ -33,11 +33,12 @@ import numpy as np
 
 from backend.control.reference import synchronised_duration
 from backend.control.snapshot import LoopState
-from model.kinematics import pose_from_angles
+from model.kinematics import cable_lengths, pose_from_angles
 
 DEADMAN_TIMEOUT = 0.3     # s without an update before the robot holds
 STREAM_RATE_HZ = 25.0     # how often a moving goal is re-sent to the loop
-TAKEOVER_TOLERANCE = 0.01  # rad: the loop's reference off our trajectory by more: someone else commands
+TAKEOVER_TOLERANCE = 0.01  # rad: the reference off our trajectory by more: someone else commands
+                           # (used only with a loop that does not number its references)
 _X = np.array([1.0, 0.0, 0.0])
 
 
@@ -107,6 +108,7 @@ class _Session:
     unreachable: str | None = None
     updates: int = 0
     last_post: float = 0.0
+    reference_id: int | None = None   # the loop's id of the trajectory posted last
 
 
 class Teleop:
@@ -207,7 +209,8 @@ class Teleop:
         now = time.monotonic()
         session = _Session(owner=owner, source=source, target=self.tip_of(goal, table), goal=goal, table=table,
                            last_update=now, started=now, dirty=False,
-                           segment=None if previous is None else previous.segment)
+                           segment=None if previous is None else previous.segment,
+                           reference_id=None if previous is None else previous.reference_id)
         self._session = session
         if self._thread is None or not self._thread.is_alive():
             self._thread = threading.Thread(target=self._work, name="teleop", daemon=True)
@@ -304,7 +307,11 @@ class Teleop:
         if busy is not None:
             return f"job {busy} started on the robot", False
         seg = session.segment
-        if seg is not None and snap.time > seg.t0 + 4 * loop.period:
+        current_id = getattr(snap, "reference_id", None)
+        if current_id is not None and session.reference_id is not None:
+            if current_id > session.reference_id:
+                return "another command took over the robot", False
+        elif seg is not None and snap.time > seg.t0 + 4 * loop.period:
             expected, _, _ = seg.state(snap.time)
             if np.abs(np.asarray(snap.desired_angles) - expected).max() > TAKEOVER_TOLERANCE:
                 return "another command took over the robot", False
@@ -329,17 +336,37 @@ class Teleop:
         if np.abs(goal - p0).max() < 1e-6 and np.abs(v0).max() < 1e-6:
             return
         duration = max(synchronised_duration(p0, goal, cfg.max_joint_rate, cfg.max_joint_accel), 0.12)
-        new = _Segment.make(t_apply, p0, v0, a0, goal, duration)
-        for _ in range(8):
+        cable_limit = getattr(cfg, "max_cable_speed", None)
+        dt = max(loop.period, 0.004)
+        lim = self.runtime.params.joint_limit_array()
+        for _ in range(10):
+            new = _Segment.make(t_apply, p0, v0, a0, goal, duration)
             peak_v, peak_a = new.peaks()
             ratio = max(peak_v / cfg.max_joint_rate, math.sqrt(peak_a / cfg.max_joint_accel))
+            times, angles = new.sample(dt)
+            angles = np.clip(angles, lim[..., 0], lim[..., 1])
+            if cable_limit is not None:            # the loop refuses cables faster than this
+                speeds = np.abs(np.diff(cable_lengths(angles, self.runtime.params), axis=0)) / np.diff(times)[:, None]
+                ratio = max(ratio, float(speeds.max()) / (0.9 * cable_limit))
             if ratio <= 1.0:
                 break
             duration *= 1.05 * ratio
-            new = _Segment.make(t_apply, p0, v0, a0, goal, duration)
-        times, angles = new.sample(max(loop.period, 0.004))
-        lim = self.runtime.params.joint_limit_array()
-        angles = np.clip(angles, lim[..., 0], lim[..., 1])
         table = np.full(len(times), session.table)
-        loop.run_trajectory(times, angles, table)     # LoopCommandError ends the session (see _work)
+        ref_id = loop.run_trajectory(times, angles, table)   # LoopCommandError ends the session (see _work)
+        session.reference_id = ref_id if isinstance(ref_id, int) else None
         session.segment = new
+
+
+_CREATE_LOCK = threading.Lock()
+
+
+def teleop_of(runtime) -> Teleop:
+    """The runtime's :class:`Teleop` (created on first use)."""
+    teleop = getattr(runtime, "teleop", None)
+    if teleop is None:
+        with _CREATE_LOCK:
+            teleop = getattr(runtime, "teleop", None)
+            if teleop is None:
+                teleop = Teleop(runtime)
+                runtime.teleop = teleop
+    return teleop

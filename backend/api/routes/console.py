@@ -1,0 +1,257 @@
+"""What the browser console needs beyond the robot API: its settings, the 3D scene's shared state
+(tip path draft, obstacles, view flags, scene mode) and teleoperation with a deadman.
+
+Reading is open. Changing the draft, the obstacles or the scene mode, and teleoperating, need
+the token and the control lease; view flags, the preview animation and clearing the trace need
+the token. SI units (m, rad, N, s) like the rest of the API.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, HTTPException, Path, status
+from pydantic import BaseModel, Field, model_validator
+
+from backend.api.deps import Authenticated, Operator, RuntimeDep
+from backend.api.schemas import Point3, Request, SphereObstacle
+from backend.console_state import MODES, ConsoleStateError, console_of, current_lease_id
+from backend.teleop import TeleopRefused, teleop_of
+
+router = APIRouter(prefix="/api/console", tags=["console"])
+Index = Annotated[int, Path(ge=0, le=199, description="0-based waypoint index")]
+
+
+# ============================================================================ models
+class ConsoleConfig(BaseModel):
+    """Limits and settings the console draws and validates with (SI units)."""
+
+    angle_names: list[str]
+    joint_limits: list[list[list[float]]] = Field(description="6 x 2 x [lower, upper], rad")
+    table_travel: list[float] = Field(description="[lower, upper], m")
+    link_lengths: list[float] = Field(description="l_0..l_6, m")
+    pretension: float = Field(description="T_pre, N")
+    max_tension: float = Field(description="T_max, N")
+    min_tension: float = Field(description="below it a cable counts as slack (the supervisor's T_min), N")
+    loop_rate_hz: float
+    telemetry_rate_hz: float
+    max_joint_rate: float = Field(description="rad/s of operator moves")
+    modes: list[str]
+    gain_presets: list[str]
+    scene_modes: list[str]
+    viser_port: int | None = Field(description="port of the 3D scene (null: no scene)")
+    teleop_timeout_s: float = Field(description="the deadman: teleoperation holds after this long without an update")
+    driver: str
+
+
+class ObstacleOut(BaseModel):
+    center: list[float]
+    radius: float
+    name: str
+
+
+class SceneState(BaseModel):
+    waypoints: list[list[float]] = Field(description="tip path draft, world frame, m")
+    obstacles: list[ObstacleOut]
+    view: dict[str, bool] = Field(description="what the 3D scene draws")
+    mode: str = Field(description="scene mode in force: view, waypoints, teleop (armed by the current lease)")
+    requested_mode: str = Field(description="the mode last set (it lapses with the lease that set it)")
+    version: int = Field(description="bumped by every change")
+
+
+class ModeBody(Request):
+    mode: Literal["view", "waypoints", "teleop"]
+
+
+class ViewBody(Request):
+    frames: bool | None = Field(None, description="joint frames")
+    ghost: bool | None = Field(None, description="the robot as commanded")
+    cables: bool | None = None
+    path: bool | None = Field(None, description="the last planned tip path")
+    swept: bool | None = Field(None, description="the backbone swept along the planned path")
+    trace: bool | None = Field(None, description="the tip's executed trace")
+    obstacles: bool | None = None
+    truth: bool | None = Field(None, description="the simulator's true pose (sim driver only)")
+
+
+class WaypointsBody(Request):
+    waypoints: Annotated[list[Point3], Field(max_length=200)]
+
+
+class WaypointBody(Request):
+    position: Point3
+    index: int | None = Field(None, ge=0, le=200, description="insert before this index (null: append)")
+
+
+class ObstaclesBody(Request):
+    obstacles: Annotated[list[SphereObstacle], Field(max_length=50)]
+
+
+class TeleopBody(Request):
+    """A new tip target (``position``, world frame, m) or a step of the current one (``delta``, m)."""
+
+    position: Point3 | None = None
+    delta: Point3 | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> "TeleopBody":
+        if (self.position is None) == (self.delta is None):
+            raise ValueError("give exactly one of 'position' and 'delta' (m)")
+        return self
+
+
+class TeleopStatus(BaseModel):
+    active: bool
+    owner: str | None = None
+    source: str | None = Field(None, description="gizmo or keyboard")
+    target: list[float] | None = Field(None, description="tip target, world frame, m")
+    goal_angles: list[list[float]] | None = Field(None, description="its IK solution, 6 x [alpha, beta], rad")
+    age_s: float | None = Field(None, description="time since the last update, s")
+    updates: int | None = None
+    unreachable: str | None = None
+    timeout_s: float
+    last_end: dict[str, Any] | None = Field(None, description="why the last session ended")
+
+
+def _unprocessable(exc: Exception, loc: str = "body") -> HTTPException:
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+                         [{"loc": [loc], "msg": str(exc), "type": "value_error"}])
+
+
+def _scene(runtime) -> SceneState:
+    return SceneState(**console_of(runtime).as_dict(current_lease_id(runtime)))
+
+
+# ============================================================================ settings
+@router.get("/config", response_model=ConsoleConfig, summary="limits and settings of the console")
+def get_config(runtime: RuntimeDep) -> ConsoleConfig:
+    from model.control import GAIN_PRESETS, ControlMode
+    from model.params import ANGLE_NAMES
+
+    p, loop = runtime.params, runtime.loop
+    return ConsoleConfig(
+        angle_names=list(ANGLE_NAMES), joint_limits=p.joint_limit_array().tolist(),
+        table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
+        pretension=p.pretension, max_tension=loop.supervisor.limits.max_tension or p.max_tension,
+        min_tension=loop.supervisor.limits.min_tension, loop_rate_hz=loop.config.rate_hz,
+        telemetry_rate_hz=runtime.settings.telemetry_rate_hz, max_joint_rate=loop.config.max_joint_rate,
+        modes=[m.value for m in ControlMode], gain_presets=list(GAIN_PRESETS), scene_modes=list(MODES),
+        viser_port=None if runtime.scene is None else runtime.scene.port,
+        teleop_timeout_s=teleop_of(runtime).timeout, driver=runtime.settings.driver)
+
+
+# ============================================================================ scene state
+@router.get("/scene", response_model=SceneState, summary="the 3D scene's shared state")
+def get_scene(runtime: RuntimeDep) -> SceneState:
+    return _scene(runtime)
+
+
+@router.put("/scene/mode", response_model=SceneState, summary="what pointer input in the 3D scene does")
+def set_mode(body: ModeBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    """``waypoints``: clicks add waypoints, gizmos drag them; ``teleop``: the tip gizmo drives the
+    robot. Armed by this lease: the mode lapses to ``view`` when the lease changes hands."""
+    console_of(runtime).set_mode(body.mode, lease.lease_id)
+    if body.mode != "teleop":
+        teleop_of(runtime).end("teleoperation disarmed")       # no session: nothing happens
+    return _scene(runtime)
+
+
+@router.put("/view", response_model=SceneState, summary="what the 3D scene draws")
+def set_view(body: ViewBody, runtime: RuntimeDep, _: Authenticated) -> SceneState:
+    console_of(runtime).set_view(**body.model_dump(exclude_none=True))
+    return _scene(runtime)
+
+
+@router.put("/waypoints", response_model=SceneState, summary="replace the tip path draft")
+def put_waypoints(body: WaypointsBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    try:
+        console_of(runtime).set_waypoints(body.waypoints)
+    except ConsoleStateError as exc:
+        raise _unprocessable(exc) from None
+    return _scene(runtime)
+
+
+@router.post("/waypoints", response_model=SceneState, summary="add a waypoint")
+def add_waypoint(body: WaypointBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    try:
+        console_of(runtime).add_waypoint(body.position, body.index)
+    except ConsoleStateError as exc:
+        raise _unprocessable(exc) from None
+    return _scene(runtime)
+
+
+@router.put("/waypoints/{index}", response_model=SceneState, summary="move a waypoint",
+            responses={404: {"description": "no such waypoint"}})
+def move_waypoint(index: Index, body: WaypointBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    state = console_of(runtime)
+    if index >= len(state.waypoints):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no waypoint {index + 1} (there are {len(state.waypoints)})")
+    try:
+        state.move_waypoint(index, body.position)
+    except ConsoleStateError as exc:
+        raise _unprocessable(exc) from None
+    return _scene(runtime)
+
+
+@router.delete("/waypoints/{index}", response_model=SceneState, summary="delete a waypoint",
+               responses={404: {"description": "no such waypoint"}})
+def delete_waypoint(index: Index, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    state = console_of(runtime)
+    try:
+        state.delete_waypoint(index)
+    except ConsoleStateError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    return _scene(runtime)
+
+
+@router.put("/obstacles", response_model=SceneState, summary="replace the obstacles shown and planned around")
+def put_obstacles(body: ObstaclesBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    try:
+        console_of(runtime).set_obstacles([o.model_dump() for o in body.obstacles])
+    except ConsoleStateError as exc:
+        raise _unprocessable(exc) from None
+    return _scene(runtime)
+
+
+@router.post("/preview/play", response_model=SceneState, summary="animate the last planned path in the scene")
+def play_preview(runtime: RuntimeDep, _: Authenticated) -> SceneState:
+    console_of(runtime).request_preview_play()
+    return _scene(runtime)
+
+
+@router.post("/trace/clear", response_model=SceneState, summary="clear the executed tip trace")
+def clear_trace(runtime: RuntimeDep, _: Authenticated) -> SceneState:
+    console_of(runtime).request_trace_clear()
+    return _scene(runtime)
+
+
+# ============================================================================ teleoperation
+@router.get("/teleop", response_model=TeleopStatus, summary="the teleoperation session, if any")
+def get_teleop(runtime: RuntimeDep) -> TeleopStatus:
+    return TeleopStatus(**teleop_of(runtime).status())
+
+
+@router.post("/teleop", response_model=TeleopStatus, summary="drive the tip (deadman: send again within the timeout)",
+             responses={422: {"description": "unreachable target"}})
+def teleop(body: TeleopBody, runtime: RuntimeDep, lease: Operator) -> TeleopStatus:
+    """Each call refreshes the deadman; with no call for ``teleop_timeout_s`` (see /config) the
+    robot holds. The tip follows through the tip inverse kinematics; the table stays."""
+    t = teleop_of(runtime)
+    owner = f"http:{lease.operator}"
+    try:
+        if body.position is not None:
+            out = t.update(body.position, owner=owner, source="keyboard")
+        else:
+            out = t.nudge(body.delta, owner=owner, source="keyboard")
+    except TeleopRefused as exc:
+        if exc.status == 422:
+            raise _unprocessable(exc, "body") from None
+        raise HTTPException(exc.status, str(exc)) from None
+    return TeleopStatus(**out)
+
+
+@router.delete("/teleop", response_model=TeleopStatus, summary="end teleoperation now and hold")
+def stop_teleop(runtime: RuntimeDep, lease: Operator) -> TeleopStatus:
+    t = teleop_of(runtime)
+    t.end("stopped by the operator")
+    return TeleopStatus(**t.status())

@@ -1,0 +1,410 @@
+// The operator console: header (e-stop, state, lease, connection, sign-in), the embedded viser
+// 3D scene, the live dashboard and the side panels. Plain ES modules, no build step.
+import { ApiError, Telemetry, get, post, del, request, session } from "./api.js";
+import { Dashboard, tensionClass } from "./dashboard.js";
+import { JointsPanel } from "./joints.js";
+import { PathPanel } from "./path.js";
+import { TeleopPanel } from "./teleop.js";
+import { ControlPanel } from "./control.js";
+import { JobsPanel } from "./jobs.js";
+import { $, $$, fmtTime, h } from "./util.js";
+
+const LOG_MAX = 300;
+
+class App {
+  constructor(config) {
+    this.config = config;
+    this.snap = null;
+    this.prev = null;
+    this.auth = { authenticated: false, holdsLease: false, lease: null };
+    this.scene = { waypoints: [], obstacles: [], view: {}, mode: "view", version: -1 };
+    this.sceneListeners = [];
+    this.frameListeners = [];
+    this.lastFrameAt = 0;
+    this.connected = false;
+    this.noticeTimer = null;
+    this.tab = "joints";
+  }
+
+  // ---------------------------------------------------------------- start
+  start() {
+    this.setupScene();
+    this.dashboard = new Dashboard(this.config);
+    this.panels = {
+      joints: new JointsPanel(this), path: new PathPanel(this), teleop: new TeleopPanel(this),
+      control: new ControlPanel(this), jobs: new JobsPanel(this),
+    };
+    this.setupHeader();
+    this.setupTabs();
+    this.setupKeyboard();
+    this.setupSignin();
+    this.telemetry = new Telemetry({
+      rate: 20,
+      onFrame: (s) => this.onFrame(s),
+      onStatus: (st) => this.onConnection(st.connected),
+    });
+    this.telemetry.start();
+    this.refreshAuth();
+    this.refreshScene();
+    setInterval(() => this.refreshAuth(), 2000);
+    setInterval(() => this.refreshScene(), 1000);
+    setInterval(() => this.checkStale(), 500);
+    this.log("info", "console loaded");
+  }
+
+  setupScene() {
+    const meta = document.querySelector('meta[name="csr-viser-port"]');
+    let port = meta && /^\d+$/.test(meta.content) ? meta.content : this.config.viser_port;
+    const frame = $("#scene");
+    if (!port) {
+      frame.hidden = true;
+      $("#scene-off").hidden = false;
+      return;
+    }
+    frame.src = `${location.protocol}//${location.hostname}:${port}/`;
+    // keyboard focus inside the iframe (another origin) never reaches this page: say so
+    window.addEventListener("blur", () => setTimeout(() => {
+      $("#focus-hint").hidden = document.activeElement !== frame;
+    }, 0));
+    window.addEventListener("focus", () => { $("#focus-hint").hidden = true; });
+  }
+
+  // ---------------------------------------------------------------- telemetry
+  onFrame(s) {
+    this.prev = this.snap;
+    this.snap = s;
+    this.lastFrameAt = performance.now();
+    this.dashboard.onFrame(s);
+    this.detectAlarms(this.prev, s);
+    this.renderHeader(s);
+    for (const fn of this.frameListeners) fn(s);
+  }
+
+  onConnection(connected) {
+    if (connected !== this.connected) {
+      this.log(connected ? "good" : "bad", connected ? "telemetry connected" : "telemetry connection lost");
+    }
+    this.connected = connected;
+    this.renderConnection();
+  }
+
+  checkStale() {
+    this.renderConnection();
+  }
+
+  renderConnection() {
+    const el = $("#conn");
+    const age = performance.now() - this.lastFrameAt;
+    const stale = this.connected && age > 1500;
+    el.className = `conn ${!this.connected ? "down" : stale ? "down" : "live"}`;
+    el.querySelector(".conn-text").textContent = !this.connected ? "disconnected"
+      : stale ? `stale ${(age / 1000).toFixed(0)} s` : `live ${this.dashboard.fps.toFixed(0)} Hz`;
+    if (!this.connected || stale) {
+      const chip = $("#loop-state");
+      chip.className = "chip stale";
+      chip.textContent = "no data";
+    }
+  }
+
+  renderHeader(s) {
+    const chip = $("#loop-state");
+    const label = { running: "running", estop: "E-STOP", protective_stop: "protective stop", idle: "idle", stopped: "stopped" };
+    chip.className = `chip ${s.state}`;
+    chip.textContent = label[s.state] || s.state;
+    chip.dataset.state = s.state;
+    $("#mode-chip").textContent = `mode ${s.mode}`;
+    $("#mode-chip").dataset.mode = s.mode;
+    const faults = $("#faults");
+    const items = [...(s.trips || []), ...(s.faults || [])];
+    faults.textContent = items.length ? items.map((t) => t.message).join(" · ") : "no faults";
+    faults.title = items.length ? items.map((t) => `${t.code}: ${t.message}`).join("\n") : "no trips, no driver faults";
+    faults.classList.toggle("bad", items.length > 0);
+    $("#estop").classList.toggle("latched", s.state === "estop");
+  }
+
+  detectAlarms(prev, s) {
+    if (!prev) {
+      if (s.state !== "running") this.log("warn", `the control loop is ${s.state}`);
+      return;
+    }
+    if (prev.state !== s.state) {
+      const bad = s.state === "estop" || s.state === "protective_stop";
+      const why = (s.trips || []).map((t) => t.message).join("; ");
+      this.log(bad ? "bad" : s.state === "running" ? "good" : "warn", `loop ${prev.state} → ${s.state}${why ? ": " + why : ""}`);
+    }
+    const prevFaults = new Set((prev.faults || []).map((f) => f.code));
+    for (const f of s.faults || []) if (!prevFaults.has(f.code)) this.log("bad", `driver fault ${f.code}: ${f.message}`);
+    const prevTrips = new Set((prev.trips || []).map((t) => t.code + t.message));
+    if (prev.state === s.state) {
+      for (const t of s.trips || []) if (!prevTrips.has(t.code + t.message)) this.log("bad", `trip ${t.code}: ${t.message}`);
+    }
+    const pp = (prev.tension_problems || []).join("|"), sp = (s.tension_problems || []).join("|");
+    if (sp && sp !== pp) this.log("warn", `tensions: ${s.tension_problems.join("; ")}`);
+    if (s.state === "running") {
+      const c = this.config;
+      for (let j = 0; j < 18; j++) {
+        const a = tensionClass(prev.measured_tensions[j], c.min_tension, c.max_tension);
+        const b = tensionClass(s.measured_tensions[j], c.min_tension, c.max_tension);
+        if (a !== b && (b === "slack" || b === "overload")) {
+          this.log(b === "overload" ? "bad" : "warn", `C${j + 1} ${b} (${(s.measured_tensions[j] ?? 0).toFixed(1)} N)`);
+        }
+      }
+    }
+  }
+
+  // ---------------------------------------------------------------- log and notices
+  log(level, text) {
+    const li = h(`li.${level}`, {}, h("time", { text: fmtTime(Date.now() / 1000) }), text);
+    const log = $("#log");
+    log.prepend(li);
+    while (log.children.length > LOG_MAX) log.lastChild.remove();
+    if (level === "bad" || level === "warn") {
+      const mini = $("#alarms-mini");
+      mini.prepend(li.cloneNode(true));
+      while (mini.children.length > 6) mini.lastChild.remove();
+    }
+  }
+
+  notify(text, level = "info", seconds = 8) {
+    const n = $("#notice");
+    n.textContent = text;
+    n.className = `notice ${level}`;
+    n.hidden = false;
+    clearTimeout(this.noticeTimer);
+    this.noticeTimer = setTimeout(() => { n.hidden = true; }, seconds * 1000);
+  }
+
+  /** A command: reports errors to the operator (and the log), then rethrows. */
+  async call(method, path, body, { what } = {}) {
+    try {
+      return await request(method, path, body);
+    } catch (e) {
+      const name = what || `${method} ${path}`;
+      if (e instanceof ApiError && e.status === 401) {
+        this.notify("The operator token was refused: sign in again.", "bad");
+        this.refreshAuth();
+      } else if (e instanceof ApiError && e.status === 403) {
+        this.notify(`Not allowed: ${e.message}`, "bad");
+        this.refreshAuth();
+      } else {
+        this.notify(`${name}: ${e.message}`, "bad");
+      }
+      this.log("bad", `${name}: ${e.message}`);
+      throw e;
+    }
+  }
+
+  // ---------------------------------------------------------------- auth
+  async refreshAuth() {
+    const seq = (this.authSeq = (this.authSeq || 0) + 1);
+    const sentToken = session.token, sentLease = session.lease;
+    let who;
+    try {
+      who = await get("/api/auth/whoami");
+    } catch {
+      return;
+    }
+    if (seq !== this.authSeq) return;              // a newer answer is on its way
+    if (sentToken !== session.token || sentLease !== session.lease) return this.refreshAuth();
+    if (!who.authenticated && session.token) {
+      session.token = "";
+      session.lease = "";
+    }
+    if (who.authenticated && session.lease && !who.holds_lease) {
+      if (this.auth.holdsLease) this.log("warn", `the control lease was lost${who.lease ? " to " + who.lease.operator : ""}`);
+      session.lease = "";
+    }
+    this.auth = { authenticated: who.authenticated, holdsLease: who.holds_lease, lease: who.lease };
+    this.renderAuth();
+  }
+
+  renderAuth() {
+    const { authenticated, holdsLease, lease } = this.auth;
+    document.body.classList.toggle("readonly", !authenticated);
+    document.body.classList.toggle("has-lease", holdsLease);
+    const info = $("#lease-info");
+    info.textContent = lease ? `lease: ${lease.operator}${holdsLease ? " (you)" : ""}` : "lease: free";
+    info.title = lease ? `control lease held by ${lease.operator} since ${fmtTime(lease.since)}` : "nobody holds the control lease";
+    info.classList.toggle("mine", holdsLease);
+    $("#who").textContent = authenticated ? session.operator || "operator" : "read-only";
+    $("#take-control").hidden = !authenticated || holdsLease;
+    $("#release").hidden = !holdsLease;
+    $("#signin").textContent = authenticated ? "Account" : "Sign in";
+    $("#estop").title = authenticated
+      ? "Emergency stop: drives off at once, latched until reset (key: Esc)"
+      : "Emergency stop (needs the operator token: sign in) (key: Esc)";
+    for (const p of Object.values(this.panels)) p.onAuth?.(this.auth);
+  }
+
+  async takeLease(takeover = false) {
+    const operator = session.operator || "operator";
+    try {
+      const lease = await post("/api/auth/lease", { operator, takeover });
+      session.lease = lease.lease_id;
+      this.log("good", `control lease taken by ${operator}${takeover ? " (takeover)" : ""}`);
+      this.notify("You hold the control lease.", "good", 4);
+    } catch (e) {
+      if (e.status === 409 && !takeover) {
+        const holder = e.message.match(/held by '([^']+)'/);
+        if (confirm(`The control lease is held by ${holder ? holder[1] : "another operator"}. Take it over?`)) {
+          return this.takeLease(true);
+        }
+      } else {
+        this.notify(`Taking the lease: ${e.message}`, "bad");
+      }
+    }
+    await this.refreshAuth();
+  }
+
+  setupSignin() {
+    const dlg = $("#signin-dialog");
+    $("#signin").addEventListener("click", () => {
+      $("#signin-operator").value = session.operator;
+      $("#signin-token").value = session.token;
+      $("#signin-error").hidden = true;
+      $("#signout").hidden = !this.auth.authenticated;
+      dlg.showModal();
+    });
+    $("#signin-form").addEventListener("submit", async (ev) => {
+      if (ev.submitter && ev.submitter.value !== "ok") return;
+      ev.preventDefault();
+      session.operator = $("#signin-operator").value.trim();
+      session.token = $("#signin-token").value.trim();
+      let who;
+      try {
+        who = await get("/api/auth/whoami");
+      } catch (e) {
+        who = { authenticated: false };
+      }
+      if (!who.authenticated) {
+        session.token = "";
+        const err = $("#signin-error");
+        err.textContent = "That token is not the operator token.";
+        err.hidden = false;
+        return;
+      }
+      dlg.close();
+      this.log("good", `signed in as ${session.operator}`);
+      if ($("#signin-take").checked) await this.takeLease(false);
+      else await this.refreshAuth();
+    });
+    $("#signout").addEventListener("click", async () => {
+      if (this.auth.holdsLease) {
+        try { await del("/api/auth/lease"); } catch { /* lapsed already */ }
+      }
+      session.token = "";
+      session.lease = "";
+      dlg.close();
+      this.log("info", "signed out");
+      await this.refreshAuth();
+    });
+    $("#take-control").addEventListener("click", () => this.takeLease(false));
+    $("#release").addEventListener("click", async () => {
+      try { await del("/api/auth/lease"); } catch { /* already gone */ }
+      session.lease = "";
+      this.log("info", "control lease released");
+      await this.refreshAuth();
+    });
+  }
+
+  // ---------------------------------------------------------------- header buttons
+  setupHeader() {
+    $("#estop").addEventListener("click", () => this.estop());
+    $("#reset").addEventListener("click", async () => {
+      try {
+        await this.call("POST", "/api/commands/reset", undefined, { what: "reset" });
+        this.log("info", "reset requested");
+      } catch { /* reported */ }
+    });
+    $("#alarms-more").addEventListener("click", () => this.showTab("log"));
+    $("#log-clear").addEventListener("click", () => $("#log").replaceChildren());
+  }
+
+  async estop() {
+    if (!session.token) {
+      this.notify("The e-stop needs the operator token: sign in (or press the hardware e-stop).", "bad", 12);
+      this.log("bad", "e-stop pressed without the operator token: refused");
+      return;
+    }
+    this.panels.teleop.releaseAll();
+    try {
+      await request("POST", "/api/commands/estop", { reason: `e-stop pressed in the console by ${session.operator || "operator"}` });
+      this.log("bad", "E-STOP pressed");
+      this.notify("E-stop latched: drives off. Reset when it is safe.", "bad", 10);
+    } catch (e) {
+      this.notify(`E-STOP FAILED: ${e.message}`, "bad", 30);
+      this.log("bad", `e-stop failed: ${e.message}`);
+    }
+  }
+
+  // ---------------------------------------------------------------- tabs and keyboard
+  setupTabs() {
+    for (const b of $$(".tabs button")) b.addEventListener("click", () => this.showTab(b.dataset.tab));
+  }
+
+  showTab(name) {
+    this.tab = name;
+    for (const b of $$(".tabs button")) b.setAttribute("aria-selected", String(b.dataset.tab === name));
+    for (const p of $$(".panel")) p.hidden = p.id !== `panel-${name}`;
+    for (const [k, p] of Object.entries(this.panels)) p.onVisible?.(k === name);
+  }
+
+  setupKeyboard() {
+    window.addEventListener("keydown", (ev) => {
+      if (ev.key === "Escape") {
+        ev.preventDefault();
+        this.estop();
+        return;
+      }
+      if (ev.altKey && /^[1-6]$/.test(ev.key)) {
+        ev.preventDefault();
+        this.showTab(["joints", "path", "teleop", "control", "jobs", "log"][Number(ev.key) - 1]);
+        return;
+      }
+      const inField = ev.target instanceof HTMLElement && ev.target.closest("input, select, textarea, dialog");
+      if (inField) return;
+      if (ev.key === "?") {
+        this.showTab("log");
+        return;
+      }
+      this.panels.teleop.onKey(ev, true);
+    }, true);
+    window.addEventListener("keyup", (ev) => this.panels.teleop.onKey(ev, false), true);
+    window.addEventListener("blur", () => this.panels.teleop.releaseAll());
+  }
+
+  // ---------------------------------------------------------------- shared scene state
+  async refreshScene() {
+    let s;
+    try {
+      s = await get("/api/console/scene");
+    } catch {
+      return;
+    }
+    this.setScene(s);
+  }
+
+  setScene(s) {
+    const changed = s.version !== this.scene.version || s.mode !== this.scene.mode;
+    this.scene = s;
+    if (changed) for (const fn of this.sceneListeners) fn(s);
+  }
+}
+
+async function main() {
+  let config;
+  for (let attempt = 0; ; attempt++) {
+    try {
+      config = await get("/api/console/config");
+      break;
+    } catch (e) {
+      $("#faults").textContent = `waiting for the service: ${e.message}`;
+      await new Promise((r) => setTimeout(r, Math.min(500 * (attempt + 1), 3000)));
+    }
+  }
+  const app = new App(config);
+  window.csrConsole = app;          // for the browser tests and the curious
+  app.start();
+}
+
+main();

@@ -1,0 +1,171 @@
+// Jobs (moves, paths, experiments): progress, cancel, results (an experiment's tables and plots);
+// recordings to download.
+import { get } from "./api.js";
+import { $, fmt, fmtBytes, fmtTime, h } from "./util.js";
+
+const MODE_COLOURS = { open: "#d62728", single: "#ff7f0e", dual: "#1f77b4" };
+const ANGLES = ["α1", "β1", "α2", "β2", "α3", "β3", "α4", "β4", "α5", "β5", "α6", "β6"];
+
+export class JobsPanel {
+  constructor(app) {
+    this.app = app;
+    this.visible = false;
+    this.open = new Set();
+    this.rendered = new Map();        // job id -> signature of what is drawn
+    $("#exp-run").addEventListener("click", () => this.runExperiment());
+    this.poll();
+    setInterval(() => this.poll(), 1000);
+    setInterval(() => { if (this.visible) this.pollRecordings(); }, 4000);
+  }
+
+  onVisible(visible) {
+    this.visible = visible;
+    if (visible) {
+      this.poll(true);
+      this.pollRecordings();
+    }
+  }
+
+  async poll(force = false) {
+    if (!this.visible && !force) return;
+    let jobs;
+    try {
+      jobs = (await get("/api/jobs?limit=15")).jobs;
+    } catch {
+      return;
+    }
+    const list = $("#job-list");
+    const ids = jobs.map((j) => j.id);
+    for (const el of Array.from(list.children)) if (!ids.includes(el.dataset.id)) el.remove();
+    jobs.forEach((job, i) => {
+      const sig = `${job.state}|${job.progress.toFixed(2)}|${job.message}|${this.open.has(job.id)}`;
+      let el = list.querySelector(`[data-id="${job.id}"]`);
+      if (el && this.rendered.get(job.id) === sig) return;
+      const fresh = this.renderJob(job);
+      if (el) el.replaceWith(fresh);
+      else list.insertBefore(fresh, list.children[i] || null);
+      this.rendered.set(job.id, sig);
+    });
+    if (!jobs.length) list.replaceChildren(h("li.hint", { text: "No jobs yet." }));
+  }
+
+  renderJob(job) {
+    const active = job.state === "queued" || job.state === "running";
+    const kind = job.kind === "tip_path" ? `tip path (${job.params.action})` : job.kind === "move_to" ? "move to" : `experiment ${job.params.protocol || ""}`;
+    const head = h("div.job-head", {},
+      h("span.job-kind", { text: kind, title: kind }), h(`span.chip.${job.state}`, { text: job.state }),
+      active ? h("button.btn", { "data-needs": "lease", text: "Cancel", onclick: () => this.cancel(job.id) }) : null,
+      !active ? h("button.btn", { text: this.open.has(job.id) ? "Hide" : "Result", onclick: () => this.toggle(job) }) : null);
+    const li = h("li.job", { dataset: { id: job.id, state: job.state } }, head);
+    if (active) li.append(h("div.progress", {}, h("div", { style: `width:${(100 * job.progress).toFixed(0)}%` })));
+    const msg = job.error || job.message;
+    li.append(h(`div.job-msg${job.error ? ".bad" : ""}`, {},
+      h("span.job-id", { text: `${job.id} · ${fmtTime(job.created)}`, title: `by ${job.operator || "?"}` }), msg || ""));
+    if (this.open.has(job.id)) li.append(this.renderResult(job));
+    return li;
+  }
+
+  toggle(job) {
+    if (this.open.has(job.id)) this.open.delete(job.id);
+    else this.open.add(job.id);
+    this.rendered.delete(job.id);
+    this.poll(true);
+  }
+
+  async cancel(id) {
+    try {
+      await this.app.call("POST", `/api/jobs/${id}/cancel`, undefined, { what: "cancel job" });
+      this.app.log("info", `job ${id} cancel requested`);
+    } catch { /* reported */ }
+    this.poll(true);
+  }
+
+  renderResult(job) {
+    const box = h("div.job-result");
+    const r = job.result;
+    if (!r) {
+      box.append(h("div.hint", { text: job.error ? "No result: the job failed." : "No result." }));
+      return box;
+    }
+    if (job.kind === "move_to") {
+      box.append(h("dl.stats.wide", {},
+        h("dt", { text: "duration" }), h("dd", { text: `${fmt(r.duration, 1)} s` }),
+        h("dt", { text: "max angle error" }), h("dd", { text: `${fmt(r.max_angle_error_deg, 3)} deg` })));
+    } else if (job.kind === "tip_path") {
+      box.append(h("dl.stats.wide", {},
+        h("dt", { text: "duration" }), h("dd", { text: `${fmt(r.duration, 1)} s` }),
+        h("dt", { text: "feasible" }), h("dd", { text: r.report && r.report.feasible ? "yes" : "no" }),
+        r.max_angle_error_deg !== undefined ? [h("dt", { text: "arrival error" }), h("dd", { text: `${fmt(r.max_angle_error_deg, 3)} deg` })] : []),
+        r.report && r.report.summary ? h("pre", { text: r.report.summary }) : null);
+    } else if (job.kind === "experiment") {
+      if (r.results && r.results.protocols) {
+        for (const [protocol, data] of Object.entries(r.results.protocols)) box.append(this.experimentPlot(protocol, data));
+      }
+      box.append(h("pre", { text: r.report || "" }));
+    } else {
+      box.append(h("pre", { text: JSON.stringify(r, null, 1).slice(0, 4000) }));
+    }
+    if (job.recording) {
+      box.append(h("div", {}, "recording: ", h("a", { href: `/api/recordings/${encodeURIComponent(job.recording)}`, download: job.recording, text: job.recording })));
+    }
+    return box;
+  }
+
+  /** Per joint angle and mode: the largest steady |feedback - reference| (deg), or the ISE. */
+  experimentPlot(protocol, data) {
+    const series = {};
+    let label;
+    if (data.ise) {
+      label = `${protocol}: ISE per angle (deg² s)`;
+      for (const [mode, v] of Object.entries(data.ise)) series[mode] = v.flat();
+    } else {
+      label = `${protocol}: max steady |error| per angle (deg)`;
+      for (const c of data.cases || []) {
+        for (const [mode, fb] of Object.entries(c.feedback_deg)) {
+          const err = fb.flat().map((v, k) => (v === null ? null : Math.abs(v - c.reference_deg.flat()[k])));
+          series[mode] = (series[mode] || err.map(() => 0)).map((x, k) => Math.max(x, err[k] ?? 0));
+        }
+      }
+    }
+    const div = h("div.exp-plot", {}, h("div.hint", { text: label }));
+    const modes = Object.keys(series);
+    if (!modes.length) return div;
+    const x = ANGLES.map((_, k) => k + 1);
+    const plotEl = h("div");
+    div.append(plotEl);
+    requestAnimationFrame(() => {
+      const width = Math.max(240, plotEl.getBoundingClientRect().width || 300);
+      new uPlot({
+        width, height: 150, legend: { show: true }, cursor: { drag: { x: false, y: false } },
+        scales: { x: { time: false, range: [0.5, 12.5] } },
+        axes: [{ values: (u, vals) => vals.map((v) => ANGLES[Math.round(v) - 1] || ""), incrs: [1], size: 20, font: "10px system-ui" },
+               { size: 40, font: "10px system-ui" }],
+        series: [{ label: "angle" }, ...modes.map((m) => ({ label: m, stroke: MODE_COLOURS[m] || "#333", width: 1.5,
+                                                         points: { show: true, size: 5 } }))],
+      }, [x, ...modes.map((m) => series[m])], plotEl);
+    });
+    return div;
+  }
+
+  async runExperiment() {
+    const body = { protocol: $("#exp-protocol").value, mode: $("#exp-mode").value, seed: Number($("#exp-seed").value) || 0 };
+    try {
+      const job = await this.app.call("POST", "/api/jobs/experiment", body, { what: "experiment" });
+      this.app.log("info", `experiment ${body.protocol} (${body.mode}) submitted as job ${job.id}`);
+      this.poll(true);
+    } catch { /* reported */ }
+  }
+
+  async pollRecordings() {
+    let recs;
+    try {
+      recs = (await get("/api/recordings")).recordings;
+    } catch {
+      return;
+    }
+    $("#recordings").replaceChildren(...recs.slice(0, 30).map((r) => h("li", {},
+      h("a", { href: `/api/recordings/${encodeURIComponent(r.name)}`, download: r.name, text: r.name, title: r.name }),
+      h("span.meta", { text: `${fmtBytes(r.size)} · ${fmtTime(r.modified)}${r.active ? " · recording" : ""}` }))));
+    if (!recs.length) $("#recordings").append(h("li.hint", { text: "No recordings yet." }));
+  }
+}

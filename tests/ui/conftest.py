@@ -1,0 +1,78 @@
+"""Fixtures of the browser tests: a real ``csr serve`` with the 3D scene, and headless Chromium.
+
+The server is the one of the backend tests (``tests/backend/serverproc.py``: the simulated robot
+in real time, a temporary data directory), here with the viser scene on a free port and a
+known operator token. The browser is Debian's Chromium driven by Playwright's sync API (never
+``playwright install``: it downloads a browser). ``scripts/test`` installs Chromium when it is
+missing and runs as root; without it these tests are skipped, saying why.
+
+Screenshots go to ``artifacts/ui/`` (gitignored): look at them.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "backend"))
+from serverproc import ServerProcess, free_port  # noqa: E402
+from uihelpers import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, TOKEN, skip_reason, open_console  # noqa: E402
+
+
+# The console is under test here, not the control: the ideal simulated robot in open loop moves
+# where it is told without protective stops, also while Chromium's software WebGL loads both cores.
+SERVER_ENV = {"CSR_TOKEN": TOKEN, "CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open"}
+
+
+@pytest.fixture(scope="session")
+def artifacts() -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    return ARTIFACTS
+
+
+@pytest.fixture(scope="session")
+def console_server(tmp_path_factory):
+    """``csr serve`` with the 3D scene; its ``viser_port`` is the port viser really took."""
+    srv = ServerProcess(tmp_path_factory.mktemp("ui") / "var", "--viser-port", str(free_port()), env=SERVER_ENV)
+    import httpx
+
+    srv.viser_port = httpx.get(srv.url + "/api/health", timeout=5).json()["viser_port"]
+    yield srv
+    code = srv.stop()
+    assert code in (0, -15) and "stopped cleanly" in srv.log(), f"unclean shutdown ({code}):\n{srv.log()}"
+    assert "Traceback" not in srv.log(), srv.log()
+
+
+@pytest.fixture(scope="session")
+def browser(console_server, tmp_path_factory):
+    reason = skip_reason()
+    if reason:
+        pytest.skip(reason)
+    from playwright.sync_api import sync_playwright
+
+    # Chromium renders WebGL in software here and would take both cores from the control loop
+    # (whose late ticks then disturb the simulated robot): it runs at a lower priority.
+    launcher = tmp_path_factory.mktemp("chromium") / "chromium"
+    launcher.write_text(f'#!/bin/sh\nexec nice -n 15 {CHROMIUM} "$@"\n')
+    launcher.chmod(0o755)
+
+    # The console and its 3D scene differ only in port: one site, which Chromium runs in one
+    # renderer, where the scene's software WebGL stalls the console's page for seconds at a time.
+    # Its own process keeps the console responsive (a real GPU makes this moot).
+    isolate = f"--isolate-origins=http://127.0.0.1:{console_server.viser_port}"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(launcher), args=[*CHROMIUM_ARGS, isolate])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def console(browser, console_server):
+    """A signed-in console page at 1280x800 (closed after the test; page errors fail it)."""
+    page = open_console(browser, console_server)
+    yield page
+    errors = list(page.errors)
+    page.context.close()
+    assert not errors, f"errors in the page: {errors}"

@@ -1,0 +1,380 @@
+"""The operator console in a real browser (headless Chromium) against a real ``csr serve``.
+
+Loads the console and sees the 3D scene rendered (a non-blank canvas with the robot in it),
+signs in, moves joint sliders and sees the simulated robot arrive, presses the e-stop mid-move
+and sees it stop, plans and runs a short tip path, sees the tensions update live, drives the
+tip with held keys and sees the deadman hold it, and checks the layout at 1280x800 and on a
+tablet-sized screen (nothing overlapping, cut off or scrolling sideways). Screenshots of the
+main views are saved in ``artifacts/ui/``.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+import warnings
+
+import httpx
+import numpy as np
+import pytest
+
+from uihelpers import OPERATOR, TOKEN, open_console
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+# ============================================================================ helpers
+def snapshot(server) -> dict:
+    return httpx.get(server.url + "/api/state", timeout=5).json()["snapshot"]
+
+
+def measured_deg(server) -> np.ndarray:
+    return np.degrees(np.array(snapshot(server)["measured_angles"], dtype=float))
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
+
+
+def operator_headers(server) -> dict:
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    lease = httpx.post(server.url + "/api/auth/lease", json={"operator": "ui-helper", "takeover": True},
+                       headers=auth, timeout=5).json()
+    return {**auth, "X-CSR-Lease": lease["lease_id"]}
+
+
+def ensure_running_at_home(server) -> None:
+    """Reset a stopped loop and bring the arm straight (through the API, before a test starts).
+
+    A protective stop on the way is reset and the move tried again (at most twice), with a
+    warning: on this 2-core machine the simulated robot, paced to the wall clock, sometimes
+    trips (a cable reads slack) while Chromium renders WebGL in software on both cores.
+    """
+    headers = operator_headers(server)
+    with httpx.Client(base_url=server.url, headers=headers, timeout=10) as c:
+        for attempt in range(3):
+            s = snapshot(server)
+            if s["state"] != "running":
+                if attempt or s["trips"]:
+                    warnings.warn(f"protective stop before a test, reset: {s['trips']}")
+                c.post("/api/commands/reset")
+                wait_for(lambda: snapshot(server)["state"] == "running", 10, "the loop to run again")
+            r = c.post("/api/commands/joint-target", json={"angles": [[0.0, 0.0]] * 6})
+            assert r.status_code == 200, f"the move home was refused: {r.text}"
+            seen = {}
+
+            def straight():
+                s = snapshot(server)
+                seen.update(state=s["state"], done=s["reference_done"], trips=s["trips"],
+                            measured=np.degrees(s["measured_angles"]).round(2).tolist())
+                return s["state"] != "running" or (
+                    s["reference_done"] and np.abs(np.degrees(s["measured_angles"])).max() < 0.5)
+            try:
+                wait_for(straight, 20, "the arm to straighten")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}: {seen}") from None
+            if seen["state"] == "running":
+                break
+        else:
+            raise AssertionError(f"the arm could not be brought home: {seen}")
+        c.delete("/api/auth/lease")
+
+
+def tip_of(snap: dict) -> np.ndarray:
+    """World-frame tip (3,) m of the commanded pose of a snapshot."""
+    from model.kinematics import pose_from_angles
+    from model.params import RobotParams
+
+    tip = pose_from_angles(np.array(snap["desired_angles"]), RobotParams()).joint_centers[-1]
+    return tip + np.array([snap["table_desired"], 0.0, 0.0])
+
+
+def take_control(page) -> None:
+    """Take the control lease through the header button (taking it over if someone holds it)."""
+    page.once("dialog", lambda d: d.accept())
+    page.wait_for_selector("#take-control:visible", timeout=10_000)
+    page.click("#take-control")
+    page.wait_for_function("document.body.classList.contains('has-lease')", timeout=10_000)
+
+
+def shot(page, artifacts, name: str) -> None:
+    page.screenshot(path=str(artifacts / f"{name}.png"))
+
+
+def set_joint(page, name: str, value_deg: float) -> None:
+    page.fill(f"#j-{name}-num", f"{value_deg:g}")
+
+
+def set_all_joints(page, **values_deg: float) -> np.ndarray:
+    """Every target in the joints panel (``a2=8`` is alpha_2 = 8 deg; the rest 0); the (6, 2) targets."""
+    target = np.zeros((6, 2))
+    for i in range(6):
+        for k, n in enumerate("ab"):
+            value = values_deg.get(f"{n}{i + 1}", 0.0)
+            target[i, k] = value
+            set_joint(page, f"{n}{i + 1}", value)
+    return target
+
+
+# ============================================================================ tests
+def test_console_loads_and_the_3d_scene_renders(console, console_server, artifacts):
+    from PIL import Image
+
+    page = console
+    assert page.locator("#loop-state").inner_text().lower() == "running"
+    assert page.locator("#tension-bars .tbar[data-cable]").count() == 18
+    iframe_src = page.get_attribute("#scene", "src")
+    assert iframe_src.endswith(f":{console_server.viser_port}/"), iframe_src
+    canvas = page.frame_locator("#scene").locator("canvas").first
+    time.sleep(2.0)                                    # a few frames at SwiftShader's ~10 fps
+    image = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(int)
+    Image.fromarray(image.astype(np.uint8)).save(artifacts / "scene-canvas.png")
+    shot(page, artifacts, "console-1280x800")
+    assert image.std() > 8.0, "the 3D canvas is blank"
+    assert len(np.unique(image.reshape(-1, 3) // 8, axis=0)) > 40, "the 3D canvas shows almost nothing"
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    robot = (b > 120) & (b > r + 50) & (b > g + 20)    # the blue links of the measured robot
+    assert robot.sum() > 300, f"no robot in the scene ({robot.sum()} blue pixels)"
+
+
+def test_sign_in_takes_the_lease(browser, console_server, artifacts):
+    page = open_console(browser, console_server, signed_in=False)
+    try:
+        assert "readonly" in page.get_attribute("body", "class")
+        assert page.locator("#apply-joints").is_visible()
+        page.click("#signin")
+        page.fill("#signin-operator", OPERATOR)
+        page.fill("#signin-token", "not-the-token")
+        page.click("#signin-ok")
+        page.wait_for_selector("#signin-error:visible")
+        assert "not the operator token" in page.inner_text("#signin-error")
+        page.fill("#signin-token", TOKEN)
+        shot(page, artifacts, "sign-in")
+        page.once("dialog", lambda d: d.accept())          # take over if another test holds the lease
+        page.click("#signin-ok")
+        page.wait_for_function("document.body.classList.contains('has-lease')", timeout=10_000)
+        assert f"{OPERATOR} (you)" in page.inner_text("#lease-info")
+        holder = httpx.get(console_server.url + "/api/auth/lease", timeout=5).json()["holder"]
+        assert holder["operator"] == OPERATOR
+    finally:
+        page.context.close()
+
+
+def test_joint_sliders_move_the_robot(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
+    take_control(page)
+    target = set_all_joints(page, a2=8, b4=-6)
+    page.locator("#j-a5").fill("5")                  # the slider itself
+    target[4, 0] = 5
+    assert page.input_value("#j-a5-num") == "5"
+    set_joint(page, "a6", 40)                        # outside the limits: refused in the page
+    assert page.locator("#apply-joints").is_disabled()
+    assert "α6 must be within" in page.inner_text("#joint-error")
+    set_joint(page, "a6", 0)
+    page.click("#apply-joints")
+
+    seen = {}
+
+    def arrived():
+        s = snapshot(console_server)
+        seen.update(state=s["state"], done=s["reference_done"], trips=s["trips"],
+                    measured=np.degrees(s["measured_angles"]).round(2).tolist(),
+                    desired=np.degrees(s["desired_angles"]).round(2).tolist())
+        return np.abs(np.degrees(s["measured_angles"]) - target).max() < 0.5 and s["reference_done"]
+    try:
+        wait_for(arrived, 20, "the robot to reach the slider targets")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {seen}; page log: {page.inner_text('#log')}") from None
+    page.wait_for_function("Math.abs(parseFloat(document.querySelector('#j-a2-meas').textContent) - 8) < 0.5",
+                           timeout=5_000)
+    shot(page, artifacts, "joints-after-move")
+
+
+def test_estop_mid_move_stops_the_robot(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
+    take_control(page)
+    set_all_joints(page, a1=30, b1=-30)                   # a move of about 2 s
+    page.click("#apply-joints")
+    wait_for(lambda: measured_deg(console_server)[0, 0] > 1.0, 10, "the move to start")
+    page.click("#estop")
+    wait_for(lambda: snapshot(console_server)["state"] == "estop", 3, "the e-stop")
+    page.wait_for_function("document.querySelector('#loop-state').dataset.state === 'estop'", timeout=5_000)
+    stopped_at = measured_deg(console_server)[0, 0]
+    assert stopped_at < 28.0, f"the e-stop came after the move had ended (alpha_1 at {stopped_at:.1f} deg)"
+    samples = []
+    for _ in range(8):
+        time.sleep(0.15)
+        samples.append(measured_deg(console_server)[0, 0])
+    assert max(samples) - min(samples) < 0.2, f"the robot kept moving after the e-stop: {samples}"
+    assert abs(np.mean(samples) - stopped_at) < 0.5
+    shot(page, artifacts, "estop-latched")
+    # Esc is the e-stop too, and Reset clears it
+    page.click("#reset")
+    wait_for(lambda: snapshot(console_server)["state"] == "running", 10, "the reset")
+    page.locator(".panel-head").first.click()
+    page.keyboard.press("Escape")
+    wait_for(lambda: snapshot(console_server)["state"] == "estop", 2, "the e-stop by the Esc key")
+    page.click("#reset")
+    wait_for(lambda: snapshot(console_server)["state"] == "running", 10, "the second reset")
+
+
+def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
+    take_control(page)
+    page.click(".tabs button[data-tab=path]")
+    page.click("#wp-clear")
+    page.wait_for_function("window.csrConsole.scene.waypoints.length === 0")
+    page.click("#wp-add")
+    page.wait_for_function("window.csrConsole.scene.waypoints.length === 1")
+    page.click("#wp-add")
+    page.wait_for_function("window.csrConsole.scene.waypoints.length === 2")
+    page.wait_for_selector("#wp-rows tr[data-index='1']")
+    y = page.locator("#wp-rows tr[data-index='1'] input").nth(1)     # W2's y, mm
+    y.fill("15")
+    y.dispatch_event("change")
+    page.wait_for_function("Math.abs(window.csrConsole.scene.waypoints[1][1] - 0.015) < 1e-9")
+    start = snapshot(console_server)
+    page.click("#plan")
+    page.wait_for_function("document.querySelector('#plan-report').dataset.state === 'succeeded'", timeout=60_000)
+    report = page.inner_text("#plan-report")
+    assert "Plan ready" in report and "feasible\nyes" in report.replace("\t", "\n"), report
+    page.click("#preview-play")
+    time.sleep(2.0)                                        # the scene draws the plan and animates it
+    shot(page, artifacts, "path-planned")
+    page.click("#execute")
+    page.wait_for_function("document.querySelector('#plan-report').dataset.state === 'succeeded'"
+                           " && document.querySelector('#plan-report').textContent.includes('executed')",
+                           timeout=90_000)
+    jobs = httpx.get(console_server.url + "/api/jobs?kind=tip_path&limit=1", timeout=5).json()["jobs"]
+    assert jobs[0]["state"] == "succeeded" and jobs[0]["params"]["action"] == "execute"
+    assert jobs[0]["result"]["max_angle_error_deg"] < 1.0
+    end = snapshot(console_server)
+    assert end["table_desired"] > start["table_desired"] + 0.03, "the sliding table did not feed the path"
+    shot(page, artifacts, "path-executed")
+
+
+def test_tensions_update_live(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
+
+    def read():
+        return page.evaluate("""() => ({
+            tick: Number(document.querySelector('#tension-stamp').dataset.tick),
+            values: Array.from(document.querySelectorAll('#tension-bars .tbar[data-cable]'),
+                               (el) => el.dataset.value)})""")
+    page.wait_for_function("document.querySelector('#tension-stamp').dataset.tick", timeout=10_000)
+    first = read()
+    time.sleep(1.0)
+    second = read()
+    assert second["tick"] > first["tick"], "the tension bars' timestamp did not advance"
+    values = [float(v) for v in second["values"]]
+    assert len(values) == 18 and all(math.isfinite(v) and v >= 0 for v in values)
+    assert min(values) > 0.5, f"a slack cable on the resting robot: {values}"
+    # bend joint 1: the tensions of its cables change on the bars while it moves
+    headers = operator_headers(console_server)
+    r = httpx.post(console_server.url + "/api/commands/joint-target", headers=headers, timeout=5,
+                   json={"angles_deg": [[12.0, 0.0]] + [[0.0, 0.0]] * 5})
+    assert r.status_code == 200, r.text
+    wait_for(lambda: read()["values"] != second["values"], 5, "the tension bars to change")
+    wait_for(lambda: snapshot(console_server)["reference_done"], 10, "the move to end")
+    shot(page, artifacts, "tensions-bent")
+
+
+def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
+    take_control(page)
+    page.click(".tabs button[data-tab=teleop]")
+    page.check("#teleop-keys")
+    page.locator("#panel-teleop .panel-head").first.click()      # focus on the page, not in a field
+    start = tip_of(snapshot(console_server))
+    page.keyboard.down("ArrowUp")                         # +z at 10 mm/s, held
+    statuses = []
+    for _ in range(12):
+        time.sleep(0.1)
+        statuses.append(httpx.get(console_server.url + "/api/console/teleop", timeout=5).json())
+    assert any(st["active"] and st["source"] == "keyboard" for st in statuses), statuses[-1]
+    page.keyboard.up("ArrowUp")
+    wait_for(lambda: not httpx.get(console_server.url + "/api/console/teleop", timeout=5).json()["active"], 1.0,
+             "the teleoperation session to end on key up")
+    rise = tip_of(snapshot(console_server)) - start
+    assert rise[2] > 0.004 and np.abs(rise[:2]).max() < 0.003, f"the tip did not follow the key up: {rise} m"
+    a = snapshot(console_server)["desired_angles"]
+    time.sleep(0.4)
+    b = snapshot(console_server)["desired_angles"]
+    assert np.allclose(a, b), "the reference still moves after the key was let go"
+    shot(page, artifacts, "teleop")
+
+
+def test_teleop_deadman_without_updates(console_server):
+    """No browser: one teleoperation step, then silence: the server holds within the timeout."""
+    ensure_running_at_home(console_server)
+    headers = operator_headers(console_server)
+    with httpx.Client(base_url=console_server.url, headers=headers, timeout=10) as c:
+        timeout = c.get("/api/console/config").json()["teleop_timeout_s"]
+        r = c.post("/api/console/teleop", json={"delta": [0.0, 0.0, 0.004]})
+        assert r.status_code == 200 and r.json()["active"], r.text
+        time.sleep(timeout + 0.25)
+        status = c.get("/api/console/teleop").json()
+        assert not status["active"] and status["last_end"]["reason"].startswith("deadman"), status
+        a = snapshot(console_server)["desired_angles"]
+        time.sleep(0.3)
+        assert np.allclose(a, snapshot(console_server)["desired_angles"]), "the robot did not hold"
+        far = c.post("/api/console/teleop", json={"position": [5.0, 0.0, 0.0]})
+        assert far.status_code == 422 and "reach" in far.text
+        c.delete("/api/auth/lease")
+
+
+@pytest.mark.parametrize("width,height", [(1280, 800), (1024, 768)])
+def test_layout_fits_without_overlap(browser, console_server, artifacts, width, height):
+    page = open_console(browser, console_server, width=width, height=height)
+    try:
+        time.sleep(1.5)
+        boxes = page.evaluate("""() => Object.fromEntries(
+            ['.topbar', '#estop', '.scene-area', '.dash', '.side', '.tensions-card', '.angles-card', '.stats-card',
+             '.tabs'].map((s) => { const r = document.querySelector(s).getBoundingClientRect();
+                                  return [s, [r.left, r.top, r.right, r.bottom]]; }))""")
+        for name, (left, top, right, bottom) in boxes.items():
+            assert left >= -0.5 and top >= -0.5 and right <= width + 0.5 and bottom <= height + 0.5, \
+                f"{name} is cut off at {width}x{height}: {boxes[name]}"
+            assert right - left > 40 and bottom - top > 20, f"{name} is squashed at {width}x{height}"
+        def overlap(a, b):
+            return min(a[2], b[2]) - max(a[0], b[0]) > 0.5 and min(a[3], b[3]) - max(a[1], b[1]) > 0.5
+        regions = ['.topbar', '.scene-area', '.dash', '.side']
+        for i, a in enumerate(regions):
+            for b in regions[i + 1:]:
+                assert not overlap(boxes[a], boxes[b]), f"{a} overlaps {b} at {width}x{height}"
+        cards = ['.tensions-card', '.angles-card', '.stats-card']
+        for i, a in enumerate(cards):
+            for b in cards[i + 1:]:
+                assert not overlap(boxes[a], boxes[b]), f"{a} overlaps {b} at {width}x{height}"
+        assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth + 1"), "sideways scrolling"
+        estop = boxes['#estop']
+        assert estop[2] - estop[0] >= 90 and estop[3] - estop[1] >= 36, "the e-stop is too small"
+        # every tension row is readable and its value is not clipped
+        rows = page.evaluate("""() => Array.from(document.querySelectorAll('#tension-bars .tbar[data-cable]'), (el) => {
+            const v = el.querySelector('.val'); return [el.getBoundingClientRect().height, v.scrollWidth - v.clientWidth]; })""")
+        assert all(h >= 7 and clip <= 0 for h, clip in rows), rows
+        tops = page.evaluate("""() => Array.from(document.querySelectorAll('#tension-bars .tbar[data-cable] .name'),
+            (el) => { const r = el.getBoundingClientRect(); return [r.top, r.bottom]; })""")
+        assert all(b[0] >= a[1] - 0.5 for a, b in zip(tops, tops[1:])), f"tension labels overlap: {tops}"
+        shot(page, artifacts, f"layout-{width}x{height}")
+        for tab in ("path", "teleop", "control", "jobs"):
+            page.click(f".tabs button[data-tab={tab}]")
+            clipped = page.evaluate("""(tab) => { const p = document.querySelector('#panel-' + tab);
+                return p.scrollWidth - p.clientWidth; }""", tab)
+            assert clipped <= 1, f"the {tab} panel is cut off sideways at {width}x{height}"
+            shot(page, artifacts, f"panel-{tab}-{width}x{height}")
+    finally:
+        page.context.close()

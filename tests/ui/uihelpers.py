@@ -1,0 +1,66 @@
+"""Helpers of the browser tests (the fixtures are in conftest.py): constants and opening the console."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+ARTIFACTS = REPO / "artifacts" / "ui"
+CHROMIUM = os.environ.get("CSR_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+TOKEN = "ui-test-token"
+OPERATOR = "ui-tester"
+
+
+def skip_reason() -> str | None:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "Playwright for Python is not installed (pip install -e '.[test]')"
+    if not (Path(CHROMIUM).is_file() or shutil.which(CHROMIUM)):
+        how = "scripts/test installs it when run as root" if os.geteuid() != 0 else "apt-get install chromium"
+        return f"Chromium is not installed at {CHROMIUM} ({how})"
+    return None
+
+
+def open_console(browser, server, *, width: int = 1280, height: int = 800, signed_in: bool = True):
+    """A fresh page on the console; signed in (token and operator in the session) unless told."""
+    context = browser.new_context(viewport={"width": width, "height": height})
+    if signed_in:
+        context.add_init_script(f"sessionStorage.setItem('csr.token', {TOKEN!r});"
+                                f"localStorage.setItem('csr.operator', {OPERATOR!r});")
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.errors = errors
+    page.goto(server.url + "/")
+    page.wait_for_function("window.csrConsole && window.csrConsole.snap !== null", timeout=20_000)
+    scene = page.frame_locator("#scene")
+    scene.locator("canvas").first.wait_for(state="visible", timeout=20_000)
+    settle(page)
+    # viser's "software WebGL" toast (SwiftShader here) would cover the scene in the screenshots
+    close = scene.locator(".mantine-Notification-closeButton")
+    if close.count():
+        close.first.click()
+        page.locator(".tabs").click(position={"x": 1, "y": 1})   # the keyboard back to the console
+    return page
+
+
+_FRAME_TIME = """new Promise((resolve) => { const t0 = performance.now();
+    requestAnimationFrame(() => requestAnimationFrame(() => resolve(performance.now() - t0))); })"""
+
+
+def settle(page, timeout: float = 20.0) -> None:
+    """Wait until the page answers promptly: the 3D scene's first frames (shaders compiled in
+    software WebGL) block the page for seconds, and a click then lands seconds late."""
+    deadline = time.monotonic() + timeout
+    quick = 0
+    while time.monotonic() < deadline and quick < 3:
+        t0 = time.monotonic()
+        frames = page.evaluate(_FRAME_TIME)
+        quick = quick + 1 if frames < 150 and time.monotonic() - t0 < 0.3 else 0
+        time.sleep(0.1)
