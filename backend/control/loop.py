@@ -457,8 +457,12 @@ class ControlLoop:
                                           check_tension=self._slack_armed)
             if trips:
                 self._trip_now(trips)
-        # actuate
+        # actuate: the command never moves a cable faster than max_cable_speed per period, so a
+        # late tick (a stall of the process) cannot step the motors towards a reference that ran on
         if self._state is LoopState.RUNNING:
+            if self._last_command is not None:
+                step = self.config.max_cable_speed * self.period * 1.5
+                command = self._last_command + np.clip(command - self._last_command, -step, step)
             self._write(command, ref.table)
             self._last_command = command
         elif self._state is LoopState.PROTECTIVE_STOP and self._hold_command is not None and not faults:
