@@ -98,7 +98,9 @@ def _mount_console(app: FastAPI) -> None:
             def console_page(request: Request) -> HTMLResponse:
                 runtime = request.app.state.runtime
                 port = runtime.scene.port if runtime is not None and runtime.scene is not None else ""
-                html = page.read_text().replace("__VISER_PORT__", str(port))
+                host = request.url.hostname or "127.0.0.1"
+                html = (page.read_text().replace("__VISER_PORT__", str(port))
+                        .replace("__VISER_URL__", f"http://{host}:{port}/" if port else ""))
                 return HTMLResponse(html, headers={"Cache-Control": "no-cache"})
 
             app.mount("/", StaticFiles(directory=str(candidate), html=True), name="console")

@@ -197,7 +197,7 @@ class _Body:
 class ConsoleScene:
     """The console's viser server and the thread that keeps it current; see the module docstring."""
 
-    def __init__(self, runtime, host: str, port: int, rate_hz: float = 15.0):
+    def __init__(self, runtime, host: str, port: int, rate_hz: float = 12.0):
         import viser
 
         self.runtime = runtime
@@ -297,7 +297,10 @@ class ConsoleScene:
         self._trace_clear = self.state.trace_clear
         self._anim: tuple[float, dict] | None = None
         self._play_requested: float | None = None
-        self._next_jobs_check = 0.0
+        self._trace_start: str | None = None     # set by job_started / job_ended (other threads)
+        self._trace_end: str | None = None
+        self._plan_pending: tuple[str, float] | None = None
+        self._latest_plan()
         self._mode = "view"
         self._last_drawn = None
 
@@ -434,7 +437,6 @@ class ConsoleScene:
         if self.state.preview_play != self._preview_play:
             self._preview_play = self.state.preview_play
             self._play_requested = time.monotonic()      # played as soon as there is a plan
-            self._next_jobs_check = 0.0
 
     def _draw_waypoints(self) -> None:
         scene = self.server.scene
@@ -540,27 +542,53 @@ class ConsoleScene:
         self.teleop.disconnected(owner)
 
     # ------------------------------------------------------------------ jobs: plan and trace
-    def _watch_jobs(self, snap) -> None:
-        now = time.monotonic()
-        if now < self._next_jobs_check or self.runtime.store is None:
+    # The runtime tells the scene when a job starts and ends (``job_started``, ``job_ended``, from
+    # the job's lane thread). Jobs are not polled from the store: a listing decodes every result
+    # (previews, experiments) while holding the GIL, long enough to make the control loop late.
+    def job_started(self, job) -> None:
+        if job.kind == "tip_path" and job.params.get("action") == "execute":
+            self._trace_start = job.id
+
+    def job_ended(self, job, state) -> None:
+        if job.kind != "tip_path":
             return
-        self._next_jobs_check = now + 0.4
+        if job.params.get("action") == "execute":
+            self._trace_end = job.id
+        elif job.params.get("action") == "preview" and getattr(state, "value", state) == "succeeded":
+            self._plan_pending = (job.id, time.monotonic())   # its result is stored just after this
+
+    def _latest_plan(self) -> None:
+        """At start: the newest preview job's plan, if there is one (one decode, once)."""
         try:
             jobs = self.runtime.store.list(kind="tip_path", limit=5)
-        except Exception:  # noqa: BLE001 - the store is closing
+        except Exception:  # noqa: BLE001 - no store (tests) or closing
             return
-        executing = next((j for j in jobs if j.params.get("action") == "execute"
-                          and j.state.value in ("queued", "running")), None)
-        if executing is not None and executing.state.value == "running" and self._trace_job != executing.id:
-            self._trace_job = executing.id
-            self._trace_points = []
-        elif executing is None and self._trace_job is not None:
-            self._trace_job = None                     # keep the trace on screen; stop extending it
         preview = next((j for j in jobs if j.params.get("action") == "preview" and j.state.value == "succeeded"
                         and isinstance(j.result, dict) and "preview" in j.result), None)
-        if preview is not None and preview.id != self._plan_job:
+        if preview is not None:
             self._plan_job = preview.id
             self._show_plan(preview.result)
+
+    def _watch_jobs(self, snap) -> None:
+        if self._trace_start is not None:
+            self._trace_job, self._trace_start = self._trace_start, None
+            self._trace_points = []
+        if self._trace_end is not None:
+            if self._trace_end == self._trace_job:
+                self._trace_job = None                 # keep the trace on screen; stop extending it
+            self._trace_end = None
+        pending = self._plan_pending
+        if pending is None or self.runtime.store is None:
+            return
+        job_id, since = pending
+        job = self.runtime.store.get(job_id)
+        if job is not None and job.state.value == "succeeded" and isinstance(job.result, dict) \
+                and "preview" in job.result:
+            self._plan_pending = None
+            self._plan_job = job_id
+            self._show_plan(job.result)
+        elif time.monotonic() - since > 5.0:
+            self._plan_pending = None
 
     def _show_plan(self, result: dict) -> None:
         pv = result["preview"]

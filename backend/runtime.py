@@ -217,11 +217,15 @@ class Runtime:
             self.recorder.event("estop", reason)
 
     def _job_started(self, ctx: JobContext) -> None:
+        if self.scene is not None and hasattr(self.scene, "job_started"):
+            self.scene.job_started(ctx.job)          # the 3D scene traces an executed path
         lane = self.jobs.lane_of(ctx.job.kind, ctx.job.params)
         if lane == "robot" and self.recorder is not None:
             ctx.recording = self.recorder.begin(ctx.job.id, {"kind": ctx.job.kind, "operator": ctx.job.operator or ""})
             self.store.update(ctx.job.id, recording=ctx.recording)
 
     def _job_ended(self, ctx: JobContext, state: JobState, message: str) -> None:
+        if self.scene is not None and hasattr(self.scene, "job_ended"):
+            self.scene.job_ended(ctx.job, state)     # the 3D scene draws a planned path
         if ctx.recording and self.recorder is not None:
             self.recorder.end(ctx.job.id, f"job {ctx.job.id} {state.value}: {message}")

@@ -58,10 +58,12 @@ class App {
     const frame = $("#scene");
     if (!port) {
       frame.hidden = true;
+      $("#scene-link").hidden = true;
       $("#scene-off").hidden = false;
       return;
     }
     frame.src = `${location.protocol}//${location.hostname}:${port}/`;
+    $("#scene-link").href = frame.src;
     // keyboard focus inside the iframe (another origin) never reaches this page: say so
     window.addEventListener("blur", () => setTimeout(() => {
       $("#focus-hint").hidden = document.activeElement !== frame;

@@ -14,7 +14,8 @@ export class JobsPanel {
     this.rendered = new Map();        // job id -> signature of what is drawn
     $("#exp-run").addEventListener("click", () => this.runExperiment());
     this.poll();
-    setInterval(() => this.poll(), 1000);
+    // a job listing carries every result (plans, experiments): ask for it sparingly
+    setInterval(() => this.poll(), 2500);
     setInterval(() => { if (this.visible) this.pollRecordings(); }, 4000);
   }
 
@@ -30,7 +31,7 @@ export class JobsPanel {
     if (!this.visible && !force) return;
     let jobs;
     try {
-      jobs = (await get("/api/jobs?limit=15")).jobs;
+      jobs = (await get("/api/jobs?limit=10")).jobs;
     } catch {
       return;
     }

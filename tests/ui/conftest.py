@@ -11,6 +11,7 @@ Screenshots go to ``artifacts/ui/`` (gitignored): look at them.
 
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -53,9 +54,11 @@ def browser(console_server, tmp_path_factory):
     from playwright.sync_api import sync_playwright
 
     # Chromium renders WebGL in software here and would take both cores from the control loop
-    # (whose late ticks then disturb the simulated robot): it runs at a lower priority.
+    # (whose late ticks then disturb the simulated robot): it runs at a lower priority. As root
+    # it would raise its GPU process to nice -8 itself: CAP_SYS_NICE is dropped first.
     launcher = tmp_path_factory.mktemp("chromium") / "chromium"
-    launcher.write_text(f'#!/bin/sh\nexec nice -n 15 {CHROMIUM} "$@"\n')
+    drop = "setpriv --bounding-set=-sys_nice --inh-caps=-sys_nice " if shutil.which("setpriv") else ""
+    launcher.write_text(f'#!/bin/sh\nexec {drop}nice -n 15 {CHROMIUM} "$@"\n')
     launcher.chmod(0o755)
 
     # The console and its 3D scene differ only in port: one site, which Chromium runs in one

@@ -299,17 +299,19 @@ def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, 
     page.check("#teleop-keys")
     page.locator("#panel-teleop .panel-head").first.click()      # focus on the page, not in a field
     start = tip_of(snapshot(console_server))
-    page.keyboard.down("ArrowUp")                         # +z at 10 mm/s, held
+    page.keyboard.down("ArrowLeft")                       # -x and +z at 10 mm/s, held (the straight
+    page.keyboard.down("ArrowUp")                         # arm is at full reach: only inward is open)
     statuses = []
     for _ in range(12):
         time.sleep(0.1)
         statuses.append(httpx.get(console_server.url + "/api/console/teleop", timeout=5).json())
     assert any(st["active"] and st["source"] == "keyboard" for st in statuses), statuses[-1]
     page.keyboard.up("ArrowUp")
+    page.keyboard.up("ArrowLeft")
     wait_for(lambda: not httpx.get(console_server.url + "/api/console/teleop", timeout=5).json()["active"], 1.0,
              "the teleoperation session to end on key up")
     rise = tip_of(snapshot(console_server)) - start
-    assert rise[2] > 0.004 and np.abs(rise[:2]).max() < 0.003, f"the tip did not follow the key up: {rise} m"
+    assert rise[2] > 0.004 and rise[0] < -0.004 and abs(rise[1]) < 0.002, f"the tip did not follow the keys: {rise} m"
     a = snapshot(console_server)["desired_angles"]
     time.sleep(0.4)
     b = snapshot(console_server)["desired_angles"]
@@ -323,7 +325,7 @@ def test_teleop_deadman_without_updates(console_server):
     headers = operator_headers(console_server)
     with httpx.Client(base_url=console_server.url, headers=headers, timeout=10) as c:
         timeout = c.get("/api/console/config").json()["teleop_timeout_s"]
-        r = c.post("/api/console/teleop", json={"delta": [0.0, 0.0, 0.004]})
+        r = c.post("/api/console/teleop", json={"delta": [-0.004, 0.0, 0.004]})
         assert r.status_code == 200 and r.json()["active"], r.text
         time.sleep(timeout + 0.25)
         status = c.get("/api/console/teleop").json()

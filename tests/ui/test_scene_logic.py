@@ -1,0 +1,258 @@
+"""The console's server side without a browser: the 3D scene's input handling and teleoperation.
+
+An in-process :class:`~backend.runtime.Runtime` (the simulated robot in real time, the viser
+scene on a free port). The gizmo drags, scene clicks and client disconnects a browser would
+cause are fed to the scene's callbacks directly, and the teleoperation deadman, its smooth
+streaming, takeovers and refusals are checked on the live control loop.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from backend.config import Settings
+from backend.control.snapshot import LoopState
+from backend.runtime import Runtime
+from backend.teleop import TeleopRefused
+from serverproc import free_port
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+@pytest.fixture(scope="module")
+def runtime(tmp_path_factory):
+    settings = Settings(data_dir=tmp_path_factory.mktemp("scene") / "var", viser_port=free_port(),
+                        foxglove_port=None, sim_preset="ideal", control_mode="open", token="t")
+    rt = Runtime(settings).start()
+    deadline = time.monotonic() + 30
+    while (rt.loop.snapshot is None or rt.loop.tensioning) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert rt.scene is not None, rt.warnings
+    yield rt
+    rt.stop()
+
+
+def wait_for(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def settle(rt, timeout: float = 15.0) -> None:
+    """Running, at rest, no teleoperation session."""
+    rt.teleop.end("test reset")
+    if rt.loop.snapshot.state is not LoopState.RUNNING:
+        rt.loop.reset()
+        wait_for(lambda: rt.loop.snapshot.state is LoopState.RUNNING, timeout, "the loop to run")
+    rt.loop.set_joint_target(np.zeros((6, 2)))
+    wait_for(lambda: rt.loop.snapshot.reference_done and np.abs(rt.loop.snapshot.desired_angles).max() < 1e-9,
+             timeout, "the arm to straighten")
+
+
+def commanded_tip(rt) -> np.ndarray:
+    snap = rt.loop.snapshot
+    return rt.teleop.tip_of(snap.desired_angles, snap.table_desired)
+
+
+def gizmo_event(phase: str, position, client_id: int = 7):
+    notes = []
+    client = SimpleNamespace(client_id=client_id, add_notification=lambda *a, **k: notes.append((a, k)))
+    return SimpleNamespace(phase=phase, client_id=client_id, client=client,
+                           target=SimpleNamespace(position=tuple(float(v) for v in position))), notes
+
+
+def arm(rt, mode: str) -> str:
+    lease = rt.leases.acquire("tester", takeover=True)
+    rt.console.set_mode(mode, lease.lease_id)
+    wait_for(lambda: rt.scene._mode == mode, 2, f"the scene to enter {mode} mode")
+    return lease.lease_id
+
+
+def test_gizmo_drag_drives_the_tip_and_release_holds(runtime):
+    rt = runtime
+    settle(rt)
+    arm(rt, "teleop")
+    start = commanded_tip(rt)
+    target = start + np.array([-0.01, 0.0, 0.02])
+    ev, notes = gizmo_event("start", start)
+    rt.scene._on_gizmo(ev)
+    for k in range(1, 31):                          # a drag of 1.5 s to the target, updates at 20 Hz
+        p = start + (target - start) * min(k / 20, 1.0)
+        rt.scene._on_gizmo(gizmo_event("update", p)[0])
+        time.sleep(0.05)
+    assert not notes, notes
+    status = rt.teleop.status()
+    assert status["active"] and status["owner"] == "viser:7"
+    wait_for(lambda: np.linalg.norm(commanded_tip(rt) - target) < 1e-3, 5, "the commanded tip to reach the gizmo")
+    rt.scene._on_gizmo(gizmo_event("end", target)[0])
+    assert not rt.teleop.status()["active"]
+    assert rt.teleop.last_end["reason"] == "drag ended"
+    time.sleep(0.1)
+    a = rt.loop.snapshot.desired_angles
+    time.sleep(0.3)
+    assert np.array_equal(a, rt.loop.snapshot.desired_angles), "the reference moves after the drag ended"
+
+
+def test_the_streamed_reference_is_smooth(runtime):
+    """Re-targeting every 50 ms, the reference keeps moving (no stop at each new target), within the
+    rate limit, without position steps where one trajectory hands over to the next."""
+    rt = runtime
+    settle(rt)
+    owner = "http:tester"
+    start = commanded_tip(rt)
+    samples = []
+    on = {"on": True}
+
+    def listener(snap):                             # the loop thread, every tick
+        if on["on"] and (not samples or snap.time - samples[-1][0] > 1e-6):   # the sim clock advanced
+            samples.append((snap.time, np.asarray(snap.desired_angles).ravel()))
+    rt.loop.add_listener(listener)
+    final = start + np.array([-0.005, 0.0, 0.02])
+    try:
+        for k in range(50):                         # the target sweeps 20 mm in z in 2 s, then stays
+            rt.teleop.update(start + np.array([-0.005, 0.0, 0.0]) * min(k + 1, 40) / 40
+                             + np.array([0.0, 0.0, 0.0005 * min(k + 1, 40)]), owner=owner, source="keyboard")
+            time.sleep(0.05)
+        tracked = np.linalg.norm(commanded_tip(rt) - final)
+        rt.teleop.end("done", owner=owner)
+    finally:
+        on["on"] = False
+    assert tracked < 1e-3, f"the commanded tip is {tracked * 1e3:.2f} mm from the target"
+    t = np.array([x[0] for x in samples])
+    a = np.array([x[1] for x in samples])             # (n, 12) rad
+    dt = np.diff(t)
+    r = np.diff(a, axis=0) / dt[:, None]
+    assert np.abs(r).max() < rt.loop.config.max_joint_rate * 1.05, "a joint went faster than the limit"
+    moving = np.abs(r).max(axis=1) > 1e-3
+    assert moving.mean() > 0.7, "the reference stopped and started instead of following"
+    # where one trajectory takes over from the next the position may be off by the rate times the
+    # uncertainty of the tick it starts on (about a tick): micro-radians, never a step
+    jumps = np.abs(a[2:] - (a[1:-1] + r[:-1] * dt[1:, None])).max(axis=1)
+    assert jumps.max() < 3e-4, f"the reference steps by {jumps.max():.2e} rad"
+
+
+def test_the_deadman_holds_when_updates_stop(runtime):
+    rt = runtime
+    settle(rt)
+    start = commanded_tip(rt)
+    rt.teleop.update(start + np.array([-0.01, 0.0, 0.03]), owner="http:tester", source="keyboard")
+    time.sleep(0.1)
+    assert rt.teleop.status()["active"]
+    wait_for(lambda: not rt.teleop.status()["active"], 1.0, "the deadman")
+    assert rt.teleop.last_end["reason"].startswith("deadman")
+    time.sleep(0.05)
+    a = rt.loop.snapshot.desired_angles
+    time.sleep(0.3)
+    assert np.array_equal(a, rt.loop.snapshot.desired_angles), "the robot did not hold"
+    assert np.linalg.norm(commanded_tip(rt) - start) < 0.02, "it held short of the 30 mm target, as it should"
+
+
+def test_a_disconnecting_client_holds_the_robot(runtime):
+    rt = runtime
+    settle(rt)
+    arm(rt, "teleop")
+    start = commanded_tip(rt)
+    rt.scene._on_gizmo(gizmo_event("start", start, client_id=9)[0])
+    rt.scene._on_gizmo(gizmo_event("update", start + [-0.005, 0.01, 0.0], client_id=9)[0])
+    assert rt.teleop.status()["owner"] == "viser:9"
+    rt.scene._on_disconnect(SimpleNamespace(client_id=9))
+    assert not rt.teleop.status()["active"] and rt.teleop.last_end["reason"] == "the client disconnected"
+
+
+def test_other_commands_and_the_estop_end_teleoperation(runtime):
+    rt = runtime
+    settle(rt)
+    start = commanded_tip(rt)
+    owner = "http:tester"
+    keep = {"run": True}
+
+    def feed():                                     # keep the deadman happy
+        k = 0
+        while keep["run"] and rt.teleop.status()["active"]:
+            k += 1
+            try:
+                rt.teleop.update(start + [-0.005, 0.0, min(0.0005 * k, 0.01)], owner=owner)
+            except TeleopRefused:
+                return
+            time.sleep(0.05)
+    rt.teleop.update(start + [-0.005, 0.0, 0.0005], owner=owner)
+    t = threading.Thread(target=feed)
+    t.start()
+    time.sleep(0.3)
+    rt.loop.set_joint_target(np.zeros((6, 2)))      # someone else commands the robot
+    wait_for(lambda: not rt.teleop.status()["active"], 1.0, "the takeover to end the session")
+    keep["run"] = False
+    t.join()
+    assert rt.teleop.last_end["reason"] == "another command took over the robot"
+    settle(rt)
+    rt.teleop.update(start + [-0.005, 0.0, 0.002], owner=owner)
+    rt.estop("test")
+    assert not rt.teleop.status()["active"] and rt.teleop.last_end["reason"].startswith("e-stop")
+    with pytest.raises(TeleopRefused, match="estop; reset it first"):
+        rt.teleop.update(start, owner=owner)
+    settle(rt)
+
+
+def test_unreachable_targets_and_the_disarmed_gizmo(runtime):
+    rt = runtime
+    settle(rt)
+    with pytest.raises(TeleopRefused, match="beyond the arm's reach") as exc:
+        rt.teleop.update([3.0, 0.0, 0.0], owner="http:tester")
+    assert exc.value.status == 422
+    rt.teleop.end("test")
+    lease_id = arm(rt, "teleop")
+    rt.leases.release(lease_id)                     # the lease lapses: the gizmo is disarmed
+    wait_for(lambda: rt.scene._mode == "view", 2, "the scene to disarm")
+    rt.scene._on_gizmo(gizmo_event("start", commanded_tip(rt) + [-0.005, 0.0, 0.01])[0])
+    assert not rt.teleop.status()["active"], "a disarmed gizmo moved the robot"
+
+
+def test_clicks_add_and_shift_clicks_delete_waypoints(runtime):
+    rt = runtime
+    settle(rt)
+    rt.console.set_waypoints([])
+    click = SimpleNamespace(ray_origin=(0.9, -0.5, 0.3), ray_direction=(0.0, 0.5, -0.3), client=None,
+                            client_id=1)
+    rt.scene._on_click(click)                       # view mode: nothing happens
+    assert rt.console.waypoints == []
+    arm(rt, "waypoints")
+    rt.scene._on_click(click)
+    (w,) = rt.console.waypoints
+    tip_z = commanded_tip(rt)[2]
+    assert w[2] == pytest.approx(tip_z, abs=1e-9) and w[1] == pytest.approx(-0.5 + 0.5 * (0.3 - tip_z) / 0.3)
+    wait_for(lambda: len(rt.scene._waypoints) == 1, 2, "the waypoint to be drawn")
+    gizmo = rt.scene._waypoints[0]["gizmo"]
+    assert gizmo.visible
+    moved = (w[0] + 0.01, w[1], w[2] + 0.01)        # its gizmo drags it
+    rt.scene._waypoint_callback(0)(SimpleNamespace(phase="end", target=SimpleNamespace(position=moved)))
+    assert rt.console.waypoints[0] == pytest.approx(moved)
+    direction = np.asarray(moved) - np.array([0.9, -0.5, 0.3])
+    rt.scene._on_shift_click(SimpleNamespace(ray_origin=(0.9, -0.5, 0.3), ray_direction=tuple(direction)))
+    assert rt.console.waypoints == []
+
+
+def test_a_preview_job_is_drawn_and_an_execution_traced(runtime):
+    rt = runtime
+    settle(rt)
+    tip = commanded_tip(rt)
+    job = rt.jobs.submit("tip_path", {"action": "preview", "waypoints": [(tip + [0.03, 0.0, 0.0]).tolist()],
+                                      "preview_samples": 50}, "tester")
+    wait_for(lambda: rt.scene._plan_job == job.id, 30, "the scene to draw the plan")
+    assert rt.scene._path.visible and rt.scene._swept.visible
+    rt.console.request_preview_play()
+    wait_for(lambda: rt.scene._preview.visible, 2, "the preview animation")
+    job = rt.jobs.submit("tip_path", {"action": "execute", "waypoints": [(tip + [0.03, 0.0, 0.0]).tolist()]},
+                         "tester")
+    wait_for(lambda: rt.store.get(job.id).state.value in ("succeeded", "failed"), 60, "the path to run")
+    assert rt.store.get(job.id).state.value == "succeeded", rt.store.get(job.id).error
+    wait_for(lambda: rt.scene._trace_job is None and len(rt.scene._trace_points) > 10, 3, "the trace")
+    trace = np.array(rt.scene._trace_points)
+    assert trace[-1][0] - trace[0][0] > 0.02, "the trace does not follow the tip"
