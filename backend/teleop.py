@@ -86,12 +86,14 @@ class _Segment:
         ddp = 2 * c[2] + s * (6 * c[3] + s * (12 * c[4] + s * 20 * c[5]))
         return float(np.abs(dp).max() / self.duration), float(np.abs(ddp).max() / self.duration**2)
 
-    def sample(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        n = max(2, int(math.ceil(self.duration / dt)) + 1)
-        s = np.linspace(0.0, 1.0, n)[:, None, None]
+    def sample(self, dt: float, skip: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Times from 0 and positions (n, 6, 2) every ``dt`` from ``skip`` s into the segment to its end."""
+        skip = min(max(skip, 0.0), 0.5 * self.duration)
+        n = max(2, int(math.ceil((self.duration - skip) / dt)) + 1)
+        s = np.linspace(skip / self.duration, 1.0, n)[:, None, None]
         c = self.c
         p = c[0] + s * (c[1] + s * (c[2] + s * (c[3] + s * (c[4] + s * c[5]))))
-        return s[:, 0, 0] * self.duration, p
+        return s[:, 0, 0] * self.duration - skip, p
 
 
 @dataclass
@@ -123,6 +125,20 @@ class Teleop:
         self._thread: threading.Thread | None = None
         self._closed = False
         self.last_end: dict | None = None       # {"reason", "time", "held"} of the last session
+        self._applying: tuple[int, _Segment, float] | None = None  # posted, not seen applied yet
+        self._previous_time = 0.0
+        if runtime.loop is not None:
+            runtime.loop.add_listener(self._on_tick)
+
+    def _on_tick(self, snap) -> None:
+        """Loop listener (O(1)): the tick that applied our trajectory fixes its start time. The
+        loop starts a trajectory at the time of the tick before (its clock is read after the
+        commands are applied), which is the time of the previous snapshot."""
+        applying = self._applying
+        if applying is not None and getattr(snap, "reference_id", None) == applying[0]:
+            applying[1].t0 = self._previous_time - applying[2]
+            self._applying = None
+        self._previous_time = snap.time
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -325,7 +341,7 @@ class Teleop:
             session.dirty = False
             session.last_post = time.monotonic()
         snap = loop.snapshot
-        t_apply = snap.time + loop.period            # commands are applied at the next tick
+        t_apply = snap.time       # a trajectory posted now starts at the time of the latest tick
         seg = session.segment
         if seg is not None:                       # continue our own trajectory smoothly
             p0, v0, a0 = seg.state(t_apply)
@@ -351,10 +367,19 @@ class Teleop:
             if ratio <= 1.0:
                 break
             duration *= 1.05 * ratio
+        # Computing took a while and the loop went on along the old trajectory: the new one, which
+        # agrees with it in position, rate and acceleration at t_apply, is sent from where the loop
+        # is now (a tick may still pass before it takes it: micro-radians at the splice).
+        skip = max(0.0, loop.snapshot.time - t_apply)
+        times, angles = new.sample(dt, skip)
+        angles = np.clip(angles, lim[..., 0], lim[..., 1])
         table = np.full(len(times), session.table)
         ref_id = loop.run_trajectory(times, angles, table)   # LoopCommandError ends the session (see _work)
         session.reference_id = ref_id if isinstance(ref_id, int) else None
         session.segment = new
+        if session.reference_id is not None:
+            # the tick that applies it tells when it really started: the next splice uses that
+            self._applying = (session.reference_id, new, skip)
 
 
 _CREATE_LOCK = threading.Lock()

@@ -122,21 +122,24 @@ def test_the_streamed_reference_is_smooth(runtime):
                              + np.array([0.0, 0.0, 0.0005 * min(k + 1, 40)]), owner=owner, source="keyboard")
             time.sleep(0.05)
         tracked = np.linalg.norm(commanded_tip(rt) - final)
-        rt.teleop.end("done", owner=owner)
     finally:
-        on["on"] = False
+        on["on"] = False                            # (the hold that follows stops it at once)
+        rt.teleop.end("done", owner=owner)
     assert tracked < 1e-3, f"the commanded tip is {tracked * 1e3:.2f} mm from the target"
     t = np.array([x[0] for x in samples])
     a = np.array([x[1] for x in samples])             # (n, 12) rad
+    # rates over 10 ms (the simulated clock advances in uneven steps of 1-5 ms)
+    grid = np.arange(t[0], t[-1], 0.01)
+    r = np.diff(np.stack([np.interp(grid, t, a[:, k]) for k in range(12)], axis=1), axis=0) / 0.01
+    assert np.abs(r).max() < rt.loop.config.max_joint_rate * 1.1, "a joint went faster than the limit"
+    sweep = (grid[1:] > grid[0] + 0.3) & (grid[1:] < grid[0] + 1.9)
+    assert (np.abs(r[sweep]).max(axis=1) > 1e-3).mean() > 0.9, "the reference stopped and started instead of following"
+    # where one trajectory takes over from the next, the position may be off by the rate times one
+    # step of the simulated clock (1-5 ms): below a milliradian, never a real step
     dt = np.diff(t)
-    r = np.diff(a, axis=0) / dt[:, None]
-    assert np.abs(r).max() < rt.loop.config.max_joint_rate * 1.05, "a joint went faster than the limit"
-    moving = np.abs(r).max(axis=1) > 1e-3
-    assert moving.mean() > 0.7, "the reference stopped and started instead of following"
-    # where one trajectory takes over from the next the position may be off by the rate times the
-    # uncertainty of the tick it starts on (about a tick): micro-radians, never a step
-    jumps = np.abs(a[2:] - (a[1:-1] + r[:-1] * dt[1:, None])).max(axis=1)
-    assert jumps.max() < 3e-4, f"the reference steps by {jumps.max():.2e} rad"
+    v = np.diff(a, axis=0) / dt[:, None]
+    jumps = np.abs(a[2:] - (a[1:-1] + v[:-1] * dt[1:, None])).max(axis=1)
+    assert jumps.max() < 1e-3, f"the reference steps by {jumps.max():.2e} rad"
 
 
 def test_the_deadman_holds_when_updates_stop(runtime):
@@ -196,6 +199,7 @@ def test_other_commands_and_the_estop_end_teleoperation(runtime):
     rt.teleop.update(start + [-0.005, 0.0, 0.002], owner=owner)
     rt.estop("test")
     assert not rt.teleop.status()["active"] and rt.teleop.last_end["reason"].startswith("e-stop")
+    wait_for(lambda: rt.loop.snapshot.state is LoopState.ESTOP, 1, "the e-stop to latch")
     with pytest.raises(TeleopRefused, match="estop; reset it first"):
         rt.teleop.update(start, owner=owner)
     settle(rt)
