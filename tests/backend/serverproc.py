@@ -20,9 +20,8 @@ import httpx
 REPO = Path(__file__).resolve().parents[2]
 
 # The simulated robot the service tests drive. The service is what is under test here, not the
-# control quality: the ideal preset with the open-loop mode holds and moves the arm without a
-# protective stop, which the prototype preset's closed loops did not yet (see the report of the
-# backend issue).
+# control quality (tests/control covers that): the ideal preset in open-loop mode keeps these
+# tests independent of how the closed loops behave when the machine is heavily loaded.
 SERVER_ENV = {"CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open", "CSR_MOTION_IDLE_S": "0.5"}
 
 
