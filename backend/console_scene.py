@@ -29,7 +29,6 @@ import threading
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from backend.console_state import console_of, current_lease_id
 from backend.teleop import TeleopRefused, teleop_of
@@ -59,10 +58,19 @@ TRUTH_COLOUR = (230, 40, 230)
 
 
 def wxyz_from_matrices(r: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) as (w, x, y, z) of rotation matrices (..., 3, 3)."""
-    r = np.asarray(r, dtype=float)
-    q = Rotation.from_matrix(r.reshape(-1, 3, 3)).as_quat()        # x, y, z, w
-    return np.concatenate([q[:, 3:], q[:, :3]], axis=1).reshape(r.shape[:-2] + (4,))
+    """Unit quaternions (..., 4) as (w, x, y, z) of rotation matrices (..., 3, 3).
+
+    The magnitudes from the diagonal, the signs from the off-diagonal differences (w >= 0):
+    exact for rotation matrices, and a few microseconds for the scene's batches.
+    """
+    m = np.asarray(r, dtype=float)
+    d0, d1, d2 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    w = 0.5 * np.sqrt(np.maximum(0.0, 1.0 + d0 + d1 + d2))
+    x = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1.0 + d0 - d1 - d2)), m[..., 2, 1] - m[..., 1, 2])
+    y = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1.0 - d0 + d1 - d2)), m[..., 0, 2] - m[..., 2, 0])
+    z = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1.0 - d0 - d1 + d2)), m[..., 1, 0] - m[..., 0, 1])
+    q = np.stack([w, x, y, z], axis=-1)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def cylinder_mesh(segments: int = 20, centred: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -108,21 +116,38 @@ _CABLE_OF_SEGMENT = np.array([j for j, _ in _CABLE_SEGMENTS])
 BASE_STUB = 0.06        # m: each cable is drawn this far into the base box behind Link_0
 
 
-def cable_segments(pose, table: float) -> np.ndarray:
-    """Line segments (n, 2, 3) of all 18 cables, world frame, in the order of ``_CABLE_SEGMENTS``."""
-    hp, hd = pose.holes_p, pose.holes_d                      # (7, 18, 3), (6, 18, 3)
-    out = np.empty((len(_CABLE_SEGMENTS), 2, 3))
-    for n, (j, k) in enumerate(_CABLE_SEGMENTS):
-        if k == 0:                                           # from the motor side into Link_0
-            out[n, 0] = hp[0, j] - BASE_STUB * _X
-            out[n, 1] = hp[0, j]
+def _cable_segment_index() -> tuple[np.ndarray, np.ndarray]:
+    """For every cable segment, the rows of its two ends in ``holes`` = [P (7 x 18); D (6 x 18)]."""
+    def p(i, j):
+        return i * N_CABLES + j
+
+    def d(i, j):                                             # D_(i+1)j: distal disc of Link_i
+        return (7 + i) * N_CABLES + j
+
+    start, end = [], []
+    for j, k in _CABLE_SEGMENTS:
+        if k == 0:                                           # into Link_0 from the motor side
+            start.append(p(0, j)), end.append(p(0, j))
             continue
-        i = (k - 1) // 2                                     # pass through Link_i, then the gap of joint i+1
+        i = (k - 1) // 2                                     # through Link_i, then across joint i+1
         if (k - 1) % 2 == 0:
-            out[n, 0], out[n, 1] = hp[i, j], hd[i, j]
+            start.append(p(i, j)), end.append(d(i, j))
         else:
-            out[n, 0], out[n, 1] = hd[i, j], hp[i + 1, j]
-    return out + table * _X
+            start.append(d(i, j)), end.append(p(i + 1, j))
+    return np.array(start), np.array(end)
+
+
+_SEG_START, _SEG_END = _cable_segment_index()
+_SEG_STUB = np.array([k == 0 for _, k in _CABLE_SEGMENTS])
+
+
+def cable_segments(pose, table: float) -> np.ndarray:
+    """Line segments (n, 2, 3) of all 18 cables, world frame, in the order of ``_CABLE_SEGMENTS``:
+    P_0j, D_1j, P_1j, ..., D_tj, P_tj (the hole centres), and a stub into the base box."""
+    holes = np.concatenate([pose.holes_p, pose.holes_d]).reshape(-1, 3) + table * _X
+    out = np.stack([holes[_SEG_START], holes[_SEG_END]], axis=1)
+    out[_SEG_STUB, 0, 0] -= BASE_STUB
+    return out
 
 
 def backbone_points(pose, table: float) -> np.ndarray:
@@ -226,10 +251,9 @@ class ConsoleScene:
         scene.set_up_direction("+z")
         reach = float(p.link_length_array().sum())
         lo, hi = p.table_travel
-        # a three-quarter view of the whole travel: the base box at the start to the tip at the end
-        mid = 0.5 * (lo - 0.2 + hi + reach)
-        server.initial_camera.position = (mid + 0.25, -0.95, 0.45)
-        server.initial_camera.look_at = (mid - 0.05, 0.0, -0.04)
+        position, look_at = self.camera_preset("arm")
+        server.initial_camera.position = position
+        server.initial_camera.look_at = look_at
         server.initial_camera.fov = np.radians(50.0)
         server.gui.main_panel.minimize()            # viser's own panel: the console's panels are HTML
         # ground, rails, carriage and base box
@@ -625,6 +649,47 @@ class ConsoleScene:
         pts = np.vstack([[pv["table"][k], 0.0, 0.0], pv["centres"][k]])
         self._preview.points = polyline_segments(pts).astype(np.float32)
         self._preview.visible = True
+
+    # ------------------------------------------------------------------ camera
+    CAMERA_PRESETS = ("arm", "tip", "top", "side", "travel")
+
+    def camera_preset(self, name: str) -> tuple[tuple, tuple]:
+        """Camera position and look-at point (world, m) of a preset, from the commanded pose:
+        ``arm`` three-quarter view of the arm, ``tip`` close to the tip, ``top`` from above,
+        ``side`` from -Y, ``travel`` the whole table travel."""
+        loop = self.runtime.loop
+        snap = None if loop is None else loop.snapshot
+        p = self.params
+        angles = np.zeros((6, 2)) if snap is None else np.asarray(snap.desired_angles)
+        table = p.table_travel[0] if snap is None else float(snap.table_desired)
+        centres = pose_from_angles(angles, p).joint_centers + table * _X
+        tip = centres[-1]
+        mid = np.array([table + 0.5 * float(centres[-1, 0] - table), 0.0, 0.0])
+        if name == "tip":
+            position, look_at = tip + (0.10, -0.32, 0.16), tip + (-0.08, 0.0, -0.02)
+        elif name == "top":
+            position, look_at = mid + (0.0, -0.06, 1.05), mid
+        elif name == "side":
+            position, look_at = mid + (0.0, -0.95, 0.04), mid
+        elif name == "travel":
+            lo, hi = p.table_travel
+            centre = np.array([0.5 * (lo - 0.2 + hi + float(p.link_length_array().sum())), 0.0, 0.0])
+            position, look_at = centre + (0.25, -0.95, 0.45), centre + (-0.05, 0.0, -0.04)
+        elif name == "arm":
+            position, look_at = mid + (0.3, -0.62, 0.32), mid + (0.0, 0.0, -0.04)
+        else:
+            raise ValueError(f"unknown camera preset {name!r}; use one of {', '.join(self.CAMERA_PRESETS)}")
+        return tuple(float(v) for v in position), tuple(float(v) for v in look_at)
+
+    def set_camera(self, name: str) -> int:
+        """Move every connected client's camera to a preset; the number of clients moved."""
+        position, look_at = self.camera_preset(name)
+        clients = list(self.server.get_clients().values())
+        for client in clients:
+            with client.atomic():
+                client.camera.look_at = look_at
+                client.camera.position = position
+        return len(clients)
 
     # ------------------------------------------------------------------ lifecycle
     def stop(self) -> None:

@@ -58,11 +58,14 @@ class App {
     const frame = $("#scene");
     if (!port) {
       frame.hidden = true;
-      $("#scene-link").hidden = true;
+      $(".scene-tools").hidden = true;
       $("#scene-off").hidden = false;
       return;
     }
-    frame.src = `${location.protocol}//${location.hostname}:${port}/`;
+    // ?sceneDpr=0.5 renders the 3D view at a lower resolution (a weak GPU, or software WebGL)
+    const dpr = new URLSearchParams(location.search).get("sceneDpr");
+    const query = dpr && /^\d*\.?\d+$/.test(dpr) ? `?fixedDpr=${dpr}` : "";
+    frame.src = `${location.protocol}//${location.hostname}:${port}/${query}`;
     $("#scene-link").href = frame.src;
     // keyboard focus inside the iframe (another origin) never reaches this page: say so
     window.addEventListener("blur", () => setTimeout(() => {
@@ -112,7 +115,9 @@ class App {
     const chip = $("#loop-state");
     const label = { running: "running", estop: "E-STOP", protective_stop: "protective stop", idle: "idle", stopped: "stopped" };
     chip.className = `chip ${s.state}`;
-    chip.textContent = label[s.state] || s.state;
+    const tensioning = s.state === "running" && s.tensioning;
+    chip.textContent = tensioning ? "tensioning up" : label[s.state] || s.state;
+    chip.title = tensioning ? "the cables are being tensioned (start-up or after a reset): moves wait, teleoperation is refused" : "";
     chip.dataset.state = s.state;
     $("#mode-chip").textContent = `mode ${s.mode}`;
     $("#mode-chip").dataset.mode = s.mode;
@@ -162,7 +167,9 @@ class App {
     while (log.children.length > LOG_MAX) log.lastChild.remove();
     if (level === "bad" || level === "warn") {
       const mini = $("#alarms-mini");
-      mini.prepend(li.cloneNode(true));
+      const copy = li.cloneNode(true);
+      copy.title = text;
+      mini.prepend(copy);
       while (mini.children.length > 6) mini.lastChild.remove();
     }
   }
@@ -319,6 +326,29 @@ class App {
       } catch { /* reported */ }
     });
     $("#alarms-more").addEventListener("click", () => this.showTab("log"));
+    $("#layers-toggle").addEventListener("click", () => {
+      const box = $("#layers");
+      box.hidden = !box.hidden;
+      $("#layers-toggle").setAttribute("aria-expanded", String(!box.hidden));
+    });
+    for (const input of $$("#layers input[data-flag]")) {
+      input.addEventListener("change", async () => {
+        try {
+          this.setScene(await this.call("PUT", "/api/console/view", { [input.dataset.flag]: input.checked },
+                                        { what: "3D layers" }));
+        } catch {
+          input.checked = !input.checked;
+        }
+      });
+    }
+    this.sceneListeners.push((s) => {
+      for (const input of $$("#layers input[data-flag]")) input.checked = Boolean(s.view[input.dataset.flag]);
+    });
+    for (const b of $$(".scene-tools button[data-view]")) {
+      b.addEventListener("click", async () => {
+        try { await this.call("POST", "/api/console/camera", { view: b.dataset.view }, { what: "3D view" }); } catch { /* reported */ }
+      });
+    }
     $("#log-clear").addEventListener("click", () => $("#log").replaceChildren());
   }
 

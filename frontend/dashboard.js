@@ -163,9 +163,9 @@ export class Dashboard {
     const st = s.stats || {};
     const ms = (v) => (v === undefined || v === null ? "–" : (v * 1000).toFixed(2));
     const rows = [
-      ["period ms", `${ms(st.period_p50)} · ${ms(st.period_p99)}`],
-      ["jitter p99", `${ms(st.jitter_p99)} ms`],
-      ["compute ms", `${ms(st.compute_p50)} · ${ms(st.compute_p99)}`],
+      ["period", `${ms(st.period_p50)} · ${ms(st.period_p99)}`],
+      ["jitter", `p99 ${ms(st.jitter_p99)}`],
+      ["compute", `${ms(st.compute_p50)} · ${ms(st.compute_p99)}`],
       ["overruns", `${st.overruns ?? "–"}`],
       ["ticks", `${st.ticks ?? s.tick}`],
       ["telemetry", `${this.fps.toFixed(0)} Hz`],

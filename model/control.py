@@ -105,7 +105,7 @@ PAPER_GAINS = ControlGains()
 #: action), a force loop strong enough to hold each joint's common-mode tension, and the
 #: derivative terms reduced (inside an integrator a D term on e acts as a proportional
 #: term, and on the noisy force signal it would inject the transducer noise).
-TUNED_GAINS = ControlGains(k_pf=1.0e-7, k_df=0.0, e1_clamp=2.0e-5, k_pp=0.02, k_dp=0.0, e2_clamp=2.0e-5,
+TUNED_GAINS = ControlGains(k_pf=1.0e-7, k_df=0.0, e1_clamp=2.0e-5, k_pp=0.008, k_dp=0.0, e2_clamp=2.0e-5,
                            k_pa=1.0, k_da=0.0, k_ia=0.99, rho=0.01, force_error="joint_common")
 
 GAIN_PRESETS: dict[str, ControlGains] = {"paper": PAPER_GAINS, "tuned": TUNED_GAINS}

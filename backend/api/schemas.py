@@ -42,6 +42,8 @@ class LoopStats(BaseModel):
     compute_p99: float
     overruns: int = Field(description="ticks that started more than a period late")
     ticks: int
+    reference_delay: float = Field(0.0, description="s the moves and trajectories lag the loop clock by: "
+                                   "stalls of the loop delay them instead of stepping them")
 
 
 class Snapshot(BaseModel):
@@ -67,6 +69,8 @@ class Snapshot(BaseModel):
     faults: list[Trip] = Field(description="active driver faults")
     stats: LoopStats
     tension_problems: list[str] = Field(description="tensions the inverse dynamics could not meet")
+    tensioning: bool = Field(False, description="the cables are being tensioned up (start-up, after a reset): "
+                                                "moves wait, teleoperation is refused")
 
 
 class LeaseInfo(BaseModel):

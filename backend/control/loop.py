@@ -31,6 +31,9 @@ from model import dynamics, kinematics
 from model.control import GAIN_PRESETS, CableController, ControlGains, ControlMode
 from model.params import N_CABLES, RobotParams
 
+# A tick advances the references by at most this many periods: a stall delays them.
+MAX_REFERENCE_STEP = 2.0
+
 
 class LoopConfig(BaseModel):
     """Settings of the control loop (SI units)."""
@@ -89,6 +92,7 @@ class ControlLoop:
         self._running = threading.Event()
         self._listeners: list[Callable[[Snapshot], None]] = []
         self._time = 0.0
+        self._ref_clock = 0.0                  # s, the references' clock: the loop time less the stalls
         self._last_good_values: dict[str, np.ndarray] = {}
         self._reference_posted = 0            # id of the last reference a command asked for
         self._reference_id = 0                # id of the reference the loop follows now
@@ -128,13 +132,21 @@ class ControlLoop:
         reads at least T_min (or trips ``tension_up_timeout`` after the ramp).
         """
         self.driver.enable()
-        frame = self.driver.read()
+        self._begin_tension_up(self.driver.read())
+        self._state = LoopState.RUNNING
+
+    def _begin_tension_up(self, frame) -> None:
+        """Hold the measured state and start the tension-up ramp (start-up and every reset)."""
         self._restart_from(frame)
-        mode = self.controller.mode
+        mode = self.controller.mode                    # the configured mode, wherever it waits
+        if self._pending_mode is not None:
+            mode = self._pending_mode
+        elif self._tension_up is not None:
+            mode = self._tension_up[2]
         self.controller.mode = ControlMode.OPEN
         self._tension_up = (float(frame.time), self.controller.correction, mode)
+        self._pending_mode = None
         self._slack_armed = False
-        self._state = LoopState.RUNNING
 
     def _tension_up_tick(self) -> None:
         """Ramp the held correction out; hand over to the configured mode at the end."""
@@ -325,7 +337,7 @@ class ControlLoop:
         if self._reference is None:
             frame = self.driver.read()
             return np.array(frame.joint_angles), float(frame.table_position)
-        sample = self._reference.sample(self._time)
+        sample = self._reference.sample(self._ref_clock)
         return sample.angles, sample.table
 
     def _start_move(self, target: np.ndarray, table: float | None, ref_id: int) -> None:
@@ -333,7 +345,7 @@ class ControlLoop:
         if self._state is not LoopState.RUNNING:
             return
         start, start_table = self._current_reference_point()
-        self._reference = SetpointMove(start, target, self._time, max_rate=self.config.max_joint_rate,
+        self._reference = SetpointMove(start, target, self._ref_clock, max_rate=self.config.max_joint_rate,
                                        max_accel=self.config.max_joint_accel, start_table=start_table,
                                        goal_table=table, table_rate=self.config.table_rate,
                                        table_accel=self.config.table_accel,
@@ -351,7 +363,7 @@ class ControlLoop:
         self._reference_id = ref_id
         if self._state is not LoopState.RUNNING:
             return
-        self._reference = TrajectoryReference(probe.times, probe.angles, probe.table, self._time)
+        self._reference = TrajectoryReference(probe.times, probe.angles, probe.table, self._ref_clock)
 
     def _hold_here(self, ref_id: int) -> None:
         self._reference_id = ref_id
@@ -373,9 +385,10 @@ class ControlLoop:
         except Exception as exc:  # noqa: BLE001 - a refused reset leaves the robot stopped, and says why
             self._trips = self._trips + (Trip("reset.refused", f"reset refused: {exc}", self._time),)
             return
-        frame = self.driver.read()
         self.supervisor.reset()
-        self._restart_from(frame)
+        # the drives were off (e-stop) or holding a stopped pose: the cables may have gone slack,
+        # so re-tension them as at start-up before the configured mode takes over again
+        self._begin_tension_up(self.driver.read())
         self._trips = ()
         self._state = LoopState.RUNNING
 
@@ -384,6 +397,7 @@ class ControlLoop:
         angles = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         table = float(frame.table_position)
         self._time = float(frame.time)          # a move posted before the next tick starts now
+        self._ref_clock = self._time
         self._reference = HoldReference(angles, table)
         self._hold_command = None
         theory = kinematics.cable_lengths(angles, self.params) - self._zero_lengths
@@ -424,7 +438,7 @@ class ControlLoop:
                 break
         # sense
         frame = self.driver.read()
-        self._time = float(frame.time)
+        self._advance_clocks(float(frame.time))
         measured = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         forces = self._last_good("forces", frame.cable_forces, frame.cable_forces_valid)
         # estimate: D_F from the measured angles
@@ -439,7 +453,7 @@ class ControlLoop:
         # reference
         if self._reference is None:
             self._reference = HoldReference(measured, float(frame.table_position))
-        ref = self._reference.sample(self._time)
+        ref = self._reference.sample(self._ref_clock)
         # control: T_T by the inverse dynamics at the desired state, L_T, the law
         inv = dynamics.inverse_dynamics(ref.angles, ref.rates, ref.accels, self.params)
         theory = kinematics.cable_lengths(ref.angles, self.params) - self._zero_lengths
@@ -458,11 +472,12 @@ class ControlLoop:
             if trips:
                 self._trip_now(trips)
         # actuate: the command never moves a cable faster than max_cable_speed per period, so a
-        # late tick (a stall of the process) cannot step the motors towards a reference that ran on
+        # late tick (a stall of the process) cannot step the motors towards a reference that ran
+        # on. The whole step is scaled, not each cable clipped: clipping would pay out one cable
+        # less than its partners haul in, and a cable of the joint would go slack
         if self._state is LoopState.RUNNING:
             if self._last_command is not None:
-                step = self.config.max_cable_speed * self.period * 1.5
-                command = self._last_command + np.clip(command - self._last_command, -step, step)
+                command = self._last_command + self._slew_limited(command - self._last_command)
             self._write(command, ref.table)
             self._last_command = command
         elif self._state is LoopState.PROTECTIVE_STOP and self._hold_command is not None and not faults:
@@ -482,13 +497,29 @@ class ControlLoop:
             motor_command=frozen(command), motor_positions=frozen(frame.motor_positions),
             table_desired=float(ref.table), table_measured=float(frame.table_position),
             reference_done=bool(ref.done), reference_id=self._reference_id, trips=self._trips, faults=faults, stats=self._stats,
-            tension_problems=tuple(inv.problems))
+            tension_problems=tuple(inv.problems), tensioning=self.tensioning)
         self._snapshot = snap
         with self._tick_event:
             self._tick_event.notify_all()
         for fn in self._listeners:
             fn(snap)
         return snap
+
+    def _advance_clocks(self, now: float) -> None:
+        """Loop time := the driver's clock; the references' clock advances with it but by at most
+        ``MAX_REFERENCE_STEP`` periods a tick. After a stall (the process descheduled, a slow
+        bus) a move or trajectory resumes where it was instead of jumping to where it would be:
+        it is delayed, not stepped. The accumulated delay is ``stats.reference_delay``."""
+        elapsed = max(now - self._time, 0.0)
+        self._ref_clock += min(elapsed, MAX_REFERENCE_STEP * self.period)
+        self._time = now
+
+    def _slew_limited(self, step: np.ndarray) -> np.ndarray:
+        """``step`` (18,) m scaled down as a whole so that no cable moves more than 1.5 periods
+        of ``max_cable_speed``."""
+        limit = self.config.max_cable_speed * self.period * 1.5
+        largest = float(np.abs(step).max())
+        return step if largest <= limit else step * (limit / largest)
 
     def _last_good(self, key: str, values, valid) -> np.ndarray:
         """The reading with invalid or non-finite channels replaced by their last good value.
@@ -525,6 +556,7 @@ class ControlLoop:
                          period_p99=float(np.percentile(periods, 99)), period_max=float(periods.max()),
                          jitter_p99=float(np.percentile(np.abs(periods - self.period), 99)),
                          compute_p50=float(np.median(computes)), compute_p99=float(np.percentile(computes, 99)),
-                         overruns=self._overruns, ticks=self._tick)
+                         overruns=self._overruns, ticks=self._tick,
+                         reference_delay=self._time - self._ref_clock)
 
 

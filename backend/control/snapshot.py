@@ -29,6 +29,7 @@ class LoopStats:
     compute_p99: float = 0.0
     overruns: int = 0                # ticks that started more than a period late
     ticks: int = 0
+    reference_delay: float = 0.0     # s the references lag the loop clock by (stalls, since the last restart)
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,7 @@ class Snapshot:
     faults: tuple = ()
     stats: LoopStats = field(default_factory=lambda: LoopStats(0.0))
     tension_problems: tuple = ()
+    tensioning: bool = False       # the start-up / after-reset tension ramp runs, slack check not armed yet
 
     def to_dict(self) -> dict:
         """JSON-ready dict (lists of floats)."""

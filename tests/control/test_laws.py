@@ -66,7 +66,7 @@ def test_weighted_pid_recursion_of_eqs_32_33(params):
 def test_tuned_gains_integrate_and_paper_gains_leak(params):
     """A constant pose error: the tuned law integrates it, Table 1's saturates near K_PA e/(1-K_IA-rho)."""
     theory = np.zeros(18)
-    measured = np.full(18, -1e-3)            # 1 mm short: e2 is clamped at 0.02 mm per period
+    measured = np.full(18, -1e-3)            # 1 mm short
     out = {}
     for name, gains in (("paper", PAPER_GAINS), ("tuned", TUNED_GAINS)):
         ctl = CableController(params, gains.model_copy(update={"preload": False}), ControlMode.SINGLE)
@@ -74,7 +74,8 @@ def test_tuned_gains_integrate_and_paper_gains_leak(params):
             cmd = ctl.update(theory, measured, np.zeros(18), np.zeros(18))
         out[name] = cmd[0]
     assert out["paper"] < 5e-5                 # bounded: a few hundredths of a mm
-    assert out["tuned"] > 5e-3                 # keeps accumulating: 500 periods x 2e-5 x 0.99...
+    expected = 500 * min(TUNED_GAINS.k_pp * 1e-3, TUNED_GAINS.e2_clamp)
+    assert out["tuned"] > 0.95 * expected      # keeps accumulating: 500 periods x K_PP x 1 mm
 
 
 def test_mode_switch_is_bumpless(params):

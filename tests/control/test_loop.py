@@ -166,3 +166,88 @@ def test_realtime_thread_runs_and_stops_cleanly():
     loop.stop()
     assert loop.state is LoopState.STOPPED and loop._thread is None
     driver.close()
+
+
+@pytest.mark.parametrize("mode", [ControlMode.OPEN, ControlMode.DUAL])
+def test_reset_after_a_slack_trip_retensions_the_cable_and_the_arm_goes_home(mode):
+    """A cable paid out behind the loop's back goes slack: protective stop, motors held where
+    they are. A reset re-tensions as at start-up (slack check unarmed until every cable reads
+    T_min), the configured mode returns and the arm moves home without tripping again."""
+    from drivers.base import MotorCommand
+
+    driver = SimDriver.from_preset("ideal", seed=2)
+    driver.connect(owner="test")
+    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=mode))
+    try:
+        loop.activate()
+        loop.run_for(1.5)
+        loop.set_joint_target(target_deg(alpha_1=20, beta_1=-20))
+        loop.run_for(3.0)
+        slack = np.array(loop.snapshot.motor_command)
+        slack[12] += 0.004                                             # C13 paid out 4 mm
+        driver.write(MotorCommand(slack, loop.snapshot.table_desired))
+        driver.advance(0.1)
+        loop.run_for(0.05)
+        assert loop.snapshot.state is LoopState.PROTECTIVE_STOP
+        assert any(t.code == "cable.slack" for t in loop.snapshot.trips)
+        loop.reset()
+        loop.tick()
+        assert loop.snapshot.state is LoopState.RUNNING and loop.tensioning
+        loop.set_joint_target(target_deg())
+        snaps = record(loop, 6.0)
+        assert all(s.state is LoopState.RUNNING for s in snaps), snaps[-1].trips
+        assert not loop.tensioning and snaps[-1].mode == mode.value
+        assert snaps[-1].measured_tensions.min() >= loop.config.supervisor.min_tension
+        assert np.degrees(np.abs(driver.truth().angles).max()) < 0.5
+    finally:
+        loop.stop()
+        driver.close()
+
+
+@pytest.mark.parametrize("mode", [ControlMode.SINGLE, ControlMode.DUAL])
+def test_closed_loops_are_stable_on_the_least_damped_plant(mode):
+    """The ideal plant has no capstan friction, so its whole-arm mode near 9 Hz is damped by
+    the cables' material damping alone. The pose integrator's crossover must stay well below
+    it: after a move home the tensions settle (no growing 9 Hz oscillation, no slack trip)."""
+    driver = SimDriver.from_preset("ideal", seed=2)
+    driver.connect(owner="test")
+    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=mode))
+    try:
+        loop.activate()
+        loop.run_for(1.5)
+        loop.set_joint_target(target_deg(alpha_1=20, beta_1=-20))
+        loop.run_for(3.0)
+        loop.set_joint_target(target_deg())
+        snaps = record(loop, 5.0)
+        assert all(s.state is LoopState.RUNNING for s in snaps), snaps[-1].trips
+        last = np.array([s.measured_tensions for s in snaps[-500:]])       # the last second
+        assert np.ptp(last, axis=0).max() < 0.2, f"tensions still swing by {np.ptp(last, axis=0).max():.2f} N"
+    finally:
+        loop.stop()
+        driver.close()
+
+
+def test_a_stalled_loop_catches_up_along_the_pose_path_without_slackening_a_cable():
+    """A stall (the process descheduled for 0.3 s mid-move, the motors holding their last set
+    point): the move resumes where it was, 0.3 s late, instead of jumping to where it would be
+    by then. No motor steps, no cable slackens, and the arm still arrives."""
+    driver = SimDriver.from_preset("ideal", seed=2)
+    driver.connect(owner="test")
+    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=ControlMode.OPEN))
+    try:
+        loop.activate()
+        loop.run_for(1.5)
+        goal = target_deg(alpha_1=30, beta_1=-30)
+        loop.set_joint_target(goal)
+        loop.run_for(0.8)
+        driver.advance(0.3)                                            # no tick for 0.3 s
+        snaps = record(loop, 4.0)
+        assert all(s.state is LoopState.RUNNING for s in snaps), snaps[-1].trips
+        steps = np.abs(np.diff([s.motor_command for s in snaps], axis=0)).max()
+        assert steps <= loop.config.max_cable_speed * loop.period * 1.5 + 1e-12
+        assert min(s.measured_tensions.min() for s in snaps) > loop.config.supervisor.min_tension
+        assert np.degrees(np.abs(driver.truth().angles - goal)).max() < 0.1
+        assert snaps[-1].stats.reference_delay == pytest.approx(0.3 - loop.period, abs=1e-6)   # delayed, not stepped
+    finally:
+        loop.stop()
+        driver.close()

@@ -11,8 +11,11 @@ Screenshots go to ``artifacts/ui/`` (gitignored): look at them.
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
+import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -27,26 +30,42 @@ from uihelpers import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, TOKEN, skip_reason, op
 SERVER_ENV = {"CSR_TOKEN": TOKEN, "CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open"}
 
 
+def realtime_priority(pid: int, priority: int = 10) -> None:
+    """Round-robin real-time scheduling for every thread of the server, as a robot controller runs.
+
+    Here the browser runs on the controller's two cores and renders the 3D scene's updates in
+    software: at normal priority the control loop then misses ticks, the simulated motors' set
+    points jump and a cable at T_pre goes slack (a protective stop). Root only; else a warning.
+    """
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as exc:
+        warnings.warn(f"the server runs at normal priority ({exc}): expect protective stops under load")
+
+
 @pytest.fixture(scope="session")
 def artifacts() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     return ARTIFACTS
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def console_server(tmp_path_factory):
-    """``csr serve`` with the 3D scene; its ``viser_port`` is the port viser really took."""
+    """``csr serve`` with the 3D scene for one module (it is stopped before the rest of the suite
+    runs); its ``viser_port`` is the port viser really took."""
     srv = ServerProcess(tmp_path_factory.mktemp("ui") / "var", "--viser-port", str(free_port()), env=SERVER_ENV)
     import httpx
 
     srv.viser_port = httpx.get(srv.url + "/api/health", timeout=5).json()["viser_port"]
+    realtime_priority(srv.proc.pid)
     yield srv
     code = srv.stop()
     assert code in (0, -15) and "stopped cleanly" in srv.log(), f"unclean shutdown ({code}):\n{srv.log()}"
     assert "Traceback" not in srv.log(), srv.log()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser(console_server, tmp_path_factory):
     reason = skip_reason()
     if reason:
@@ -71,11 +90,20 @@ def browser(console_server, tmp_path_factory):
         b.close()
 
 
-@pytest.fixture
-def console(browser, console_server):
-    """A signed-in console page at 1280x800 (closed after the test; page errors fail it)."""
+@pytest.fixture(scope="module")
+def console_page(browser, console_server):
+    """One signed-in console page at 1280x800 for a module's tests: every page load costs the
+    3D scene's start (shaders compiled in software), seconds of both cores."""
     page = open_console(browser, console_server)
+    time.sleep(3.0)                  # the scene's first seconds load both cores: let them pass
     yield page
-    errors = list(page.errors)
     page.context.close()
+
+
+@pytest.fixture
+def console(console_page):
+    """The module's console page; an error in the page during the test fails it."""
+    before = len(console_page.errors)
+    yield console_page
+    errors = console_page.errors[before:]
     assert not errors, f"errors in the page: {errors}"

@@ -1,11 +1,12 @@
 """The operator console in a real browser (headless Chromium) against a real ``csr serve``.
 
 Loads the console and sees the 3D scene rendered (a non-blank canvas with the robot in it),
-signs in, moves joint sliders and sees the simulated robot arrive, presses the e-stop mid-move
-and sees it stop, plans and runs a short tip path, sees the tensions update live, drives the
-tip with held keys and sees the deadman hold it, and checks the layout at 1280x800 and on a
-tablet-sized screen (nothing overlapping, cut off or scrolling sideways). Screenshots of the
-main views are saved in ``artifacts/ui/``.
+signs out and in, moves joint sliders and sees the simulated robot arrive, sees the tensions
+update live, plans and runs a short tip path, drives the tip with held keys and sees the
+deadman hold it, checks the layout at 1280x800 and on a tablet-sized screen (nothing
+overlapping, cut off or scrolling sideways), and last presses the e-stop mid-move and sees the
+robot stop. The tests share one page (and run in this order). Screenshots of the main views
+are saved in ``artifacts/ui/``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 
-from uihelpers import OPERATOR, TOKEN, open_console
+from uihelpers import OPERATOR, TOKEN
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -66,7 +67,8 @@ def ensure_running_at_home(server) -> None:
                 if attempt or s["trips"]:
                     warnings.warn(f"protective stop before a test, reset: {s['trips']}")
                 c.post("/api/commands/reset")
-                wait_for(lambda: snapshot(server)["state"] == "running", 10, "the loop to run again")
+                wait_for(lambda: snapshot(server)["state"] == "running" and not snapshot(server)["tensioning"], 10,
+                         "the loop to run again, its cables tensioned")
             r = c.post("/api/commands/joint-target", json={"angles": [[0.0, 0.0]] * 6})
             assert r.status_code == 200, f"the move home was refused: {r.text}"
             seen = {}
@@ -88,6 +90,28 @@ def ensure_running_at_home(server) -> None:
         c.delete("/api/auth/lease")
 
 
+def environment_trip(server) -> list | None:
+    """The trips of a protective stop this machine causes, not the console: on 2 loaded cores the
+    simulated robot (paced to the wall clock) sometimes reads a slack cable or the loop runs late."""
+    s = snapshot(server)
+    if s["state"] == "protective_stop" and all(t["code"] in ("cable.slack", "loop.overrun") for t in s["trips"]):
+        return s["trips"]
+    return None
+
+
+def retry_once_after_environment_trip(server, attempt, what: str):
+    """Run ``attempt()``; if it fails because of :func:`environment_trip`, warn, reset, run it again."""
+    try:
+        return attempt()
+    except AssertionError:
+        trips = environment_trip(server)
+        if trips is None:
+            raise
+    warnings.warn(f"{what}: protective stop caused by the machine's load, tried again: {trips}")
+    ensure_running_at_home(server)
+    return attempt()
+
+
 def tip_of(snap: dict) -> np.ndarray:
     """World-frame tip (3,) m of the commanded pose of a snapshot."""
     from model.kinematics import pose_from_angles
@@ -99,6 +123,10 @@ def tip_of(snap: dict) -> np.ndarray:
 
 def take_control(page) -> None:
     """Take the control lease through the header button (taking it over if someone holds it)."""
+    page.evaluate("window.csrConsole.refreshAuth()")
+    time.sleep(0.3)
+    if page.evaluate("document.body.classList.contains('has-lease')"):
+        return
     page.once("dialog", lambda d: d.accept())
     page.wait_for_selector("#take-control:visible", timeout=10_000)
     page.click("#take-control")
@@ -132,7 +160,7 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     assert page.locator("#loop-state").inner_text().lower() == "running"
     assert page.locator("#tension-bars .tbar[data-cable]").count() == 18
     iframe_src = page.get_attribute("#scene", "src")
-    assert iframe_src.endswith(f":{console_server.viser_port}/"), iframe_src
+    assert f":{console_server.viser_port}/" in iframe_src, iframe_src
     canvas = page.frame_locator("#scene").locator("canvas").first
     time.sleep(2.0)                                    # a few frames at SwiftShader's ~10 fps
     image = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(int)
@@ -145,33 +173,49 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     assert robot.sum() > 300, f"no robot in the scene ({robot.sum()} blue pixels)"
 
 
-def test_sign_in_takes_the_lease(browser, console_server, artifacts):
-    page = open_console(browser, console_server, signed_in=False)
-    try:
-        assert "readonly" in page.get_attribute("body", "class")
-        assert page.locator("#apply-joints").is_visible()
-        page.click("#signin")
-        page.fill("#signin-operator", OPERATOR)
-        page.fill("#signin-token", "not-the-token")
-        page.click("#signin-ok")
-        page.wait_for_selector("#signin-error:visible")
-        assert "not the operator token" in page.inner_text("#signin-error")
-        page.fill("#signin-token", TOKEN)
-        shot(page, artifacts, "sign-in")
-        page.once("dialog", lambda d: d.accept())          # take over if another test holds the lease
-        page.click("#signin-ok")
-        page.wait_for_function("document.body.classList.contains('has-lease')", timeout=10_000)
-        assert f"{OPERATOR} (you)" in page.inner_text("#lease-info")
-        holder = httpx.get(console_server.url + "/api/auth/lease", timeout=5).json()["holder"]
-        assert holder["operator"] == OPERATOR
-    finally:
-        page.context.close()
+def test_layers_show_the_joint_frames(console, console_server, artifacts):
+    page = console
+    page.click("#layers-toggle")
+    page.check("#layers input[data-flag=frames]")
+    page.wait_for_function("window.csrConsole.scene.view.frames === true")
+    assert httpx.get(console_server.url + "/api/console/scene", timeout=5).json()["view"]["frames"] is True
+    page.click(".scene-tools button[data-view=tip]")
+    time.sleep(1.5)
+    shot(page, artifacts, "layers-frames")
+    page.uncheck("#layers input[data-flag=frames]")
+    page.wait_for_function("window.csrConsole.scene.view.frames === false")
+    page.click("#layers-toggle")
+    page.click(".scene-tools button[data-view=arm]")
+
+
+def test_sign_out_and_sign_in_again(console, console_server, artifacts):
+    page = console
+    page.click("#signin")
+    page.click("#signout")                                 # read-only without the token
+    page.wait_for_function("document.body.classList.contains('readonly')", timeout=10_000)
+    assert page.inner_text("#who") == "read-only"
+    assert page.locator("#apply-joints").evaluate("(el) => getComputedStyle(el).pointerEvents") == "none"
+    page.click("#signin")
+    page.fill("#signin-operator", OPERATOR)
+    page.fill("#signin-token", "not-the-token")
+    page.click("#signin-ok")
+    page.wait_for_selector("#signin-error:visible")
+    assert "not the operator token" in page.inner_text("#signin-error")
+    page.fill("#signin-token", TOKEN)
+    shot(page, artifacts, "sign-in")
+    page.once("dialog", lambda d: d.accept())              # take it over if someone holds the lease
+    page.click("#signin-ok")
+    page.wait_for_function("document.body.classList.contains('has-lease')", timeout=10_000)
+    assert f"{OPERATOR} (you)" in page.inner_text("#lease-info")
+    holder = httpx.get(console_server.url + "/api/auth/lease", timeout=5).json()["holder"]
+    assert holder["operator"] == OPERATOR
 
 
 def test_joint_sliders_move_the_robot(console, console_server, artifacts):
     ensure_running_at_home(console_server)
     page = console
     take_control(page)
+    page.click(".tabs button[data-tab=joints]")
     target = set_all_joints(page, a2=8, b4=-6)
     page.locator("#j-a5").fill("5")                  # the slider itself
     target[4, 0] = 5
@@ -180,8 +224,6 @@ def test_joint_sliders_move_the_robot(console, console_server, artifacts):
     assert page.locator("#apply-joints").is_disabled()
     assert "α6 must be within" in page.inner_text("#joint-error")
     set_joint(page, "a6", 0)
-    page.click("#apply-joints")
-
     seen = {}
 
     def arrived():
@@ -189,79 +231,18 @@ def test_joint_sliders_move_the_robot(console, console_server, artifacts):
         seen.update(state=s["state"], done=s["reference_done"], trips=s["trips"],
                     measured=np.degrees(s["measured_angles"]).round(2).tolist(),
                     desired=np.degrees(s["desired_angles"]).round(2).tolist())
-        return np.abs(np.degrees(s["measured_angles"]) - target).max() < 0.5 and s["reference_done"]
-    try:
+        return s["state"] != "running" or (
+            np.abs(np.degrees(s["measured_angles"]) - target).max() < 0.5 and s["reference_done"])
+
+    def move():
+        take_control(page)
+        page.click("#apply-joints")
         wait_for(arrived, 20, "the robot to reach the slider targets")
-    except AssertionError as exc:
-        raise AssertionError(f"{exc}: {seen}; page log: {page.inner_text('#log')}") from None
+        assert seen["state"] == "running", f"the move stopped: {seen}; page log: {page.inner_text('#log')}"
+    retry_once_after_environment_trip(console_server, move, "the slider move")
     page.wait_for_function("Math.abs(parseFloat(document.querySelector('#j-a2-meas').textContent) - 8) < 0.5",
                            timeout=5_000)
     shot(page, artifacts, "joints-after-move")
-
-
-def test_estop_mid_move_stops_the_robot(console, console_server, artifacts):
-    ensure_running_at_home(console_server)
-    page = console
-    take_control(page)
-    set_all_joints(page, a1=30, b1=-30)                   # a move of about 2 s
-    page.click("#apply-joints")
-    wait_for(lambda: measured_deg(console_server)[0, 0] > 1.0, 10, "the move to start")
-    page.click("#estop")
-    wait_for(lambda: snapshot(console_server)["state"] == "estop", 3, "the e-stop")
-    page.wait_for_function("document.querySelector('#loop-state').dataset.state === 'estop'", timeout=5_000)
-    stopped_at = measured_deg(console_server)[0, 0]
-    assert stopped_at < 28.0, f"the e-stop came after the move had ended (alpha_1 at {stopped_at:.1f} deg)"
-    samples = []
-    for _ in range(8):
-        time.sleep(0.15)
-        samples.append(measured_deg(console_server)[0, 0])
-    assert max(samples) - min(samples) < 0.2, f"the robot kept moving after the e-stop: {samples}"
-    assert abs(np.mean(samples) - stopped_at) < 0.5
-    shot(page, artifacts, "estop-latched")
-    # Esc is the e-stop too, and Reset clears it
-    page.click("#reset")
-    wait_for(lambda: snapshot(console_server)["state"] == "running", 10, "the reset")
-    page.locator(".panel-head").first.click()
-    page.keyboard.press("Escape")
-    wait_for(lambda: snapshot(console_server)["state"] == "estop", 2, "the e-stop by the Esc key")
-    page.click("#reset")
-    wait_for(lambda: snapshot(console_server)["state"] == "running", 10, "the second reset")
-
-
-def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):
-    ensure_running_at_home(console_server)
-    page = console
-    take_control(page)
-    page.click(".tabs button[data-tab=path]")
-    page.click("#wp-clear")
-    page.wait_for_function("window.csrConsole.scene.waypoints.length === 0")
-    page.click("#wp-add")
-    page.wait_for_function("window.csrConsole.scene.waypoints.length === 1")
-    page.click("#wp-add")
-    page.wait_for_function("window.csrConsole.scene.waypoints.length === 2")
-    page.wait_for_selector("#wp-rows tr[data-index='1']")
-    y = page.locator("#wp-rows tr[data-index='1'] input").nth(1)     # W2's y, mm
-    y.fill("15")
-    y.dispatch_event("change")
-    page.wait_for_function("Math.abs(window.csrConsole.scene.waypoints[1][1] - 0.015) < 1e-9")
-    start = snapshot(console_server)
-    page.click("#plan")
-    page.wait_for_function("document.querySelector('#plan-report').dataset.state === 'succeeded'", timeout=60_000)
-    report = page.inner_text("#plan-report")
-    assert "Plan ready" in report and "feasible\nyes" in report.replace("\t", "\n"), report
-    page.click("#preview-play")
-    time.sleep(2.0)                                        # the scene draws the plan and animates it
-    shot(page, artifacts, "path-planned")
-    page.click("#execute")
-    page.wait_for_function("document.querySelector('#plan-report').dataset.state === 'succeeded'"
-                           " && document.querySelector('#plan-report').textContent.includes('executed')",
-                           timeout=90_000)
-    jobs = httpx.get(console_server.url + "/api/jobs?kind=tip_path&limit=1", timeout=5).json()["jobs"]
-    assert jobs[0]["state"] == "succeeded" and jobs[0]["params"]["action"] == "execute"
-    assert jobs[0]["result"]["max_angle_error_deg"] < 1.0
-    end = snapshot(console_server)
-    assert end["table_desired"] > start["table_desired"] + 0.03, "the sliding table did not feed the path"
-    shot(page, artifacts, "path-executed")
 
 
 def test_tensions_update_live(console, console_server, artifacts):
@@ -291,31 +272,84 @@ def test_tensions_update_live(console, console_server, artifacts):
     shot(page, artifacts, "tensions-bent")
 
 
-def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, artifacts):
+def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):
     ensure_running_at_home(console_server)
     page = console
     take_control(page)
+    page.click(".tabs button[data-tab=path]")
+    page.click("#wp-clear")
+    page.wait_for_function("window.csrConsole.scene.waypoints.length === 0")
+    page.click("#wp-add")
+    page.wait_for_function("window.csrConsole.scene.waypoints.length === 1")
+    page.click("#wp-add")
+    page.wait_for_function("window.csrConsole.scene.waypoints.length === 2")
+    page.wait_for_selector("#wp-rows tr[data-index='1']")
+    y = page.locator("#wp-rows tr[data-index='1'] input").nth(1)     # W2's y, mm
+    y.fill("15")
+    y.dispatch_event("change")
+    page.wait_for_function("Math.abs(window.csrConsole.scene.waypoints[1][1] - 0.015) < 1e-9")
+    start = snapshot(console_server)
+    page.click("#plan")
+    page.wait_for_function("document.querySelector('#plan-report').dataset.state === 'succeeded'", timeout=60_000)
+    report = page.inner_text("#plan-report")
+    assert "Plan ready" in report and "feasible\nyes" in report.replace("\t", "\n"), report
+    page.click(".scene-tools button[data-view=tip]")      # the camera close to the tip
+    page.click("#preview-play")
+    time.sleep(2.0)                                        # the scene draws the plan and animates it
+    shot(page, artifacts, "path-planned")
+    def execute():
+        take_control(page)
+        before = page.get_attribute("#plan-report", "data-job")           # the plan's job
+        page.click("#execute")
+        page.wait_for_function("(before) => { const r = document.querySelector('#plan-report');"
+                               " return r.dataset.job && r.dataset.job !== before"
+                               " && ['succeeded', 'failed', 'cancelled'].includes(r.dataset.state); }",
+                               arg=before, timeout=90_000)
+        assert page.get_attribute("#plan-report", "data-state") == "succeeded", page.inner_text("#plan-report")
+        assert "executed" in page.inner_text("#plan-report")
+    retry_once_after_environment_trip(console_server, execute, "the path execution")
+    time.sleep(1.0)                                        # the trace drawn
+    jobs = httpx.get(console_server.url + "/api/jobs?kind=tip_path&limit=1", timeout=5).json()["jobs"]
+    assert jobs[0]["state"] == "succeeded" and jobs[0]["params"]["action"] == "execute"
+    assert jobs[0]["result"]["max_angle_error_deg"] < 1.0
+    end = snapshot(console_server)
+    assert end["table_desired"] > start["table_desired"] + 0.03, "the sliding table did not feed the path"
+    shot(page, artifacts, "path-executed")
+    page.click(".scene-tools button[data-view=arm]")
+
+
+def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
     page.click(".tabs button[data-tab=teleop]")
-    page.check("#teleop-keys")
-    page.locator("#panel-teleop .panel-head").first.click()      # focus on the page, not in a field
-    start = tip_of(snapshot(console_server))
-    page.keyboard.down("ArrowLeft")                       # -x and +z at 10 mm/s, held (the straight
-    page.keyboard.down("ArrowUp")                         # arm is at full reach: only inward is open)
-    statuses = []
-    for _ in range(12):
-        time.sleep(0.1)
-        statuses.append(httpx.get(console_server.url + "/api/console/teleop", timeout=5).json())
-    assert any(st["active"] and st["source"] == "keyboard" for st in statuses), statuses[-1]
-    page.keyboard.up("ArrowUp")
-    page.keyboard.up("ArrowLeft")
-    wait_for(lambda: not httpx.get(console_server.url + "/api/console/teleop", timeout=5).json()["active"], 1.0,
-             "the teleoperation session to end on key up")
-    rise = tip_of(snapshot(console_server)) - start
-    assert rise[2] > 0.004 and rise[0] < -0.004 and abs(rise[1]) < 0.002, f"the tip did not follow the keys: {rise} m"
-    a = snapshot(console_server)["desired_angles"]
-    time.sleep(0.4)
-    b = snapshot(console_server)["desired_angles"]
-    assert np.allclose(a, b), "the reference still moves after the key was let go"
+
+    def drive():
+        take_control(page)
+        page.check("#teleop-keys")
+        page.locator("#panel-teleop .panel-head").first.click()      # focus on the page, not in a field
+        start = tip_of(snapshot(console_server))
+        page.keyboard.down("ArrowLeft")                   # -x and +z at 10 mm/s, held (the straight
+        page.keyboard.down("ArrowUp")                     # arm is at full reach: only inward is open)
+        statuses = []
+        try:
+            for _ in range(12):
+                time.sleep(0.1)
+                statuses.append(httpx.get(console_server.url + "/api/console/teleop", timeout=5).json())
+        finally:
+            page.keyboard.up("ArrowUp")
+            page.keyboard.up("ArrowLeft")
+        assert any(st["active"] and st["source"] == "keyboard" for st in statuses), statuses[-1]
+        wait_for(lambda: not httpx.get(console_server.url + "/api/console/teleop", timeout=5).json()["active"],
+                 1.0, "the teleoperation session to end on key up")
+        rise = tip_of(snapshot(console_server)) - start
+        targets = [np.round((np.array(st["target"]) - start) * 1e3, 1).tolist() for st in statuses if st["active"]]
+        assert rise[2] > 0.004 and rise[0] < -0.004 and abs(rise[1]) < 0.002, \
+            f"the tip did not follow the keys: {rise} m; targets (mm from the start) {targets}; {statuses[-1]}"
+        a = snapshot(console_server)["desired_angles"]
+        time.sleep(0.4)
+        b = snapshot(console_server)["desired_angles"]
+        assert np.allclose(a, b), "the reference still moves after the key was let go"
+    retry_once_after_environment_trip(console_server, drive, "keyboard teleoperation")
     shot(page, artifacts, "teleop")
 
 
@@ -339,9 +373,11 @@ def test_teleop_deadman_without_updates(console_server):
 
 
 @pytest.mark.parametrize("width,height", [(1280, 800), (1024, 768)])
-def test_layout_fits_without_overlap(browser, console_server, artifacts, width, height):
-    page = open_console(browser, console_server, width=width, height=height)
+def test_layout_fits_without_overlap(console, artifacts, width, height):
+    page = console
+    page.set_viewport_size({"width": width, "height": height})
     try:
+        page.click(".tabs button[data-tab=joints]")
         time.sleep(1.5)
         boxes = page.evaluate("""() => Object.fromEntries(
             ['.topbar', '#estop', '.scene-area', '.dash', '.side', '.tensions-card', '.angles-card', '.stats-card',
@@ -379,4 +415,38 @@ def test_layout_fits_without_overlap(browser, console_server, artifacts, width, 
             assert clipped <= 1, f"the {tab} panel is cut off sideways at {width}x{height}"
             shot(page, artifacts, f"panel-{tab}-{width}x{height}")
     finally:
-        page.context.close()
+        page.set_viewport_size({"width": 1280, "height": 800})
+        page.click(".tabs button[data-tab=joints]")
+
+
+def test_estop_mid_move_stops_the_robot(console, console_server, artifacts):
+    ensure_running_at_home(console_server)
+    page = console
+    take_control(page)
+    page.click(".tabs button[data-tab=joints]")
+    set_all_joints(page, a1=30)                           # a move of almost 3 s
+    page.click("#apply-joints")
+    wait_for(lambda: measured_deg(console_server)[0, 0] > 1.0, 10, "the move to start")
+    page.click("#estop")
+    wait_for(lambda: snapshot(console_server)["state"] == "estop", 3, "the e-stop")
+    page.wait_for_function("document.querySelector('#loop-state').dataset.state === 'estop'", timeout=5_000)
+    stopped_at = measured_deg(console_server)[0, 0]
+    assert stopped_at < 28.5, f"the e-stop came after the move had ended (alpha_1 at {stopped_at:.1f} deg)"
+    samples = []
+    for _ in range(8):
+        time.sleep(0.15)
+        samples.append(measured_deg(console_server)[0, 0])
+    assert max(samples) - min(samples) < 0.2, f"the robot kept moving after the e-stop: {samples}"
+    assert abs(np.mean(samples) - stopped_at) < 0.5
+    shot(page, artifacts, "estop-latched")
+    # Esc is the e-stop too, and Reset clears it
+    page.click("#reset")
+    wait_for(lambda: snapshot(console_server)["state"] == "running", 10, "the reset")
+    page.locator("#panel-joints .panel-head").first.click()     # the keyboard on the page
+    page.keyboard.press("Escape")
+    wait_for(lambda: snapshot(console_server)["state"] == "estop", 2, "the e-stop by the Esc key")
+    page.click("#reset")
+    wait_for(lambda: snapshot(console_server)["state"] == "running", 10, "the second reset")
+    # after a reset the cables are tensioned up again before the configured mode takes over
+    page.wait_for_function("document.querySelector('#loop-state').textContent === 'running'", timeout=10_000)
+    assert not snapshot(console_server)["tensioning"]

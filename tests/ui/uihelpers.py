@@ -27,6 +27,10 @@ def skip_reason() -> str | None:
     return None
 
 
+# The 3D view at half resolution: a quarter of the pixels for Chromium's software WebGL to fill
+SCENE_DPR = os.environ.get("CSR_UI_SCENE_DPR", "0.5")
+
+
 def open_console(browser, server, *, width: int = 1280, height: int = 800, signed_in: bool = True):
     """A fresh page on the console; signed in (token and operator in the session) unless told."""
     context = browser.new_context(viewport={"width": width, "height": height})
@@ -37,7 +41,7 @@ def open_console(browser, server, *, width: int = 1280, height: int = 800, signe
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.errors = errors
-    page.goto(server.url + "/")
+    page.goto(server.url + (f"/?sceneDpr={SCENE_DPR}" if SCENE_DPR else "/"))
     page.wait_for_function("window.csrConsole && window.csrConsole.snap !== null", timeout=20_000)
     scene = page.frame_locator("#scene")
     scene.locator("canvas").first.wait_for(state="visible", timeout=20_000)

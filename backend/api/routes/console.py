@@ -87,6 +87,17 @@ class ObstaclesBody(Request):
     obstacles: Annotated[list[SphereObstacle], Field(max_length=50)]
 
 
+class CameraBody(Request):
+    view: Literal["arm", "tip", "top", "side", "travel"] = Field(
+        description="arm: three-quarter view of the arm; tip: close to the tip; top; side; travel: the whole "
+                    "table travel")
+
+
+class CameraResult(BaseModel):
+    view: str
+    clients: int = Field(description="3D views moved")
+
+
 class TeleopBody(Request):
     """A new tip target (``position``, world frame, m) or a step of the current one (``delta``, m)."""
 
@@ -223,6 +234,15 @@ def play_preview(runtime: RuntimeDep, _: Authenticated) -> SceneState:
 def clear_trace(runtime: RuntimeDep, _: Authenticated) -> SceneState:
     console_of(runtime).request_trace_clear()
     return _scene(runtime)
+
+
+@router.post("/camera", response_model=CameraResult, summary="point the 3D views' cameras at a preset",
+             responses={404: {"description": "no 3D scene"}})
+def set_camera(body: CameraBody, runtime: RuntimeDep, _: Authenticated) -> CameraResult:
+    scene = runtime.scene
+    if scene is None or not hasattr(scene, "set_camera"):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "the 3D scene is not running (csr serve --no-viser)")
+    return CameraResult(view=body.view, clients=scene.set_camera(body.view))
 
 
 # ============================================================================ teleoperation
