@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from backend.control.loop import ReferenceSuperseded
 from backend.control.reference import synchronised_duration
 from backend.control.snapshot import LoopState
 from model.kinematics import cable_lengths, pose_from_angles
@@ -38,6 +39,7 @@ from model.kinematics import cable_lengths, pose_from_angles
 DEADMAN_TIMEOUT = 0.3     # s without an update before the robot holds
 STREAM_RATE_HZ = 25.0     # how often a moving goal is re-sent to the loop
 TAKEOVER_TOLERANCE = 0.01  # rad: the reference off our trajectory by more: someone else commands
+TAKEN_OVER = "another command took over the robot"
                            # (used only with a loop that does not number its references)
 _X = np.array([1.0, 0.0, 0.0])
 
@@ -132,13 +134,13 @@ class Teleop:
 
     def _on_tick(self, snap) -> None:
         """Loop listener (O(1)): the tick that applied our trajectory fixes its start time. The
-        loop starts a trajectory at the time of the tick before (its clock is read after the
+        loop starts a trajectory at the reference time of the tick before (its clock is read after the
         commands are applied), which is the time of the previous snapshot."""
         applying = self._applying
         if applying is not None and getattr(snap, "reference_id", None) == applying[0]:
             applying[1].t0 = self._previous_time - applying[2]
             self._applying = None
-        self._previous_time = snap.time
+        self._previous_time = snap.reference_time
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -306,6 +308,8 @@ class Teleop:
             if session.dirty and time.monotonic() - session.last_post >= self.period:
                 try:
                     self._post(session)
+                except ReferenceSuperseded:
+                    self.end(TAKEN_OVER, owner=session.owner)
                 except Exception as exc:  # noqa: BLE001 - a refused trajectory ends the session safely
                     self.end(f"the loop refused the motion: {exc}", owner=session.owner)
 
@@ -325,12 +329,13 @@ class Teleop:
         seg = session.segment
         current_id = getattr(snap, "reference_id", None)
         if current_id is not None and session.reference_id is not None:
-            if current_id > session.reference_id:
-                return "another command took over the robot", False
-        elif seg is not None and snap.time > seg.t0 + 4 * loop.period:
-            expected, _, _ = seg.state(snap.time)
+            issued = getattr(loop, "last_reference_id", current_id)       # applied or still queued
+            if max(current_id, issued) > session.reference_id:
+                return TAKEN_OVER, False
+        elif seg is not None and snap.reference_time > seg.t0 + 4 * loop.period:
+            expected, _, _ = seg.state(snap.reference_time)
             if np.abs(np.asarray(snap.desired_angles) - expected).max() > TAKEOVER_TOLERANCE:
-                return "another command took over the robot", False
+                return TAKEN_OVER, False
         return None, False
 
     def _post(self, session: _Session) -> None:
@@ -341,7 +346,7 @@ class Teleop:
             session.dirty = False
             session.last_post = time.monotonic()
         snap = loop.snapshot
-        t_apply = snap.time       # a trajectory posted now starts at the time of the latest tick
+        t_apply = snap.reference_time   # a trajectory posted now starts at the latest tick's reference time
         seg = session.segment
         if seg is not None:                       # continue our own trajectory smoothly
             p0, v0, a0 = seg.state(t_apply)
@@ -370,11 +375,13 @@ class Teleop:
         # Computing took a while and the loop went on along the old trajectory: the new one, which
         # agrees with it in position, rate and acceleration at t_apply, is sent from where the loop
         # is now (a tick may still pass before it takes it: micro-radians at the splice).
-        skip = max(0.0, loop.snapshot.time - t_apply)
+        skip = max(0.0, loop.snapshot.reference_time - t_apply)
         times, angles = new.sample(dt, skip)
         angles = np.clip(angles, lim[..., 0], lim[..., 1])
         table = np.full(len(times), session.table)
-        ref_id = loop.run_trajectory(times, angles, table)   # LoopCommandError ends the session (see _work)
+        # continuing our own reference: refused if another command issued one since (a move, a
+        # hold, a job), which ends the session instead of silently overriding that command
+        ref_id = loop.run_trajectory(times, angles, table, supersedes=session.reference_id)
         session.reference_id = ref_id if isinstance(ref_id, int) else None
         session.segment = new
         if session.reference_id is not None:

@@ -14,11 +14,12 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated
 
 import numpy as np
 import tomli_w
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from model.fields import Finite, NonNegative, Positive
 
 N_JOINTS = 6
 N_LINKS = 7
@@ -27,15 +28,6 @@ N_ANGLES = 12
 GRAVITY = 9.81  # m/s^2, along -Z of the global frame
 
 
-def _finite(value: float) -> float:
-    if not math.isfinite(value):
-        raise ValueError(f"must be a finite number, got {value!r}")
-    return value
-
-
-Finite = Annotated[float, AfterValidator(_finite)]
-Positive = Annotated[float, Field(gt=0.0), AfterValidator(_finite)]
-NonNegative = Annotated[float, Field(ge=0.0), AfterValidator(_finite)]
 Vec3 = tuple[Finite, Finite, Finite]
 Mat3 = tuple[Vec3, Vec3, Vec3]
 

@@ -69,6 +69,8 @@ class Snapshot(BaseModel):
     faults: list[Trip] = Field(description="active driver faults")
     stats: LoopStats
     tension_problems: list[str] = Field(description="tensions the inverse dynamics could not meet")
+    reference_time: float = Field(0.0, description="the clock the moves and trajectories run on, s: the loop "
+                                                   "time less the stalls of the loop")
     tensioning: bool = Field(False, description="the cables are being tensioned up (start-up, after a reset): "
                                                 "moves wait, teleoperation is refused")
 

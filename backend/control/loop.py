@@ -62,6 +62,10 @@ class LoopCommandError(ValueError):
     """A command the loop refuses (bad target, wrong state); nothing was changed."""
 
 
+class ReferenceSuperseded(LoopCommandError):
+    """A continuation was refused: another command issued a reference in between."""
+
+
 class ControlLoop:
     """The control loop around one driver; see the module docstring."""
 
@@ -95,6 +99,7 @@ class ControlLoop:
         self._ref_clock = 0.0                  # s, the references' clock: the loop time less the stalls
         self._last_good_values: dict[str, np.ndarray] = {}
         self._reference_posted = 0            # id of the last reference a command asked for
+        self._reference_lock = threading.Lock()
         self._reference_id = 0                # id of the reference the loop follows now
         self._tension_up: tuple[float, np.ndarray, ControlMode] | None = None   # (start, E0, mode)
         self._slack_armed = True
@@ -254,9 +259,23 @@ class ControlLoop:
     def set_gains(self, gains: ControlGains) -> None:
         self._post(lambda: self.controller.set_gains(gains))
 
-    def _next_reference_id(self) -> int:
-        self._reference_posted += 1
+    @property
+    def last_reference_id(self) -> int:
+        """The id of the last move, trajectory or hold a command asked for (applied or not yet)."""
         return self._reference_posted
+
+    def _post_reference(self, start: Callable[[int], None], supersedes: int | None = None) -> int:
+        """Issue the next reference id and queue ``start(id)``, atomically: ids are applied in
+        the order they are issued. With ``supersedes``, refuse (:class:`ReferenceSuperseded`)
+        unless that id is still the last one issued: nobody else commanded in between."""
+        with self._reference_lock:
+            if supersedes is not None and self._reference_posted != supersedes:
+                raise ReferenceSuperseded(f"reference {supersedes} was superseded by reference "
+                                          f"{self._reference_posted} from another command")
+            self._reference_posted += 1
+            ref_id = self._reference_posted
+            self._post(lambda: start(ref_id))
+        return ref_id
 
     def set_joint_target(self, angles, table: float | None = None) -> int:
         """Move to ``angles`` (6, 2) rad (and the table to ``table`` m) by a synchronised smooth move.
@@ -272,12 +291,15 @@ class ControlLoop:
             raise LoopCommandError(f"joint target must have shape (6, 2); got {target.shape}")
         if table is not None:
             self._check_table(table)
-        ref_id = self._next_reference_id()
-        self._post(lambda: self._start_move(target, table, ref_id))
-        return ref_id
+        return self._post_reference(lambda ref_id: self._start_move(target, table, ref_id))
 
-    def run_trajectory(self, times, angles, table) -> int:
-        """Follow a time-parameterised trajectory, starting now; returns its reference id."""
+    def run_trajectory(self, times, angles, table, *, supersedes: int | None = None) -> int:
+        """Follow a time-parameterised trajectory, starting now; returns its reference id.
+
+        ``supersedes``: the id of the caller's own current reference, which this one continues
+        (a stream of re-planned segments): refused with :class:`ReferenceSuperseded` if any other
+        command issued a reference since.
+        """
         angles = np.asarray(angles, dtype=float)
         try:
             kinematics.check_within_limits(angles, self.params, name="trajectory")
@@ -295,15 +317,11 @@ class ControlLoop:
             raise LoopCommandError(
                 f"trajectory needs cable C{j + 1} at {speeds[k, j] * 1e3:.1f} mm/s at t = {probe.times[k]:.2f} s, "
                 f"above the {self.config.max_cable_speed * 1e3:.0f} mm/s cable speed limit; slow it down")
-        ref_id = self._next_reference_id()
-        self._post(lambda: self._start_trajectory(probe, ref_id))
-        return ref_id
+        return self._post_reference(lambda ref_id: self._start_trajectory(probe, ref_id), supersedes)
 
     def hold(self) -> int:
         """Stop the current motion where the reference is; returns the hold's reference id."""
-        ref_id = self._next_reference_id()
-        self._post(lambda: self._hold_here(ref_id))
-        return ref_id
+        return self._post_reference(self._hold_here)
 
     def estop(self, reason: str = "e-stop pressed") -> None:
         """Emergency stop: drives off now (from the calling thread), latched until :meth:`reset`."""
@@ -497,7 +515,8 @@ class ControlLoop:
             motor_command=frozen(command), motor_positions=frozen(frame.motor_positions),
             table_desired=float(ref.table), table_measured=float(frame.table_position),
             reference_done=bool(ref.done), reference_id=self._reference_id, trips=self._trips, faults=faults, stats=self._stats,
-            tension_problems=tuple(inv.problems), tensioning=self.tensioning)
+            tension_problems=tuple(inv.problems), reference_time=self._ref_clock,
+            tensioning=self.tensioning)
         self._snapshot = snap
         with self._tick_event:
             self._tick_event.notify_all()

@@ -59,6 +59,7 @@ class Snapshot:
     faults: tuple = ()
     stats: LoopStats = field(default_factory=lambda: LoopStats(0.0))
     tension_problems: tuple = ()
+    reference_time: float = 0.0    # s, the references' clock: ``time`` less the stalls (see ControlLoop)
     tensioning: bool = False       # the start-up / after-reset tension ramp runs, slack check not armed yet
 
     def to_dict(self) -> dict:

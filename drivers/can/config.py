@@ -31,10 +31,12 @@ from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
+
+from model.fields import Finite, FrozenSection, NonNegative, Positive
 
 from model.params import ANGLE_NAMES, N_ANGLES, N_CABLES
 
@@ -51,21 +53,6 @@ OD_TARGET_POSITION = (0x607A, 0)
 OD_ANALOGUE_INPUT = 0x6401          # 0x6401:k is channel k of a sensor board (CiA 401)
 
 DEFAULT_CONFIG = "robot.toml"
-
-
-def _finite(value: float) -> float:
-    if not math.isfinite(value):
-        raise ValueError(f"must be a finite number, got {value!r}")
-    return value
-
-
-Finite = Annotated[float, AfterValidator(_finite)]
-Positive = Annotated[float, Field(gt=0.0), AfterValidator(_finite)]
-NonNegative = Annotated[float, Field(ge=0.0), AfterValidator(_finite)]
-
-
-class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
 
 # ---------------------------------------------------------------------------------- entries
@@ -89,7 +76,7 @@ def format_entry(entry: tuple[int, int]) -> str:
     return f"0x{entry[0]:04X}:{entry[1]}"
 
 
-class PdoConfig(_Section):
+class PdoConfig(FrozenSection):
     """One PDO: its number (1 = RPDO1/TPDO1...), COB-ID (None: the predefined connection set),
     transmission type (1..240: every n-th SYNC; 254/255: event-driven) and mapped entries."""
 
@@ -125,7 +112,7 @@ class PdoConfig(_Section):
         return base + 0x100 * (self.number - 1) + node_id
 
 
-class DevicePdos(_Section):
+class DevicePdos(FrozenSection):
     """The PDO mapping of a device type: RPDOs (master -> device) and TPDOs (device -> master)."""
 
     rpdo: tuple[PdoConfig, ...] = ()
@@ -166,7 +153,7 @@ def _default_pdos() -> dict[str, DevicePdos]:
 
 
 # ---------------------------------------------------------------------------------- sections
-class BusConfig(_Section):
+class BusConfig(FrozenSection):
     """Timing of the CANopen services (s, Hz)."""
 
     sync_rate_hz: Positive = Field(500.0, description="SYNC rate = control rate, Hz")
@@ -208,7 +195,7 @@ class BusConfig(_Section):
         return self
 
 
-class ChannelConfig(_Section):
+class ChannelConfig(FrozenSection):
     """One CAN channel (python-can): ``interface`` socketcan, pcan, kvaser, vector, virtual, ..."""
 
     name: str = Field(min_length=1, description="name the nodes refer to")
@@ -236,7 +223,7 @@ class ChannelConfig(_Section):
         return kw
 
 
-class NodeConfig(_Section):
+class NodeConfig(FrozenSection):
     """One device on a channel. ``cable`` (1..18) for a cable drive; ``cables`` (1..18, in channel
     order) for a force board; ``angles`` (``alpha_1`` .. ``beta_6``, in channel order) for an
     angle board. ``pdo`` overrides the type's mapping."""
@@ -288,7 +275,7 @@ Scalar_or_list = float | tuple[float, ...]
 Int_or_list = int | tuple[int, ...]
 
 
-class UnitsConfig(_Section):
+class UnitsConfig(FrozenSection):
     """Counts <-> SI. A scalar applies to every channel of its kind; a list gives one per channel
     (18 drives in cable order, 12 angles in the order alpha_1, beta_1, ..., 18 forces).
     A negative scale flips the direction."""
@@ -324,7 +311,7 @@ class UnitsConfig(_Section):
         return self
 
 
-class LimitsConfig(_Section):
+class LimitsConfig(FrozenSection):
     """Travel and plausibility limits (SI). A reading outside them counts as a malformed PDO."""
 
     motor_travel_m: tuple[Finite, Finite] = (-0.08, 0.08)
@@ -347,7 +334,7 @@ class LimitsConfig(_Section):
         return self
 
 
-class CanConfig(_Section):
+class CanConfig(FrozenSection):
     """Everything the CAN driver and the emulator need; see the module docstring."""
 
     name: str = "custom"

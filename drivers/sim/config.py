@@ -8,33 +8,19 @@ default, errors of the order of the paper's prototype). The numbers and their re
 
 from __future__ import annotations
 
-import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from model.fields import Finite, FrozenSection, NonNegative, Positive
 
 from model.params import RobotParams
 
 
-def _finite(value: float) -> float:
-    if not math.isfinite(value):
-        raise ValueError(f"must be a finite number, got {value!r}")
-    return value
-
-
-Finite = Annotated[float, AfterValidator(_finite)]
-Positive = Annotated[float, Field(gt=0.0), AfterValidator(_finite)]
-NonNegative = Annotated[float, Field(ge=0.0), AfterValidator(_finite)]
-
-
-class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class PhysicsConfig(_Section):
+class PhysicsConfig(FrozenSection):
     """Integration and passive dissipation."""
 
     timestep: Positive = 0.001             # s, MuJoCo step (implicitfast)
@@ -51,7 +37,7 @@ class PhysicsConfig(_Section):
         return self
 
 
-class CableConfig(_Section):
+class CableConfig(FrozenSection):
     """The 18 cables: elastic one-sided members with capstan friction at every hole."""
 
     axial_stiffness_error: Finite = 0.0    # relative, systematic: as-built EA = nominal EA (1 + this)
@@ -63,7 +49,7 @@ class CableConfig(_Section):
     zero_offset_sigma: NonNegative = 0.0   # m, seeded encoder-zero (calibration) error per cable
 
 
-class JointConfig(_Section):
+class JointConfig(FrozenSection):
     """Axial compliance of the universal joints (E_sec)."""
 
     axial_stiffness: Positive | None = None  # N/m per joint-to-disc distance; None = rigid (no E_sec)
@@ -78,7 +64,7 @@ class JointConfig(_Section):
         return self
 
 
-class ToleranceConfig(_Section):
+class ToleranceConfig(FrozenSection):
     """Manufacturing tolerances: seeded random offsets (one standard deviation each)."""
 
     link_length_sigma: NonNegative = 0.0   # m, l_0..l_6
@@ -90,7 +76,7 @@ class ToleranceConfig(_Section):
     mass_sigma: NonNegative = 0.0          # relative, mass (and inertia) of each link and ring
 
 
-class MotorConfig(_Section):
+class MotorConfig(FrozenSection):
     """The 18 cable drives: position loop, velocity loop, speed and force limits (Figure 9)."""
 
     bandwidth: Positive = 45.0             # Hz, natural frequency of the closed position loop
@@ -108,7 +94,7 @@ class MotorConfig(_Section):
         return self
 
 
-class TableConfig(_Section):
+class TableConfig(FrozenSection):
     """Sliding-table drive: a position servo on the slide joint."""
 
     stiffness: Positive = 2.0e4            # N/m, servo proportional gain
@@ -117,7 +103,7 @@ class TableConfig(_Section):
     initial_position: Finite = 0.0         # m
 
 
-class SensorConfig(_Section):
+class SensorConfig(FrozenSection):
     """Angle sensors, force transducers and encoders."""
 
     angle_resolution: NonNegative = 0.0    # rad per count (0: no quantisation)
@@ -130,7 +116,7 @@ class SensorConfig(_Section):
     table_resolution: NonNegative = 0.0    # m per count
 
 
-class InitialConfig(_Section):
+class InitialConfig(FrozenSection):
     """The state the plant starts in (arm straight, drives off, brakes holding)."""
 
     pretension: NonNegative = 5.0          # N: motors start hauled in by this tension's stretch
@@ -143,7 +129,7 @@ class InitialConfig(_Section):
         return self
 
 
-class SimConfig(_Section):
+class SimConfig(FrozenSection):
     """Everything the simulated robot needs: nominal robot, error sources, drives, sensors."""
 
     name: str = "custom"

@@ -251,3 +251,24 @@ def test_a_stalled_loop_catches_up_along_the_pose_path_without_slackening_a_cabl
     finally:
         loop.stop()
         driver.close()
+
+
+def test_a_continuation_is_refused_once_another_command_issued_a_reference(robot):
+    """A stream of re-planned segments (teleoperation) passes the id of its own last segment:
+    if a move was issued in between, even one not applied yet, the continuation is refused
+    instead of silently overriding it."""
+    from backend.control.loop import ReferenceSuperseded
+
+    driver, loop = robot
+    times = np.linspace(0.0, 0.5, 26)
+    angles = np.zeros((26, 6, 2))
+    angles[:, 5, 0] = np.linspace(0.0, 0.05, 26)
+    table = np.full(26, loop.snapshot.table_desired)
+    own = loop.run_trajectory(times, angles, table)
+    again = loop.run_trajectory(times, angles, table, supersedes=own)    # nobody in between: accepted
+    assert again == own + 1 == loop.last_reference_id
+    move = loop.set_joint_target(target_deg())                          # someone else, still queued
+    with pytest.raises(ReferenceSuperseded, match=f"superseded by reference {move}"):
+        loop.run_trajectory(times, angles, table, supersedes=again)
+    loop.run_for(0.1)
+    assert loop.snapshot.reference_id == move == loop.last_reference_id  # the move is what runs

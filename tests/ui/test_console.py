@@ -424,14 +424,26 @@ def test_estop_mid_move_stops_the_robot(console, console_server, artifacts):
     page = console
     take_control(page)
     page.click(".tabs button[data-tab=joints]")
-    set_all_joints(page, a1=30)                           # a move of almost 3 s
-    page.click("#apply-joints")
-    wait_for(lambda: measured_deg(console_server)[0, 0] > 1.0, 10, "the move to start")
-    page.click("#estop")
-    wait_for(lambda: snapshot(console_server)["state"] == "estop", 3, "the e-stop")
+    stopped_at = None
+    for attempt, goal in enumerate((30.0, 0.0, 30.0)):    # moves of almost 3 s, there and back
+        set_all_joints(page, a1=goal)
+        before = measured_deg(console_server)[0, 0]
+        page.click("#apply-joints")
+        wait_for(lambda: abs(measured_deg(console_server)[0, 0] - before) > 1.0, 10, "the move to start")
+        page.click("#estop")
+        wait_for(lambda: snapshot(console_server)["state"] == "estop", 3, "the e-stop")
+        angle = measured_deg(console_server)[0, 0]
+        if abs(angle - goal) > 1.5:
+            stopped_at = angle
+            break
+        # a loaded machine can take seconds over a click in the page: then the move was over
+        warnings.warn(f"the e-stop landed after the move had ended (alpha_1 at {angle:.1f} deg, "
+                      f"attempt {attempt + 1}): trying the move the other way")
+        page.click("#reset")
+        wait_for(lambda: snapshot(console_server)["state"] == "running" and not snapshot(console_server)["tensioning"],
+                 10, "the reset")
+    assert stopped_at is not None, "in three moves the e-stop never landed while the robot was moving"
     page.wait_for_function("document.querySelector('#loop-state').dataset.state === 'estop'", timeout=5_000)
-    stopped_at = measured_deg(console_server)[0, 0]
-    assert stopped_at < 28.5, f"the e-stop came after the move had ended (alpha_1 at {stopped_at:.1f} deg)"
     samples = []
     for _ in range(8):
         time.sleep(0.15)

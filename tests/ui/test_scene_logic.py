@@ -113,8 +113,9 @@ def test_the_streamed_reference_is_smooth(runtime):
     on = {"on": True}
 
     def listener(snap):                             # the loop thread, every tick
-        if on["on"] and (not samples or snap.time - samples[-1][0] > 1e-6):   # the sim clock advanced
-            samples.append((snap.time, np.asarray(snap.desired_angles).ravel()))
+        # on the references' clock (a stall of the loop on this loaded machine delays it)
+        if on["on"] and (not samples or snap.reference_time - samples[-1][0] > 1e-6):
+            samples.append((snap.reference_time, np.asarray(snap.desired_angles).ravel()))
     rt.loop.add_listener(listener)
     final = start + np.array([-0.005, 0.0, 0.02])
     try:
