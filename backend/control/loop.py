@@ -31,8 +31,9 @@ from model import dynamics, kinematics
 from model.control import GAIN_PRESETS, CableController, ControlGains, ControlMode
 from model.params import N_CABLES, RobotParams
 
-# A tick advances the references by at most this many periods: a stall delays them.
-MAX_REFERENCE_STEP = 2.0
+# A tick advances the references by at most this many periods: a longer stall delays them.
+# Ticks a few milliseconds late (a loaded machine) still advance in full.
+MAX_REFERENCE_STEP = 5.0
 
 
 class LoopConfig(BaseModel):
@@ -97,6 +98,7 @@ class ControlLoop:
         self._listeners: list[Callable[[Snapshot], None]] = []
         self._time = 0.0
         self._ref_clock = 0.0                  # s, the references' clock: the loop time less the stalls
+        self._ref_step = 0.0                   # s it advanced by at the last tick
         self._last_good_values: dict[str, np.ndarray] = {}
         self._reference_posted = 0            # id of the last reference a command asked for
         self._reference_lock = threading.Lock()
@@ -530,13 +532,14 @@ class ControlLoop:
         bus) a move or trajectory resumes where it was instead of jumping to where it would be:
         it is delayed, not stepped. The accumulated delay is ``stats.reference_delay``."""
         elapsed = max(now - self._time, 0.0)
-        self._ref_clock += min(elapsed, MAX_REFERENCE_STEP * self.period)
+        self._ref_step = min(elapsed, MAX_REFERENCE_STEP * self.period)
+        self._ref_clock += self._ref_step
         self._time = now
 
     def _slew_limited(self, step: np.ndarray) -> np.ndarray:
-        """``step`` (18,) m scaled down as a whole so that no cable moves more than 1.5 periods
-        of ``max_cable_speed``."""
-        limit = self.config.max_cable_speed * self.period * 1.5
+        """``step`` (18,) m scaled down as a whole so that no cable moves faster than 1.5 times
+        ``max_cable_speed`` over the time the references advanced (at least a period)."""
+        limit = self.config.max_cable_speed * max(self._ref_step, self.period) * 1.5
         largest = float(np.abs(step).max())
         return step if largest <= limit else step * (limit / largest)
 

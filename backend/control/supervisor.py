@@ -99,14 +99,12 @@ class Supervisor:
                               f"is beyond its limit", now))
         if check_tension:
             forces = np.asarray(frame.cable_forces)
-            slack = forces < self.limits.min_tension
-            if self.limits.slack_trip and self._debounced("slack", bool(np.any(slack))):
-                j = int(np.flatnonzero(slack)[0])
+            if self.limits.slack_trip and self._debounced("slack", bool(forces.min() < self.limits.min_tension)):
+                j = int(np.flatnonzero(forces < self.limits.min_tension)[0])
                 trips.append(Trip("cable.slack", f"cable C{j + 1} slack: {forces[j]:.2f} N below "
                                   f"T_min = {self.limits.min_tension:g} N", now))
-            over = forces > self._t_max
-            if self._debounced("overload", bool(np.any(over))):
-                j = int(np.flatnonzero(over)[0])
+            if self._debounced("overload", bool(forces.max() > self._t_max)):
+                j = int(np.flatnonzero(forces > self._t_max)[0])
                 trips.append(Trip("cable.overload", f"cable C{j + 1} overload: {forces[j]:.1f} N above "
                                   f"T_max = {self._t_max:g} N", now))
         if consecutive_overruns >= self.limits.max_consecutive_overruns:

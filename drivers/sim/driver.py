@@ -125,6 +125,8 @@ class SimDriver(RobotDriver):
         return False
 
     def _extra_faults(self) -> list[Fault]:
+        if self.sensors.all_valid:                          # the common case, once per tick
+            return []
         out = []
         for group, valid in self.sensors.valid.items():
             bad = np.flatnonzero(~np.asarray(valid).reshape(-1))

@@ -66,6 +66,11 @@ class SensorModel:
         self._valid_view = {g: _frozen(v.copy()) for g, v in self.valid.items()}
         self._all_valid = all(bool(v.all()) for v in self.valid.values())
 
+    @property
+    def all_valid(self) -> bool:
+        """No channel is marked invalid."""
+        return self._all_valid
+
     def sample(self, plant: Plant) -> SensorFrame:
         cfg = self.config
         q_delayed, _ = plant.history(self.angle_delay_steps)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from backend.control.loop import ControlLoop, LoopCommandError, LoopConfig
+from backend.control.loop import MAX_REFERENCE_STEP, ControlLoop, LoopCommandError, LoopConfig
 from backend.control.snapshot import LoopState
 from drivers.base import Fault
 from drivers.sim.driver import SimDriver
@@ -244,10 +244,12 @@ def test_a_stalled_loop_catches_up_along_the_pose_path_without_slackening_a_cabl
         snaps = record(loop, 4.0)
         assert all(s.state is LoopState.RUNNING for s in snaps), snaps[-1].trips
         steps = np.abs(np.diff([s.motor_command for s in snaps], axis=0)).max()
-        assert steps <= loop.config.max_cable_speed * loop.period * 1.5 + 1e-12
+        assert steps <= loop.config.max_cable_speed * MAX_REFERENCE_STEP * loop.period * 1.5 + 1e-12
         assert min(s.measured_tensions.min() for s in snaps) > loop.config.supervisor.min_tension
         assert np.degrees(np.abs(driver.truth().angles - goal)).max() < 0.1
-        assert snaps[-1].stats.reference_delay == pytest.approx(0.3 - loop.period, abs=1e-6)   # delayed, not stepped
+        # delayed, not stepped: the first tick after the stall advanced the move by MAX_REFERENCE_STEP periods
+        late = 0.3 + loop.period - MAX_REFERENCE_STEP * loop.period
+        assert snaps[-1].stats.reference_delay == pytest.approx(late, abs=1e-6)
     finally:
         loop.stop()
         driver.close()
