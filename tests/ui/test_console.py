@@ -52,6 +52,26 @@ def operator_headers(server) -> dict:
     return {**auth, "X-CSR-Lease": lease["lease_id"]}
 
 
+def trip_context(server, trips: list) -> str:
+    """What the motion recordings show around a slack trip: the tripped cable's tension and the
+    loop's timing over the last second before it (for the warning; the recordings are 100 Hz)."""
+    from backend.recording import SNAPSHOT_TOPIC, read_messages
+
+    slack = [t for t in trips if t["code"] == "cable.slack"]
+    recordings = sorted((server.data_dir / "recordings").glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    if not slack or not recordings:
+        return ""
+    cable = int(slack[0]["message"].split()[1][1:]) - 1
+    snaps = [m for topic, _, m in read_messages(recordings[-1]) if topic == SNAPSHOT_TOPIC]
+    before = [s for s in snaps if s["time"] <= slack[0]["time"] and s["time"] > slack[0]["time"] - 1.0]
+    if not before:
+        return f" (no snapshots before the trip in {recordings[-1].name})"
+    tension = [round(s["measured_tensions"][cable], 1) for s in before[-20:]]
+    stats = before[-1]["stats"]
+    return (f" | C{cable + 1} over the last 0.2 s: {tension} N; period p99 {stats['period_p99'] * 1e3:.1f} ms, "
+            f"max {stats['period_max'] * 1e3:.1f} ms, reference delay {stats['reference_delay'] * 1e3:.0f} ms")
+
+
 def ensure_running_at_home(server) -> None:
     """Reset a stopped loop and bring the arm straight (through the API, before a test starts).
 
@@ -65,7 +85,7 @@ def ensure_running_at_home(server) -> None:
             s = snapshot(server)
             if s["state"] != "running":
                 if attempt or s["trips"]:
-                    warnings.warn(f"protective stop before a test, reset: {s['trips']}")
+                    warnings.warn(f"protective stop before a test, reset: {s['trips']}{trip_context(server, s['trips'])}")
                 c.post("/api/commands/reset")
                 wait_for(lambda: snapshot(server)["state"] == "running" and not snapshot(server)["tensioning"], 10,
                          "the loop to run again, its cables tensioned")
