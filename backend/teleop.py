@@ -175,7 +175,8 @@ class Teleop:
         """A new tip target (world, m) from ``owner``: starts or refreshes its session.
 
         Raises :class:`TeleopRefused` (409) when the robot cannot be teleoperated now and (422)
-        when the target is not reachable (the session stays, holding its previous goal).
+        when the target is not reachable (a running session stays, holding its previous goal;
+        a session this target would have started is not started).
         """
         target = np.asarray(position, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
@@ -183,8 +184,9 @@ class Teleop:
         with self._lock:
             if self._closed:
                 raise TeleopRefused("the service is stopping", 503)
-            session = self._session
-            if session is None or session.owner != owner:
+            session = prior = self._session
+            new = session is None or session.owner != owner
+            if new:
                 session = self._begin(owner, source)
             now = time.monotonic()
             session.last_update = now
@@ -194,6 +196,8 @@ class Teleop:
                 goal = self._solve(target, session.goal, session.table)
             except ValueError as exc:
                 session.unreachable = str(exc)
+                if new:                      # refused before it started: nothing is left behind
+                    self._session = prior
                 raise TeleopRefused(str(exc), 422) from None
             session.unreachable = None
             if np.abs(goal - session.goal).max() > 1e-6:
@@ -243,9 +247,13 @@ class Teleop:
                 return False
             self._session = None
             self.last_end = {"reason": reason, "time": time.time(), "held": hold, "owner": session.owner}
-        if hold and self.loop is not None:
+        # hold what this session set moving, and only that: a session that never moved the robot,
+        # or whose last segment another command has replaced since, leaves the robot as it is
+        if hold and self.loop is not None and session.reference_id is not None:
             try:
-                self.loop.hold()
+                self.loop.hold(supersedes=session.reference_id)
+            except ReferenceSuperseded:
+                pass
             except Exception:  # noqa: BLE001 - the loop is stopping: nothing to hold
                 pass
         recorder = getattr(self.runtime, "recorder", None)

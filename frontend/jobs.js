@@ -140,7 +140,7 @@ export class JobsPanel {
         width, height: 150, legend: { show: true }, cursor: { drag: { x: false, y: false } },
         scales: { x: { time: false, range: [0.5, 12.5] } },
         axes: [{ values: (u, vals) => vals.map((v) => ANGLES[Math.round(v) - 1] || ""), incrs: [1], size: 20, font: "10px system-ui" },
-               { size: 40, font: "10px system-ui" }],
+               { size: 50, font: "10px system-ui" }],
         series: [{ label: "angle" }, ...modes.map((m) => ({ label: m, stroke: MODE_COLOURS[m] || "#333", width: 1.5,
                                                          points: { show: true, size: 5 } }))],
       }, [x, ...modes.map((m) => series[m])], plotEl);

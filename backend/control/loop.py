@@ -321,9 +321,13 @@ class ControlLoop:
                 f"above the {self.config.max_cable_speed * 1e3:.0f} mm/s cable speed limit; slow it down")
         return self._post_reference(lambda ref_id: self._start_trajectory(probe, ref_id), supersedes)
 
-    def hold(self) -> int:
-        """Stop the current motion where the reference is; returns the hold's reference id."""
-        return self._post_reference(self._hold_here)
+    def hold(self, *, supersedes: int | None = None) -> int:
+        """Stop the current motion where the reference is; returns the hold's reference id.
+
+        ``supersedes``: hold only if that reference (the caller's own) is still the last one
+        issued, else :class:`ReferenceSuperseded`: another command's motion is not stopped.
+        """
+        return self._post_reference(self._hold_here, supersedes)
 
     def estop(self, reason: str = "e-stop pressed") -> None:
         """Emergency stop: drives off now (from the calling thread), latched until :meth:`reset`."""

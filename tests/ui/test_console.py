@@ -102,6 +102,10 @@ def ensure_running_at_home(server) -> None:
             try:
                 wait_for(straight, 20, "the arm to straighten")
             except AssertionError as exc:
+                s = snapshot(server)
+                seen.update(desired=np.degrees(s["desired_angles"]).round(2).tolist(),
+                            teleop=c.get("/api/console/teleop").json(),
+                            jobs=[(j["kind"], j["state"]) for j in c.get("/api/jobs?limit=3").json()["jobs"]])
                 raise AssertionError(f"{exc}: {seen}") from None
             if seen["state"] == "running":
                 break
@@ -392,6 +396,48 @@ def test_teleop_deadman_without_updates(console_server):
         c.delete("/api/auth/lease")
 
 
+def test_jobs_panel_runs_and_cancels_experiments_and_downloads_recordings(console, console_server, artifacts):
+    """An experiment from the Jobs panel: progress, then its plot and table; a long one cancelled;
+    a recording downloaded from its link is an MCAP file."""
+    page = console
+    ensure_running_at_home(console_server)
+    r = httpx.post(console_server.url + "/api/commands/joint-target", headers=operator_headers(console_server),
+                   json={"angles_deg": [[3.0, 0.0]] + [[0.0, 0.0]] * 5}, timeout=5)
+    assert r.status_code == 200, r.text                    # a motion, hence a motion recording
+    take_control(page)
+    page.click(".tabs button[data-tab=jobs]")
+    page.click("#panel-jobs summary")
+    page.select_option("#exp-protocol", "single-joint")
+    page.select_option("#exp-mode", "dual")
+    page.click("#exp-run")
+    job = wait_for(lambda: next((j for j in httpx.get(console_server.url + "/api/jobs?kind=experiment&limit=1",
+                                                      timeout=5).json()["jobs"]), None), 10, "the experiment job")
+    item = f"#job-list li[data-id='{job['id']}']"
+    page.wait_for_selector(f"{item}[data-state=succeeded]", timeout=120_000)
+    page.click(f"{item} button:has-text('Result')")
+    page.wait_for_selector(f"{item} .exp-plot canvas", timeout=10_000)
+    report = page.inner_text(f"{item} pre")
+    assert "dual" in report and "joint 6" in report, report[:500]
+    shot(page, artifacts, "experiment-result")
+    # a long one (every protocol, every mode) is cancelled from its Cancel button
+    page.select_option("#exp-protocol", "all")
+    page.select_option("#exp-mode", "all")
+    page.click("#exp-run")
+    long = wait_for(lambda: next((j for j in httpx.get(console_server.url + "/api/jobs?kind=experiment&limit=1",
+                                                       timeout=5).json()["jobs"] if j["id"] != job["id"]), None),
+                    10, "the second experiment job")
+    item = f"#job-list li[data-id='{long['id']}']"
+    page.wait_for_selector(f"{item}[data-state=running] button:has-text('Cancel')", timeout=30_000)
+    page.click(f"{item} button:has-text('Cancel')")
+    page.wait_for_selector(f"{item}[data-state=cancelled]", timeout=30_000)
+    # recordings: the newest link downloads an MCAP file
+    link = page.locator("#recordings a").first
+    link.wait_for(timeout=10_000)
+    r = httpx.get(console_server.url + link.get_attribute("href"), timeout=10)
+    assert r.status_code == 200 and r.content.startswith(b"\x89MCAP0\r\n"), (r.status_code, r.content[:16])
+    page.click(".tabs button[data-tab=joints]")
+
+
 @pytest.mark.parametrize("width,height", [(1280, 800), (1024, 768)])
 def test_layout_fits_without_overlap(console, artifacts, width, height):
     page = console
@@ -450,15 +496,21 @@ def test_estop_mid_move_stops_the_robot(console, console_server, artifacts):
         before = measured_deg(console_server)[0, 0]
         page.click("#apply-joints")
         wait_for(lambda: abs(measured_deg(console_server)[0, 0] - before) > 1.0, 10, "the move to start")
-        page.click("#estop")
+        # the button's own click handler, without Playwright's actionability round trips: with
+        # the 3D view rendered in software in the same renderer process those take ~2 s here
+        t0 = time.monotonic()
+        page.evaluate("document.querySelector('#estop').click()")
+        clicked = time.monotonic() - t0
         wait_for(lambda: snapshot(console_server)["state"] == "estop", 3, "the e-stop")
+        latency = time.monotonic() - t0
         angle = measured_deg(console_server)[0, 0]
         if abs(angle - goal) > 1.5:
             stopped_at = angle
             break
         # a loaded machine can take seconds over a click in the page: then the move was over
         warnings.warn(f"the e-stop landed after the move had ended (alpha_1 at {angle:.1f} deg, "
-                      f"attempt {attempt + 1}): trying the move the other way")
+                      f"attempt {attempt + 1}; the click took {clicked:.2f} s, the stop {latency:.2f} s): "
+                      f"trying the move the other way")
         page.click("#reset")
         wait_for(lambda: snapshot(console_server)["state"] == "running" and not snapshot(console_server)["tensioning"],
                  10, "the reset")

@@ -291,3 +291,23 @@ def test_drawing_helpers():
     c = tension_colours(np.array([0.1, 10.0, 170.0, 250.0] + [10.0] * 14), 0.5, 200.0)
     assert (c[0] == SLACK_COLOUR).all() and (c[3] == OVERLOAD_COLOUR).all()
     assert [tension_class(t, 0.5, 200.0) for t in (0.1, 10.0, 170.0, 250.0)] == ["slack", "nominal", "high", "overload"]
+
+
+def test_an_idle_session_ending_never_stops_another_commands_move(runtime):
+    """A refused first target starts no session; a session that never moved the robot, ended by
+    its deadman, does not hold the move someone else started meanwhile."""
+    rt = runtime
+    settle(rt)
+    with pytest.raises(TeleopRefused, match="reach"):
+        rt.teleop.update([5.0, 0.0, 0.0], owner="http:far")
+    assert not rt.teleop.status()["active"], "a refused first target left a session behind"
+    rt.teleop.update(commanded_tip(rt), owner="http:idle")          # where the tip is: nothing to move
+    assert rt.teleop.status()["active"]
+    goal = np.zeros((6, 2))
+    goal[0, 0] = np.radians(15.0)
+    ref = rt.loop.set_joint_target(goal)                             # about a second of motion
+    wait_for(lambda: not rt.teleop.status()["active"], 2, "the idle session to end")
+    assert rt.teleop.last_end["reason"].startswith("deadman")
+    wait_for(lambda: rt.loop.snapshot.reference_id >= ref and rt.loop.snapshot.reference_done, 10, "the move")
+    assert np.allclose(rt.loop.snapshot.desired_angles, goal), "the deadman's hold stopped the other move"
+    settle(rt)
