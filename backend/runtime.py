@@ -31,6 +31,7 @@ from backend.api.schemas import JobState
 from backend.recording import FoxgloveLive, Recorder
 from backend.telemetry import TelemetryHub
 from model.params import RobotParams
+from model.warmup import compile_kernels
 
 
 def make_driver(settings: Settings):
@@ -113,6 +114,7 @@ class Runtime:
         self.foxglove: FoxgloveLive | None = None
         self.timing: TimingMonitor | None = None
         self.started_at: float | None = None
+        self.warmup_s: float | None = None     # s the numba kernels took at start (compiled or cached)
         self._previous_switch_interval = sys.getswitchinterval()
         self._lock = threading.Lock()
         self.warnings: list[str] = []
@@ -125,6 +127,10 @@ class Runtime:
             sys.setswitchinterval(s.switch_interval_s)
         self.store = JobStore(s.database_path)
         try:
+            try:                               # no request waits for the numba compiler
+                self.warmup_s = compile_kernels(self.params)
+            except Exception as exc:  # noqa: BLE001 - the kernels then compile on first use
+                self.warnings.append(f"kernel warm-up failed: {exc!r}")
             self.driver = make_driver(s)
             config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, gains=s.gains)
             self.loop = ControlLoop(self.driver, self.params, config)

@@ -9,13 +9,14 @@ a job runs on the robot.
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, HTTPException
 
 from backend.api.deps import Authenticated, Operator, RuntimeDep, require_robot_free, require_running
 from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, GainsResponse, JointTargetRequest,
                                  ModeRequest, TipTargetRequest)
 from backend.control.loop import LoopCommandError
 from model.control import GAIN_PRESETS, ControlGains
+from model.tip_ik import solve_tip_ik
 
 router = APIRouter(prefix="/api", tags=["commands"])
 
@@ -46,13 +47,6 @@ def joint_target(body: JointTargetRequest, runtime: RuntimeDep, lease: Operator)
              responses={422: {"description": "unreachable"}})
 def tip_target(body: TipTargetRequest, runtime: RuntimeDep, lease: Operator) -> CommandResponse:
     """Solve the tip inverse kinematics near the current reference and move there (world frame, m)."""
-    try:
-        from model.tip_ik import solve_tip_ik
-    except ImportError:
-        try:
-            from model.planning import solve_tip_ik
-        except ImportError:
-            raise HTTPException(status.HTTP_501_NOT_IMPLEMENTED, "tip inverse kinematics is not available") from None
     require_running(runtime, "move")
     require_robot_free(runtime, "move")
     snap = runtime.loop.snapshot

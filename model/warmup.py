@@ -1,0 +1,39 @@
+"""Compile the numba kernels once, so that no command waits for a compiler.
+
+The kernels are compiled on first use and cached next to their sources (``cache=True``).
+Cold, the tip IK alone takes seconds to compile: the first drag in the console or the first
+``POST /api/commands/tip-target`` would wait for it. ``python -m model.warmup`` (run by the
+set-up script) fills the cache; :func:`compile_kernels` (run at service start) is then a
+few milliseconds.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from model.params import RobotParams
+
+
+def compile_kernels(params: RobotParams | None = None) -> float:
+    """Run every kernel family once on a small problem; the seconds it took."""
+    from model import dynamics, kinematics
+    from model.planning import plan_tip_path
+    from model.tip_ik import solve_tip_ik
+
+    start = time.perf_counter()
+    p = RobotParams() if params is None else params
+    straight = np.zeros((6, 2))
+    lengths = kinematics.cable_lengths(straight, p)
+    kinematics.angles_from_cable_lengths(lengths, p)
+    dynamics.inverse_dynamics(straight, straight, straight, p)
+    tip = kinematics.pose_from_angles(straight, p).joint_centers[-1]
+    solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), straight, p)
+    table = p.table_travel[0] + 0.05
+    plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], straight, table, p)
+    return time.perf_counter() - start
+
+
+if __name__ == "__main__":
+    print(f"numba kernels compiled and cached in {compile_kernels():.1f} s")
