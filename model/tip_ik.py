@@ -218,6 +218,11 @@ def tip_jacobian(angles, params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     return centres[6].copy(), jac[:3].copy()
 
 
+def _kernel_array(a) -> np.ndarray:
+    """A writable, C-contiguous float64 copy: the one array type the kernels are compiled for."""
+    return np.array(a, dtype=np.float64, order="C")
+
+
 def solve_tip_ik(target, current, params: RobotParams, direction=None, *, tolerance: float = 5e-4,
                  direction_tolerance: float = math.radians(0.5), max_iter: int = 200,
                  converge: float = 1e-7) -> np.ndarray:
@@ -252,8 +257,10 @@ def solve_tip_ik(target, current, params: RobotParams, direction=None, *, tolera
             f"({reach:.4f} m from O_m1); move the table or the target", target=x, distance=from_base - reach)
     lim = params.joint_limit_array()
     out = np.empty((N_JOINTS, 2))
-    pos_err, dir_err, _ = _solve(np.ascontiguousarray(q0), np.ascontiguousarray(x), d, use_dir, DIRECTION_WEIGHT,
-                                 np.ascontiguousarray(lim[..., 0]), np.ascontiguousarray(lim[..., 1]), lengths,
+    # fresh writable C arrays: numba types read-only arrays (the loop's snapshots) differently and
+    # would compile _solve again, for seconds, on the first call from the service
+    pos_err, dir_err, _ = _solve(_kernel_array(q0), _kernel_array(x), _kernel_array(d), use_dir, DIRECTION_WEIGHT,
+                                 _kernel_array(lim[..., 0]), _kernel_array(lim[..., 1]), _kernel_array(lengths),
                                  converge, converge, int(max_iter), out)
     if pos_err > tolerance or (use_dir and dir_err > direction_tolerance):
         what = f"{pos_err * 1e3:.2f} mm from the target"

@@ -32,6 +32,13 @@ def compile_kernels(params: RobotParams | None = None) -> float:
     solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), straight, p)
     table = p.table_travel[0] + 0.05
     plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], straight, table, p)
+    # the loop's sensor frames and snapshots are read-only arrays, which numba types apart
+    frozen = straight.copy()
+    frozen.setflags(write=False)
+    kinematics.cable_lengths(frozen, p)
+    dynamics.inverse_dynamics(frozen, frozen, frozen, p)
+    solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), frozen, p)
+    plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], frozen, table, p)
     return time.perf_counter() - start
 
 

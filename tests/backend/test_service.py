@@ -157,7 +157,8 @@ def test_queued_jobs_run_in_order_and_cancel(server, op):
         assert c.get(f"/api/jobs/{b['id']}").json()["state"] == "queued"
         cancelled = c.post(f"/api/jobs/{b['id']}/cancel", headers=op).json()
         assert cancelled["state"] == "cancelled"
-        assert wait_job(c, a["id"])["state"] == "succeeded"
+        done = wait_job(c, a["id"])
+        assert done["state"] == "succeeded", done
         assert c.get(f"/api/jobs/{b['id']}").json()["state"] == "cancelled"
         # a running job cancelled: the robot holds where the reference is
         d = c.post("/api/jobs/move-to", headers=op, json={"angles_deg": [[-8.0, 4.0]] * 6}).json()
