@@ -590,8 +590,8 @@ class ConsoleScene:
         preview = next((j for j in jobs if j.params.get("action") == "preview" and j.state.value == "succeeded"
                         and isinstance(j.result, dict) and "preview" in j.result), None)
         if preview is not None:
-            self._plan_job = preview.id
             self._show_plan(preview.result)
+            self._plan_job = preview.id          # after it is drawn: readers take it as "shown"
 
     def _watch_jobs(self, snap) -> None:
         if self._trace_start is not None:
@@ -609,8 +609,8 @@ class ConsoleScene:
         if job is not None and job.state.value == "succeeded" and isinstance(job.result, dict) \
                 and "preview" in job.result:
             self._plan_pending = None
-            self._plan_job = job_id
             self._show_plan(job.result)
+            self._plan_job = job_id              # after it is drawn: readers take it as "shown"
         elif time.monotonic() - since > 5.0:
             self._plan_pending = None
 

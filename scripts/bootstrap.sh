@@ -11,6 +11,7 @@ fi
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
   .venv/bin/python -m pip install --quiet -e ".${extras:+[$extras]}"
-  .venv/bin/python -m model.warmup          # compile the numba kernels into their cache
+  # compile the numba kernels into their cache once, so that no request waits for the compiler
+  .venv/bin/python -m model.warmup || echo "kernel warm-up failed: the kernels compile on first use" >&2
   touch "$stamp"
 fi
