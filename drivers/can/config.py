@@ -171,6 +171,8 @@ class BusConfig(FrozenSection):
                                            "None: 3 SYNC periods, at least 15 ms")
     boot_timeout_s: Positive = Field(1.0, description="wait for every boot-up message, s (wall clock)")
     sdo_timeout_s: Positive = Field(0.3, description="one SDO request, s")
+    sdo_retries: int = Field(3, ge=0, le=10, description="retransmissions of an SDO request that timed out "
+                                                        "(configuration only: the cyclic exchange is PDOs)")
     enable_timeout_s: Positive = Field(0.5, description="one 402 state transition of a drive, s")
     recover_timeout_s: Positive = Field(0.3, description="wait for a lost node's boot-up at reset(), s")
 

@@ -388,7 +388,7 @@ class CanDriver(RobotDriver):
             od = remote.object_dictionary
             node = _Node(ncfg, ncfg.channel, remote, int(od[0x1018][2].default), int(od[0x1000].default))
             remote.sdo.RESPONSE_TIMEOUT = cfg.bus.sdo_timeout_s
-            remote.sdo.MAX_RETRIES = 1
+            remote.sdo.MAX_RETRIES = cfg.bus.sdo_retries + 1     # canopen counts the first try too
             net = self._networks[ncfg.channel]
             net.add_node(remote)
             # Our own heartbeat / EMCY handlers check the frame first, then pass it on to canopen's.

@@ -123,6 +123,7 @@ class _Device:
         self._subscribed: list[tuple[int, object]] = []
         self.error_register = 0
         self.errors: list[int] = []
+        self.sdo_losses = 0                    # SDO requests still to be lost on the bus
         od = node.object_dictionary
         self._hb_default = int(od[0x1017].default or 0) / 1000.0
         node.nmt.start_heartbeat = lambda ms: self.set_heartbeat(ms / 1000.0)   # simulated time, not a thread
@@ -512,7 +513,7 @@ class CanEmulator:
             cls = _Drive if ncfg.type in DRIVE_TYPES else _Board
             dev = cls(self, ncfg, node, ncfg.channel)
             net.subscribe(node.sdo.rx_cobid,
-                          lambda cid, data, ts, d=dev, n=node: self._guard(d, n.sdo.on_request, cid, data, ts))
+                          lambda cid, data, ts, d=dev, n=node: self._sdo_request(d, n.sdo.on_request, cid, data, ts))
             self.devices[ncfg.id] = dev
 
     # ------------------------------------------------------------------ properties
@@ -545,6 +546,14 @@ class CanEmulator:
 
     def _guard(self, device: _Device, fn, *args) -> None:
         with self._lock:
+            if not device.silent:
+                fn(*args)
+
+    def _sdo_request(self, device: _Device, fn, *args) -> None:
+        with self._lock:
+            if device.sdo_losses > 0:
+                device.sdo_losses -= 1          # lost on the bus: no answer
+                return
             if not device.silent:
                 fn(*args)
 
@@ -714,6 +723,11 @@ class CanEmulator:
         """The error of a node is gone: error register 0 and an EMCY 'error reset'."""
         with self._lock:
             self.device(node_id).clear_errors()
+
+    def lose_sdo_requests(self, node_id: int, count: int) -> None:
+        """The next ``count`` SDO requests to the node are lost (a noisy bus): no answer to them."""
+        with self._lock:
+            self.device(node_id).sdo_losses = int(count)
 
     def refuse_enable(self, node_id: int, refuse: bool = True) -> None:
         """A drive that will not enter OPERATION ENABLED (e.g. its power stage has no voltage)."""

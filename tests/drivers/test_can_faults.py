@@ -175,3 +175,24 @@ def test_the_drives_fault_when_the_console_falls_silent(running):
     loop.run_for(0.01)
     assert "can.emcy" in codes(drv)
     assert "0x8130" in next(f.message for f in drv.faults() if f.code == "can.emcy")
+
+
+def test_lost_sdo_requests_are_retried_at_configuration_and_too_many_name_the_node():
+    """Configuration is by SDO: a request lost on the bus is sent again (``sdo_retries``); more
+    losses than that refuse the connection, naming the node, and leave nothing enabled."""
+    drv = make_driver(None, emulate=True, lockstep=True, seed=1)
+    retries = drv.config.bus.sdo_retries
+    drv.emulator.lose_sdo_requests(16, retries)          # every request but the last try is lost
+    try:
+        drv.connect("tests")
+        assert drv.emulator.device(16).sdo_losses == 0
+        assert not drv.faults()
+    finally:
+        drv.close()
+    drv = make_driver(None, emulate=True, lockstep=True, seed=1)
+    drv.emulator.lose_sdo_requests(16, retries + 1)
+    try:
+        with pytest.raises(DriverError, match=r"node 16 \(drive C16\)"):
+            drv.connect("tests")
+    finally:
+        drv.close()
