@@ -338,7 +338,7 @@ class Teleop:
         current_id = getattr(snap, "reference_id", None)
         if current_id is not None and session.reference_id is not None:
             issued = getattr(loop, "last_reference_id", current_id)       # applied or still queued
-            if max(current_id, issued) > session.reference_id:
+            if issued > session.reference_id:
                 return TAKEN_OVER, False
         elif seg is not None and snap.reference_time > seg.t0 + 4 * loop.period:
             expected, _, _ = seg.state(snap.reference_time)

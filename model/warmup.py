@@ -25,20 +25,17 @@ def compile_kernels(params: RobotParams | None = None) -> float:
     start = time.perf_counter()
     p = RobotParams() if params is None else params
     straight = np.zeros((6, 2))
-    lengths = kinematics.cable_lengths(straight, p)
-    kinematics.angles_from_cable_lengths(lengths, p)
-    dynamics.inverse_dynamics(straight, straight, straight, p)
+    kinematics.angles_from_cable_lengths(kinematics.cable_lengths(straight, p), p)
     tip = kinematics.pose_from_angles(straight, p).joint_centers[-1]
-    solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), straight, p)
     table = p.table_travel[0] + 0.05
-    plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], straight, table, p)
     # the loop's sensor frames and snapshots are read-only arrays, which numba types apart
     frozen = straight.copy()
     frozen.setflags(write=False)
-    kinematics.cable_lengths(frozen, p)
-    dynamics.inverse_dynamics(frozen, frozen, frozen, p)
-    solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), frozen, p)
-    plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], frozen, table, p)
+    for angles in (straight, frozen):
+        kinematics.cable_lengths(angles, p)
+        dynamics.inverse_dynamics(angles, angles, angles, p)
+        solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), angles, p)
+        plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], angles, table, p)
     return time.perf_counter() - start
 
 

@@ -495,10 +495,10 @@ class ControlLoop:
                                           check_tension=self._slack_armed)
             if trips:
                 self._trip_now(trips)
-        # actuate: the command never moves a cable faster than max_cable_speed per period, so a
-        # late tick (a stall of the process) cannot step the motors towards a reference that ran
-        # on. The whole step is scaled, not each cable clipped: clipping would pay out one cable
-        # less than its partners haul in, and a cable of the joint would go slack
+        # actuate: no cable moves faster than max_cable_speed over the time the references
+        # advanced, so a late tick cannot step the motors. The whole step is scaled, not each
+        # cable clipped: clipping would pay out one cable less than its partners haul in, and a
+        # cable of the joint would go slack
         if self._state is LoopState.RUNNING:
             if self._last_command is not None:
                 command = self._last_command + self._slew_limited(command - self._last_command)

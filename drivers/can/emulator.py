@@ -554,8 +554,7 @@ class CanEmulator:
             if device.sdo_losses > 0:
                 device.sdo_losses -= 1          # lost on the bus: no answer
                 return
-            if not device.silent:
-                fn(*args)
+            self._guard(device, fn, *args)
 
     def sent(self, channel: str) -> int:
         """Frames the emulated devices have sent on ``channel``."""

@@ -1,5 +1,7 @@
 """The control loop on the simulated robot: smooth references, stops, e-stop, bumpless switching."""
 
+from contextlib import contextmanager
+
 import numpy as np
 import pytest
 
@@ -21,6 +23,21 @@ def robot():
     yield driver, loop
     loop.stop()
     driver.close()
+
+
+@contextmanager
+def ideal_robot(mode: ControlMode):
+    """The ``ideal`` simulated robot (seed 2) under a loop in ``mode``, tensioned and settled."""
+    driver = SimDriver.from_preset("ideal", seed=2)
+    driver.connect(owner="test")
+    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=mode))
+    try:
+        loop.activate()
+        loop.run_for(1.5)
+        yield driver, loop
+    finally:
+        loop.stop()
+        driver.close()
 
 
 def record(loop, duration):
@@ -175,12 +192,7 @@ def test_reset_after_a_slack_trip_retensions_the_cable_and_the_arm_goes_home(mod
     T_min), the configured mode returns and the arm moves home without tripping again."""
     from drivers.base import MotorCommand
 
-    driver = SimDriver.from_preset("ideal", seed=2)
-    driver.connect(owner="test")
-    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=mode))
-    try:
-        loop.activate()
-        loop.run_for(1.5)
+    with ideal_robot(mode) as (driver, loop):
         loop.set_joint_target(target_deg(alpha_1=20, beta_1=-20))
         loop.run_for(3.0)
         slack = np.array(loop.snapshot.motor_command)
@@ -199,9 +211,6 @@ def test_reset_after_a_slack_trip_retensions_the_cable_and_the_arm_goes_home(mod
         assert not loop.tensioning and snaps[-1].mode == mode.value
         assert snaps[-1].measured_tensions.min() >= loop.config.supervisor.min_tension
         assert np.degrees(np.abs(driver.truth().angles).max()) < 0.5
-    finally:
-        loop.stop()
-        driver.close()
 
 
 @pytest.mark.parametrize("mode", [ControlMode.SINGLE, ControlMode.DUAL])
@@ -209,12 +218,7 @@ def test_closed_loops_are_stable_on_the_least_damped_plant(mode):
     """The ideal plant has no capstan friction, so its whole-arm mode near 9 Hz is damped by
     the cables' material damping alone. The pose integrator's crossover must stay well below
     it: after a move home the tensions settle (no growing 9 Hz oscillation, no slack trip)."""
-    driver = SimDriver.from_preset("ideal", seed=2)
-    driver.connect(owner="test")
-    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=mode))
-    try:
-        loop.activate()
-        loop.run_for(1.5)
+    with ideal_robot(mode) as (driver, loop):
         loop.set_joint_target(target_deg(alpha_1=20, beta_1=-20))
         loop.run_for(3.0)
         loop.set_joint_target(target_deg())
@@ -222,21 +226,13 @@ def test_closed_loops_are_stable_on_the_least_damped_plant(mode):
         assert all(s.state is LoopState.RUNNING for s in snaps), snaps[-1].trips
         last = np.array([s.measured_tensions for s in snaps[-500:]])       # the last second
         assert np.ptp(last, axis=0).max() < 0.2, f"tensions still swing by {np.ptp(last, axis=0).max():.2f} N"
-    finally:
-        loop.stop()
-        driver.close()
 
 
 def test_a_stalled_loop_catches_up_along_the_pose_path_without_slackening_a_cable():
     """A stall (the process descheduled for 0.3 s mid-move, the motors holding their last set
     point): the move resumes where it was, 0.3 s late, instead of jumping to where it would be
     by then. No motor steps, no cable slackens, and the arm still arrives."""
-    driver = SimDriver.from_preset("ideal", seed=2)
-    driver.connect(owner="test")
-    loop = ControlLoop(driver, RobotParams(), LoopConfig(mode=ControlMode.OPEN))
-    try:
-        loop.activate()
-        loop.run_for(1.5)
+    with ideal_robot(ControlMode.OPEN) as (driver, loop):
         goal = target_deg(alpha_1=30, beta_1=-30)
         loop.set_joint_target(goal)
         loop.run_for(0.8)
@@ -250,9 +246,6 @@ def test_a_stalled_loop_catches_up_along_the_pose_path_without_slackening_a_cabl
         # delayed, not stepped: the first tick after the stall advanced the move by MAX_REFERENCE_STEP periods
         late = 0.3 + loop.period - MAX_REFERENCE_STEP * loop.period
         assert snaps[-1].stats.reference_delay == pytest.approx(late, abs=1e-6)
-    finally:
-        loop.stop()
-        driver.close()
 
 
 def test_a_continuation_is_refused_once_another_command_issued_a_reference(robot):
