@@ -15,13 +15,16 @@ from contextlib import asynccontextmanager
 from typing import Callable
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel
 
-from backend.api.routes import auth, commands, console, jobs, recordings, state
+from backend.api.guard import BodyLimit, HostGuard, host_policy, validation_error_response
+from backend.api.routes import auth, commands, console, jobs, recordings, scene, state
 from backend.config import REPO_ROOT, Settings
 from backend.control.loop import LoopCommandError
+from backend.loophost.client import LoopUnavailable
 from backend.runtime import Runtime
 
 
@@ -43,6 +46,7 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
     async def lifespan(app: FastAPI):
         runtime = Runtime(settings)
         await run_in_threadpool(runtime.start)
+        await run_in_threadpool(app.openapi)      # built once here, not by the first client that asks
         runtime.telemetry.attach(asyncio.get_running_loop())
         app.state.runtime = runtime
         if on_started is not None:
@@ -62,6 +66,11 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
                               "`Authorization: Bearer <token>` and the control lease (`X-CSR-Lease`).")
     app.state.runtime = None
     app.state.settings = settings
+    app.state.host_policy = host_policy(settings)
+    # outermost first: the Host check, then the size limit (backend/api/guard.py)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_request_bytes)
+    app.add_middleware(HostGuard, policy=app.state.host_policy)
+    app.add_exception_handler(RequestValidationError, validation_error_response)
     app.include_router(state.router, responses=_READ_ERRORS)
     app.include_router(commands.router, responses={**_ERRORS, **_READ_ERRORS})
     app.include_router(jobs.router, responses={**_ERRORS, 404: {"model": Message, "description": "no such job"},
@@ -69,8 +78,13 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
     app.include_router(recordings.router, responses={404: {"model": Message, "description": "no such recording"},
                                                      **_READ_ERRORS})
     app.include_router(auth.router, responses={**_ERRORS, **_READ_ERRORS})
+    app.include_router(scene.router, responses={**_ERRORS, **_READ_ERRORS})
     app.include_router(console.router, responses={**_ERRORS, 404: {"model": Message, "description": "no such waypoint"},
                                                   **_READ_ERRORS})
+
+    @app.exception_handler(LoopUnavailable)
+    async def _unavailable(request: Request, exc: LoopUnavailable):
+        return JSONResponse(status_code=409, content={"detail": str(exc)})
 
     @app.exception_handler(LoopCommandError)
     async def _refused(request: Request, exc: LoopCommandError):
@@ -82,11 +96,8 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
 
 
 def _mount_console(app: FastAPI) -> None:
-    """The browser console at ``/`` (``frontend/``), else a placeholder page.
-
-    ``index.html`` is served with the 3D scene's real port filled in (viser may have taken the
-    next free one), the rest of ``frontend/`` as static files.
-    """
+    """The browser console at ``/`` (``frontend/``), else a placeholder page; its 3D view is
+    ``/scene/`` (``backend/api/routes/scene.py``)."""
     for candidate in (REPO_ROOT / "frontend" / "dist", REPO_ROOT / "frontend"):
         if (candidate / "index.html").is_file():
             from fastapi.staticfiles import StaticFiles
@@ -95,13 +106,9 @@ def _mount_console(app: FastAPI) -> None:
 
             @app.get("/", response_class=HTMLResponse, include_in_schema=False)
             @app.get("/index.html", response_class=HTMLResponse, include_in_schema=False)
-            def console_page(request: Request) -> HTMLResponse:
-                runtime = request.app.state.runtime
-                port = runtime.scene.port if runtime is not None and runtime.scene is not None else ""
-                host = request.url.hostname or "127.0.0.1"
-                html = (page.read_text().replace("__VISER_PORT__", str(port))
-                        .replace("__VISER_URL__", f"http://{host}:{port}/" if port else ""))
-                return HTMLResponse(html, headers={"Cache-Control": "no-cache"})
+            def console_page() -> HTMLResponse:
+                return HTMLResponse(page.read_text(), headers={"Cache-Control": "no-cache",
+                                                               "X-Frame-Options": "DENY"})
 
             app.mount("/", StaticFiles(directory=str(candidate), html=True), name="console")
             return
@@ -109,13 +116,8 @@ def _mount_console(app: FastAPI) -> None:
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index(request: Request) -> str:
         runtime = request.app.state.runtime
-        viser_port = runtime.scene.port if runtime is not None and runtime.scene is not None else None
-        host = request.url.hostname or "127.0.0.1"
-        scene = (f'<iframe src="http://{host}:{viser_port}" style="width:100%;height:70vh;border:0"></iframe>'
-                 if viser_port else "<p>3D scene disabled</p>")
+        scene = ('<iframe src="/scene/" style="width:100%;height:70vh;border:0"></iframe>'
+                 if runtime is not None and runtime.scene is not None else "<p>3D scene disabled</p>")
         return (f"<!doctype html><title>CSR console</title><h1>CSR console</h1>"
                 f'<p><a href="/docs">API (OpenAPI)</a> · <a href="/api/state">state</a> · '
                 f'<a href="/api/recordings">recordings</a></p>{scene}')
-
-
-

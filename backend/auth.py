@@ -7,10 +7,13 @@
   endpoints answer 401.
 - **Lease.** Commands that move the robot or change its settings also need the control lease:
   one operator holds it at a time. ``POST /api/auth/lease {"operator": "ana"}`` takes it when
-  it is free and returns a lease id to send as ``X-CSR-Lease``; while someone else holds it the
-  answer is 409 naming the holder, and taking it over is an explicit
-  ``{"operator": "ben", "takeover": true}``. Anyone may read who holds it. A command with the
-  token but without the current lease id answers 403. The e-stop needs the token only.
+  it is free and returns a lease id to send as ``X-CSR-Lease``. The lease id is a bearer
+  secret: renewing the lease means presenting it, and nobody is ever handed another
+  operator's id (the holder's name is public, so a name proves nothing). While someone holds
+  it the answer is 409 naming the holder, whatever name is asked for; taking it over is an
+  explicit ``{"operator": "ben", "takeover": true}``, which issues a new id and is logged.
+  Anyone may read who holds it. A command with the token but without the current lease id
+  answers 403. The e-stop needs the token only.
 """
 
 from __future__ import annotations
@@ -22,26 +25,45 @@ import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 
 def load_or_create_token(configured: str | None, path: Path) -> tuple[str, bool]:
-    """The operator token and whether it was generated just now (then show it once)."""
+    """The operator token and whether it was generated just now (then show it once).
+
+    A token file readable by others than its owner is made private (mode 0600) when read."""
     if configured:
         return configured, False
     if path.is_file():
         token = path.read_text().strip()
         if token:
+            make_private(path)
             return token, False
     path.parent.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(24)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)             # O_CREAT's mode applies to a new file only
     with os.fdopen(fd, "w") as f:
         f.write(token + "\n")
     return token, True
 
 
+def make_private(path: Path) -> None:
+    """Owner-only access (0600) to ``path``, if it exists and we own it."""
+    try:
+        if path.stat().st_mode & 0o077:
+            os.chmod(path, 0o600)
+    except (FileNotFoundError, PermissionError):
+        pass
+
+
 def token_matches(expected: str, given: str | None) -> bool:
-    return given is not None and hmac.compare_digest(expected.encode(), given.encode())
+    return given is not None and secrets_equal(expected, given)
+
+
+def secrets_equal(secret: str, given: str) -> bool:
+    """Constant-time comparison of two secrets (text)."""
+    return hmac.compare_digest(secret.encode(), given.encode())
 
 
 def bearer_token(authorization: str | None) -> str | None:
@@ -73,10 +95,16 @@ class LeaseError(Exception):
 class LeaseManager:
     """The one control lease; thread-safe."""
 
-    def __init__(self, timeout: float | None = None):
+    def __init__(self, timeout: float | None = None,
+                 on_change: Callable[[str, Lease | None, Lease | None], None] | None = None):
         self._timeout = timeout
         self._lease: Lease | None = None
         self._lock = threading.Lock()
+        self._listener = on_change
+
+    def _on_change(self, kind: str, lease: Lease | None, previous: Lease | None) -> None:
+        if self._listener is not None:
+            self._listener(kind, lease, previous)
 
     def _expire(self) -> None:
         if (self._lease is not None and self._timeout is not None
@@ -89,25 +117,33 @@ class LeaseManager:
             self._expire()
             return self._lease
 
-    def acquire(self, operator: str, takeover: bool = False) -> Lease:
-        """Take the lease; renew it if ``operator`` holds it; refuse if another does unless ``takeover``."""
+    def acquire(self, operator: str, takeover: bool = False, lease_id: str | None = None) -> Lease:
+        """Take the lease when it is free; renew it when ``lease_id`` is the current one; take it
+        over from its holder only with ``takeover``; else raise :class:`LeaseError` (409).
+
+        A renewal keeps the id (and the holder's name); every other outcome issues a new id and
+        is reported to ``on_change(kind, lease, previous)`` with kind "taken" or "takeover".
+        """
         with self._lock:
             self._expire()
             current = self._lease
-            if current is not None and current.operator != operator and not takeover:
+            if current is not None and lease_id is not None and secrets_equal(current.lease_id, lease_id):
+                self._lease = replace(current, last_used=time.monotonic())
+                return self._lease
+            if current is not None and not takeover:
                 raise LeaseError(f"the control lease is held by {current.operator!r} since "
                                  f"{time.strftime('%H:%M:%S', time.localtime(current.since))}; "
-                                 f"take it over with takeover=true", current)
-            if current is not None and current.operator == operator and not takeover:
-                self._lease = replace(current, last_used=time.monotonic())
-            else:
-                self._lease = Lease(operator, secrets.token_urlsafe(16), time.time(), time.monotonic())
-            return self._lease
+                                 f"renew it by sending its id as X-CSR-Lease, or take it over with "
+                                 f"takeover=true", current)
+            self._lease = lease = Lease(operator, secrets.token_urlsafe(16), time.time(), time.monotonic())
+        self._on_change("takeover" if current is not None else "taken", lease, current)
+        return lease
 
     def release(self, lease_id: str | None) -> None:
         with self._lock:
-            self._check(lease_id)
+            previous = self._check(lease_id)
             self._lease = None
+        self._on_change("released", None, previous)
 
     def check(self, lease_id: str | None) -> Lease:
         """The current lease if ``lease_id`` is it (and mark it used), else raise LeaseError."""
@@ -119,7 +155,7 @@ class LeaseManager:
         current = self._lease
         if current is None:
             raise LeaseError("this command needs the control lease: take it with POST /api/auth/lease", None)
-        if lease_id is None or not hmac.compare_digest(current.lease_id.encode(), lease_id.encode()):
+        if lease_id is None or not secrets_equal(current.lease_id, lease_id):
             raise LeaseError(f"the control lease is held by {current.operator!r}; send its id as X-CSR-Lease "
                              f"or take it over with POST /api/auth/lease (takeover=true)", current)
         self._lease = replace(current, last_used=time.monotonic())

@@ -22,6 +22,7 @@ from model.control import GAIN_PRESETS, ControlMode
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LOOPBACK_NAMES = ("localhost",)
+MIN_REMOTE_TOKEN_LENGTH = 16        # characters of a token that guards a non-loopback bind
 
 
 class Settings(BaseSettings):
@@ -39,6 +40,13 @@ class Settings(BaseSettings):
     allowed_origins: list[str] = Field(default_factory=list, description="extra browser origins "
                                        "(e.g. 'http://robot.lab:8000') allowed to open WebSockets; the "
                                        "server's own origin and loopback origins always are")
+    allowed_hosts: list[str] = Field(default_factory=list, description="host names (the Host header) this "
+                                     "service answers to besides loopback names, IP addresses and the "
+                                     "machine's own name, e.g. 'robot.lab' or the name of a TLS reverse "
+                                     "proxy; any other Host is refused (DNS rebinding)")
+    max_request_bytes: int = Field(1 << 20, ge=1024, le=64 << 20, description="largest request body "
+                                   "accepted, bytes; larger ones answer 413 before they are parsed "
+                                   "(the e-stop is exempt)")
     # --- robot
     driver: str = Field("sim", description="robot driver: 'sim' (the simulated robot), 'can' (the CAN "
                         "hardware), or 'package.module:factory' (a callable settings -> driver)")
@@ -53,6 +61,15 @@ class Settings(BaseSettings):
                                       "controller (RobotParams); the nominal model if unset")
     # --- control loop
     loop_rate_hz: float = Field(500.0, gt=0.0, le=5000.0, description="control loop rate, Hz")
+    loop_process: bool = Field(True, description="run the control loop and its driver in a real-time process "
+                               "of their own (false: a thread of the server's process, for debugging)")
+    loop_priority: int = Field(80, ge=0, le=99, description="SCHED_FIFO priority of the loop thread (0: the "
+                               "normal scheduler); refused without root or CAP_SYS_NICE, and said so")
+    loop_cpu: list[int] | None = Field(None, description="CPUs the loop process runs on (e.g. [1]); the "
+                                       "simulated robot's (or emulated CAN devices') process then runs on the "
+                                       "others. None: any CPU (pinning both real-time processes to CPUs of their "
+                                       "own leaves a software-rendering browser on the same machine no CPU free "
+                                       "of them, and it crawls)")
     control_mode: ControlMode = Field(ControlMode.DUAL, description="control mode at start: open, single, dual")
     gains: str = Field("tuned", description="gain preset at start: " + ", ".join(GAIN_PRESETS))
     switch_interval_s: float | None = Field(0.0005, gt=0.0, le=0.1, description="Python's thread switch "
@@ -77,10 +94,13 @@ class Settings(BaseSettings):
                            "recordings (recordings/*.mcap) and the generated token (token) live")
     # --- 3D scene and Foxglove
     viser: bool = Field(True, description="start the viser 3D scene server")
-    viser_port: int = Field(8080, ge=1, le=65535, description="port of the viser server (the next free "
-                            "one is taken if it is busy)")
-    foxglove_port: int | None = Field(8765, ge=0, le=65535, description="port of the Foxglove WebSocket "
-                                      "server with the recording channels live; None disables it")
+    viser_port: int = Field(0, ge=0, le=65535, description="loopback port of the viser server behind the "
+                            "console's /scene/ (browsers reach it through the API's port, with the token "
+                            "and the lease checked there); 0: any free port")
+    foxglove_port: int | None = Field(8765, ge=0, le=65535, description="loopback port of the Foxglove "
+                                      "WebSocket server with the recording channels live (others connect to "
+                                      "ws://<host>:<port>/foxglove, where Host and Origin are checked); 0: any "
+                                      "free port; None disables it")
     # --- access control
     token: SecretStr | None = Field(None, description="operator token; if unset, one is generated at "
                                     "first start, stored in data_dir/token and printed once")
@@ -93,6 +113,28 @@ class Settings(BaseSettings):
         if value not in GAIN_PRESETS:
             raise ValueError(f"unknown gain preset {value!r}; use one of {', '.join(GAIN_PRESETS)}")
         return value
+
+    @field_validator("token")
+    @classmethod
+    def _usable_token(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is None:
+            return None
+        text = value.get_secret_value()
+        if not text.strip():
+            raise ValueError("the operator token is empty or blank: set a real one, or unset it to have "
+                             "one generated")
+        if any(c.isspace() for c in text) or not text.isprintable():
+            raise ValueError("the operator token must not contain spaces or control characters")
+        return value
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _host_names(cls, value: list[str]) -> list[str]:
+        for name in value:
+            if not name or any(c in name for c in "/: @") or name != name.strip():
+                raise ValueError(f"allowed_hosts: {name!r} is not a host name (give names like "
+                                 f"'robot.lab', without scheme or port)")
+        return [n.lower() for n in value]
 
     @field_validator("driver")
     @classmethod
@@ -120,10 +162,17 @@ class Settings(BaseSettings):
             return False
 
     def check_safe_to_serve(self) -> None:
-        """Refuse a non-loopback bind without a configured token (raises ValueError)."""
-        if not self.is_loopback and self.token is None:
+        """Refuse a non-loopback bind without a configured token of at least
+        ``MIN_REMOTE_TOKEN_LENGTH`` characters (raises ValueError)."""
+        if self.is_loopback:
+            return
+        if self.token is None:
             raise ValueError(f"refusing to bind to {self.host}: listening beyond this machine requires an "
                              f"operator token to be configured (set CSR_TOKEN or `token` in the config file)")
+        if len(self.token.get_secret_value()) < MIN_REMOTE_TOKEN_LENGTH:
+            raise ValueError(f"refusing to bind to {self.host}: the operator token is shorter than "
+                             f"{MIN_REMOTE_TOKEN_LENGTH} characters, too easy to guess for a network "
+                             f"service (e.g. python -c 'import secrets; print(secrets.token_urlsafe(24))')")
 
     @property
     def recordings_dir(self) -> Path:
@@ -179,3 +228,14 @@ def describe_settings() -> str:
         lines.append(f"# {info.description}")
         lines.append(f"# {name} = {default!r}" if default is not None else f"# {name} = (unset)")
     return "\n".join(lines)
+
+
+def realtime_cpus(settings: "Settings") -> tuple[list[int], list[int]]:
+    """(CPUs of the loop process, CPUs of the device process) for ``settings.loop_cpu``; an empty
+    list: any CPU."""
+    if not settings.loop_cpu:
+        return [], []
+    available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    loop = list(settings.loop_cpu)
+    others = [c for c in available if c not in loop]
+    return loop, others

@@ -18,6 +18,12 @@ What it shows, in the world frame (``x_arm + table X``, m; Z up):
 - the **teleoperation gizmo** at the tip (``teleop`` scene mode): dragging it drives the robot
   through the tip IK with a deadman (:mod:`backend.teleop`).
 
+**Who may act.** The viser server listens on loopback and accepts the service's own proxy
+only (``/scene/...`` on the API's port, ``backend/api/routes/scene.py``); each connection
+carries the scene session it came through (:mod:`backend.scene_sessions`). Every drag and click
+that changes something is accepted only from a session bound to the current control lease; any
+other client sees the scene and moves its camera, nothing more.
+
 The scene state shared with the HTML panels is :class:`backend.console_state.ConsoleState`.
 Updates run in a thread of their own at ``rate_hz`` and send only what changed. viser takes
 the next free port when the requested one is busy: :attr:`ConsoleScene.port` is the real one.
@@ -25,6 +31,8 @@ the next free port when the requested one is busy: :attr:`ConsoleScene.port` is 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import threading
 import time
 
@@ -229,8 +237,17 @@ class ConsoleScene:
         self.params = runtime.params
         self.state = console_of(runtime)
         self.teleop = teleop_of(runtime)
-        self.server = viser.ViserServer(host=host, port=port, label="CSR console", verbose=False)
-        self.port = self.server.get_port()
+        self.sessions = runtime.scene_sessions
+        self._session_of: dict[int, str | None] = {}      # viser client id -> its scene session
+        with contextlib.redirect_stdout(io.StringIO()):      # its banner names a port nobody should open
+            self.server = viser.ViserServer(host="127.0.0.1", port=port, label="CSR console", verbose=False)
+        self.port = self.server.get_port()                 # loopback only: reached through the proxy
+        try:
+            _on_raw_connect(self.server, self._admit)
+            _on_raw_disconnect(self.server, lambda client_id: self._session_of.pop(client_id, None))
+        except BaseException:
+            self.server.stop()
+            raise
         self._period = 1.0 / rate_hz
         self._lock = threading.RLock()
         self.frames_drawn = 0
@@ -242,6 +259,24 @@ class ConsoleScene:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="console-scene", daemon=True)
         self._thread.start()
+
+    # ------------------------------------------------------------------ who may act
+    async def _admit(self, client_id: int, request_headers) -> bool:
+        """A new viser connection: the service's proxy only (else refused); note its session."""
+        if not self.sessions.is_proxy(request_headers.get("X-CSR-Scene-Proxy")):
+            return False
+        self._session_of[client_id] = request_headers.get("X-CSR-Scene-Session")
+        return True
+
+    def _may_act(self, event, what: str) -> bool:
+        """Whether the event's client may change something; if not, it is told why (once per gesture)."""
+        if self.sessions.may_control(self._session_of.get(event.client_id)):
+            return True
+        if event.client is not None and getattr(event, "phase", "start") in ("start", None):
+            event.client.add_notification(
+                f"{what}: view only", "This 3D view does not act for the control lease: sign in and take "
+                "control in the console.", auto_close_seconds=5.0, color="yellow")
+        return False
 
     # ------------------------------------------------------------------ building
     def _build(self) -> None:
@@ -354,7 +389,7 @@ class ConsoleScene:
     def _needs_redraw(self, snap) -> bool:
         """Whether the robot moved visibly since the last drawing (sensor noise at rest does not
         count): a still robot costs no messages, so the browser and the loop stay unloaded."""
-        t_min = self.runtime.loop.supervisor.limits.min_tension if self.runtime.loop is not None else 0.5
+        t_min = self.runtime.loop.limits.min_tension if self.runtime.loop is not None else 0.5
         key = (np.asarray(snap.measured_angles), np.asarray(snap.desired_angles),
                np.array([snap.table_measured, snap.table_desired]),
                tension_colours(snap.measured_tensions, t_min, self.params.max_tension),
@@ -385,7 +420,7 @@ class ConsoleScene:
             self._ghost.update(desired, float(snap.table_desired))
         self._cables.visible = view["cables"]
         if view["cables"]:
-            t_min = self.runtime.loop.supervisor.limits.min_tension if self.runtime.loop is not None else 0.5
+            t_min = self.runtime.loop.limits.min_tension if self.runtime.loop is not None else 0.5
             colours = tension_colours(snap.measured_tensions, t_min, p.max_tension)[_CABLE_OF_SEGMENT]
             self._cables.points = cable_segments(measured, table).astype(np.float32)
             self._cables.colors = np.repeat(colours[:, None, :], 2, axis=1)
@@ -415,15 +450,16 @@ class ConsoleScene:
             self._teleop_target.position = tuple(target)
 
     def _draw_truth(self, show: bool) -> None:
-        driver = self.runtime.driver
-        truth = getattr(driver, "truth", None) if show else None
-        self._truth.visible = truth is not None
-        if truth is None:
-            return
-        try:
-            t = truth()
-        except Exception:  # noqa: BLE001 - a driver without a truth frame now
-            self._truth.visible = False
+        """The simulator's true backbone (it crosses the snapshot ring with every tick)."""
+        loop = self.runtime.loop
+        t = None
+        if show and loop is not None:
+            try:
+                t = loop.truth()
+            except Exception:  # noqa: BLE001 - a driver without a truth frame now
+                t = None
+        self._truth.visible = t is not None
+        if t is None:
             return
         pose = pose_from_angles(np.asarray(t.angles), self.params)
         self._truth.points = polyline_segments(backbone_points(pose, float(t.table_position))).astype(np.float32)
@@ -488,7 +524,7 @@ class ConsoleScene:
 
     def _waypoint_callback(self, index: int):
         def on_update(event) -> None:
-            if self._mode != "waypoints":
+            if self._mode != "waypoints" or not self._may_act(event, "Moving a waypoint"):
                 return
             position = np.asarray(event.target.position, dtype=float)
             with self._lock:
@@ -500,7 +536,7 @@ class ConsoleScene:
         return on_update
 
     def _on_click(self, event) -> None:
-        if self._mode != "waypoints":
+        if self._mode != "waypoints" or not self._may_act(event, "Adding a waypoint"):
             return
         origin = np.asarray(event.ray_origin, dtype=float)
         direction = np.asarray(event.ray_direction, dtype=float)
@@ -524,7 +560,7 @@ class ConsoleScene:
             event.client.add_notification("Waypoint not added", str(exc), auto_close_seconds=4.0, color="red")
 
     def _on_shift_click(self, event) -> None:
-        if self._mode != "waypoints" or not self.state.waypoints:
+        if self._mode != "waypoints" or not self.state.waypoints or not self._may_act(event, "Deleting a waypoint"):
             return
         origin = np.asarray(event.ray_origin, dtype=float)
         direction = np.asarray(event.ray_direction, dtype=float)
@@ -547,6 +583,8 @@ class ConsoleScene:
         if self._mode != "teleop":
             return
         position = np.asarray(event.target.position, dtype=float)
+        if event.phase != "end" and not self._may_act(event, "Teleoperation"):
+            return
         if event.phase == "end":
             self._gizmo_owner = None
             self.teleop.end("drag ended", owner=owner)
@@ -699,3 +737,37 @@ class ConsoleScene:
             self.teleop.end("the 3D scene stopped", owner=self._gizmo_owner)
         self.server.stop()
 
+
+
+# ---------------------------------------------------------------------------- viser's connections
+# viser (1.1) has no public hook that sees a connection's handshake. These reach its WebSocket
+# server, where each connection's request is kept, and fail loudly at start if viser changes:
+# then the scene does not start, rather than start without checking its clients.
+def _websock_server(server):
+    ws = getattr(server, "_websock_server", None)
+    if ws is None or not hasattr(ws, "_live_connections") or not hasattr(ws, "on_client_connect"):
+        import viser
+
+        raise RuntimeError(f"viser {viser.__version__} does not expose its connections as 1.1 did: the 3D "
+                           f"scene cannot check who connects to it (pin viser 1.1)")
+    return ws
+
+
+def _on_raw_connect(server, admit) -> None:
+    """``await admit(client_id, headers)`` for every new connection, before any of its messages is
+    handled; a False answer closes it (code 1008)."""
+    ws = _websock_server(server)
+
+    async def check(conn) -> None:
+        connection = ws._live_connections.get(conn.client_id)
+        request = getattr(connection, "request", None)
+        if connection is None:
+            return
+        if request is None or not await admit(conn.client_id, request.headers):
+            await connection.close(1008, "connect through the console's /scene/ (token and lease checked there)")
+
+    ws.on_client_connect(check)
+
+
+def _on_raw_disconnect(server, forget) -> None:
+    _websock_server(server).on_client_disconnect(lambda conn: forget(conn.client_id))

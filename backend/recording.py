@@ -1,39 +1,78 @@
 """Recordings: the loop's telemetry written to MCAP files that Foxglove and PlotJuggler read.
 
 Every job and every stretch of motion outside jobs gets its own file in
-``data_dir/recordings``: ``job-<id>-<time>.mcap`` or ``motion-<time>.mcap``. Channels are JSON
-with JSON-schema schemas (Foxglove's ``json`` / ``jsonschema`` encodings):
+``data_dir/recordings``: ``job-<id>-<time>.mcap`` or ``motion-<time>.mcap``, created readable by
+its owner only (mode 0o600). Channels are JSON with JSON-schema schemas (Foxglove's ``json`` /
+``jsonschema`` encodings):
 
 - ``/csr/snapshot`` (schema ``csr.Snapshot``): the loop's snapshot, at ``recording_rate_hz``;
 - ``/csr/events`` (schema ``csr.Event``): job starts and ends, state changes, trips.
 
-Crash safety: nothing is buffered in the process beyond the open chunk, and the writer is
-flushed (the chunk closed and handed to the kernel in one ``os.write``) at least every
-``recording_flush_s``, so a server killed with
-SIGKILL leaves the header and every complete chunk up to the last flush: all but the last
-fraction of a second. Such a file lacks its summary; :func:`read_messages` reads it anyway and
-:func:`repair` (run at the next start) rewrites it complete.
+A metadata record ``csr`` holds the recording's kind, job and operator.
+
+**Crash safety.** :class:`CheckpointWriter` keeps in memory only what arrived since its last
+checkpoint. A checkpoint comes every ``recording_flush_s`` (0.5 s) and whenever the open chunk
+holds :data:`CHUNK_SIZE` bytes. It closes the chunk (LZ4). Then one positioned write
+(``os.pwritev``), starting where the data section ends, puts on disk the records added since
+the last checkpoint (schemas, channels, metadata, attachments), the chunk and its message
+indexes, and then a new tail: DataEnd, the summary (schemas, channels, chunk indexes,
+statistics, attachment and metadata indexes), the summary offsets, the footer and the magic.
+The next checkpoint writes over that tail, starting at the same offset. Each tail is at least
+as long as the one before, so the file only grows and is never truncated (checked on every
+write). Between two checkpoints the file on disk is therefore a complete, indexed MCAP file as
+of the last one. The tail grows with the recording (~100 bytes a chunk, ~0.7 MB an hour) and
+is written again at every checkpoint.
+
+- *The server process dies* (SIGKILL, OOM killer, segfault, ``os._exit``): whatever the
+  process wrote is in the kernel's page cache, and the file reads as it was at the last
+  checkpoint, with ``mcap.reader.make_reader(open(path, "rb"))``: header, metadata,
+  attachments, summary with statistics and indexes, and every message up to the last
+  checkpoint. At most the last ``recording_flush_s`` of messages is lost. :func:`is_complete`
+  is true, and :func:`repair` at the next start leaves the file alone. One exception: when a
+  fatal signal arrives during a buffered write that spans several pages, Linux may stop the
+  write at a page boundary (it checks for the signal between pages). A kill that lands inside
+  the checkpoint's own write syscall (~0.1 ms every 0.5 s; longer while the kernel throttles
+  writers for writeback) leaves a torn tail. ``is_complete(path, verify=True)`` sees that (the
+  summary CRC fails, or the magic is missing), and :func:`repair` rewrites the file at the next
+  start.
+- *Power loss or kernel crash*: nothing is fsynced while recording, so the kernel writes pages
+  back on its own schedule (``vm.dirty_expire_centisecs``, 30 s by default) and in no
+  particular order. The last ~30 s or more can be lost, and the file can be left torn: an old
+  tail, a half-written chunk, zeros. At the next start ``is_complete(path, verify=True)``
+  checks the footer, the summary CRC, the DataEnd record and the last chunk's CRC. :func:`repair` then rewrites a failing file from the records that read in order,
+  with chunk CRCs checked, up to the first damaged one. Damage to an earlier chunk under an
+  intact summary and last chunk goes unnoticed until that chunk is read (its CRC fails there).
+  Closing a recording does not fsync it either; only a repaired file is fsynced, before it
+  replaces the original.
 
 The same channels are published live on a Foxglove WebSocket server when one is given.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import threading
 import time
+import zlib
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator, Mapping
 
-from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Footer, Message, Schema
-from mcap.writer import CompressionType, Writer
+import lz4.frame
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
+                          McapRecord, Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics,
+                          SummaryOffset)
+from mcap.stream_reader import StreamReader, breakup_chunk
 
+from backend.auth import make_private
 from backend.api.schemas import Snapshot as SnapshotSchema
 from backend.telemetry import snapshot_message
 
 MAGIC = b"\x89MCAP0\r\n"
+CHUNK_SIZE = 256 * 1024        # uncompressed bytes; 0.5 s of snapshots at 100 Hz are ~180 kB
 SNAPSHOT_TOPIC = "/csr/snapshot"
 EVENT_TOPIC = "/csr/events"
 EVENT_SCHEMA = {
@@ -49,27 +88,44 @@ def channel_schemas() -> dict[str, tuple[str, dict]]:
             EVENT_TOPIC: ("csr.Event", EVENT_SCHEMA)}
 
 
-class _DirectFile:
-    """A file whose every ``write`` is one ``os.write`` of whole records (no user-space buffer):
-    what the writer has flushed is in the kernel, whatever happens to the process next."""
+def _record(record: McapRecord) -> bytes:
+    """A record's bytes, as mcap's own serialisation (``McapRecord.write``) makes them."""
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+_DATA_END = _record(DataEnd(data_section_crc=0))          # 0: no data section CRC (mcap's default too)
+_FOOTER_SIZE = len(_record(Footer(summary_start=0, summary_offset_start=0, summary_crc=0)))
+
+
+class _RecordingFile:
+    """The file under a recording: written only by positioned writes, created mode 0o600."""
 
     def __init__(self, path: Path):
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._pos = 0
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o600)
+        try:
+            os.fchmod(self._fd, 0o600)          # O_CREAT's mode does not apply to a file that existed
+        except BaseException:
+            self.close()
+            raise
 
-    def write(self, data) -> int:
-        view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-            self._pos += n
-        return len(data)
+    def write_at(self, buffers: list, offset: int) -> None:
+        """Write ``buffers`` back to back from ``offset``, in one ``pwritev`` system call.
 
-    def tell(self) -> int:
-        return self._pos
+        The kernel writes less only on a full disk or a fatal signal (which ends the process
+        anyway); the rest is then written by further calls."""
+        total = sum(len(b) for b in buffers)
+        done = os.pwritev(self._fd, buffers, offset)
+        if done < total:
+            rest = memoryview(b"".join(buffers))[done:]
+            while rest:
+                n = os.pwrite(self._fd, rest, offset + done)
+                done += n
+                rest = rest[n:]
 
-    def flush(self) -> None:
-        pass
+    def sync(self) -> None:
+        os.fsync(self._fd)
 
     def close(self) -> None:
         if self._fd >= 0:
@@ -77,33 +133,285 @@ class _DirectFile:
             self._fd = -1
 
 
-class McapFile:
-    """One recording being written; not thread-safe (the :class:`Recorder` serialises calls)."""
+class CheckpointWriter:
+    """An MCAP writer whose file is, after every :meth:`checkpoint`, a complete MCAP file.
 
-    def __init__(self, path: Path, metadata: dict[str, str]):
-        self.path = path
-        self._file = _DirectFile(path)
-        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.LZ4)
-        self._writer.start(profile="", library="csr-console")
-        self._channels: dict[str, int] = {}
-        for topic, (name, schema) in channel_schemas().items():
-            sid = self._writer.register_schema(name=name, encoding="jsonschema",
-                                               data=json.dumps(schema).encode())
-            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
-                                                                  schema_id=sid)
-        self._writer.add_metadata("csr", {k: str(v) for k, v in metadata.items()})
-        self._writer.flush()
-        self._last_flush = time.monotonic()
+    Between checkpoints it holds in memory the open chunk and the records added since the last
+    one. A checkpoint writes them, with a fresh tail (DataEnd, summary, summary offsets, footer,
+    magic), in one positioned write at the end of the data section, over the previous tail (see
+    the module docstring). It also comes by itself when the open chunk reaches ``chunk_size``.
+
+    Records are serialised by mcap's own ``mcap.records`` classes and ``RecordBuilder`` (their
+    public ``write`` methods; written against mcap 1.6.0; no private part of mcap's ``Writer`` is
+    used, and the tests read every layout back with mcap's readers). The layout is that of mcap's
+    ``Writer`` (chunked, one chunk per checkpoint, LZ4, message indexes after each chunk, a
+    summary with schemas, channels, chunk indexes, statistics, attachment and metadata indexes,
+    and summary offsets), except that schemas, channels, metadata and attachments stand in the
+    data section outside chunks, in the order they were added, before the chunk of the same
+    checkpoint, and that the statistics follow the chunk indexes in the summary (see :meth:`_tail`).
+    Not thread-safe.
+    """
+
+    def __init__(self, file: _RecordingFile, *, chunk_size: int = CHUNK_SIZE, compress: bool = True,
+                 profile: str = "", library: str = "csr-console"):
+        self._file = file
+        self.chunk_size = chunk_size
+        self._compression = "lz4" if compress else ""
+        self._pending = RecordBuilder()             # data section records not yet on disk
+        self._pending.write(MAGIC)
+        Header(profile=profile, library=library).write(self._pending)
+        self._data_end = 0                          # where the data section ends on disk (the tail starts)
+        self._file_size = 0
+        self._failed = False
+        self._finished = False
+        self._chunk = RecordBuilder()               # the open chunk's records
+        self._chunk_messages = 0
+        self._chunk_start_time = self._chunk_end_time = 0
+        self._chunk_index: dict[int, list[tuple[int, int]]] = {}
+        # the summary groups, each record serialised once when it is added
+        self._schemas = bytearray()
+        self._channels = bytearray()
+        self._chunk_indexes = bytearray()
+        self._attachment_indexes = bytearray()
+        self._metadata_indexes = bytearray()
+        self._prefix_crc: int | None = 0            # CRC32 of schemas + channels + chunk indexes, kept as
+        #                                             chunk indexes are added (None: to recompute)
+        self._channel_ids: set[int] = set()
+        self.statistics = Statistics(attachment_count=0, channel_count=0, channel_message_counts={},
+                                     chunk_count=0, message_count=0, message_end_time=0,
+                                     message_start_time=0, metadata_count=0, schema_count=0)
+        self.checkpoints = 0                        # checkpoints written
+        self.durable_messages = 0                   # messages on disk as of the last checkpoint
+
+    # ------------------------------------------------------------------ records
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema_id = self.statistics.schema_count + 1
+        record = _record(Schema(id=schema_id, data=data, encoding=encoding, name=name))
+        self._pending.write(record)
+        self._schemas += record
+        self._prefix_crc = None
+        self.statistics.schema_count = schema_id
+        return schema_id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int = 0,
+                         metadata: Mapping[str, str] | None = None) -> int:
+        if not 0 <= schema_id <= self.statistics.schema_count:
+            raise ValueError(f"unknown schema {schema_id}")
+        channel_id = self.statistics.channel_count + 1
+        record = _record(Channel(id=channel_id, topic=topic, message_encoding=message_encoding,
+                                 metadata=dict(metadata or {}), schema_id=schema_id))
+        self._pending.write(record)
+        self._channels += record
+        self._prefix_crc = None
+        self._channel_ids.add(channel_id)
+        self.statistics.channel_count = channel_id
+        return channel_id
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int | None = None,
+                    sequence: int = 0) -> None:
+        """Add a message to the open chunk (a checkpoint follows if that fills it)."""
+        if channel_id not in self._channel_ids:
+            raise ValueError(f"unknown channel {channel_id}")
+        entries = self._chunk_index.get(channel_id)
+        if entries is None:
+            entries = self._chunk_index[channel_id] = []
+        entries.append((log_time, self._chunk.count))
+        Message(channel_id=channel_id, log_time=log_time, data=data,
+                publish_time=log_time if publish_time is None else publish_time,
+                sequence=sequence & 0xFFFFFFFF).write(self._chunk)
+        if self._chunk_messages == 0:
+            self._chunk_start_time = self._chunk_end_time = log_time
+        else:
+            self._chunk_start_time = min(self._chunk_start_time, log_time)
+            self._chunk_end_time = max(self._chunk_end_time, log_time)
+        self._chunk_messages += 1
+        stats = self.statistics
+        if stats.message_count == 0:
+            stats.message_start_time = stats.message_end_time = log_time
+        else:
+            stats.message_start_time = min(stats.message_start_time, log_time)
+            stats.message_end_time = max(stats.message_end_time, log_time)
+        stats.message_count += 1
+        stats.channel_message_counts[channel_id] = stats.channel_message_counts.get(channel_id, 0) + 1
+        if self._chunk.count >= self.chunk_size:
+            self.checkpoint()
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Add a metadata record (on disk, and indexed in the summary, from the next checkpoint)."""
+        offset = self._data_end + self._pending.count
+        record = _record(Metadata(name=name, metadata=dict(data)))
+        self._pending.write(record)
+        self._metadata_indexes += _record(MetadataIndex(offset=offset, length=len(record), name=name))
+        self.statistics.metadata_count += 1
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, *, log_time: int = 0,
+                       create_time: int = 0) -> None:
+        """Add an attachment (a file: on disk, and indexed in the summary, from the next checkpoint)."""
+        offset = self._data_end + self._pending.count
+        record = _record(Attachment(create_time=create_time, log_time=log_time, name=name,
+                                    media_type=media_type, data=data))
+        self._pending.write(record)
+        self._attachment_indexes += _record(AttachmentIndex(
+            offset=offset, length=len(record), log_time=log_time, create_time=create_time,
+            data_size=len(data), name=name, media_type=media_type))
+        self.statistics.attachment_count += 1
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> bool:
+        """Put everything added so far on disk as a complete MCAP file; False if nothing was new."""
+        if self._failed:
+            raise RuntimeError("an earlier write of this recording failed")
+        if self._finished:
+            raise RuntimeError("the recording is finished")
+        try:
+            body = [self._pending.end()]
+            if self._chunk_messages:
+                body += self._close_chunk(self._data_end + len(body[0]))
+            length = sum(len(b) for b in body)
+            if length == 0:
+                return False
+            data_end = self._data_end + length
+            tail = self._tail(data_end)
+            end = data_end + sum(len(b) for b in tail)
+            if end < self._file_size:   # cannot happen: every summary group only grows
+                raise AssertionError(f"the new tail ends at {end}, before the file's end {self._file_size}: "
+                                     f"the file would need truncating")
+            self._file.write_at(body + tail, self._data_end)
+        except BaseException:
+            self._failed = True     # what was taken from memory is gone: write nothing more
+            raise
+        self._data_end = data_end
+        self._file_size = end
+        self.checkpoints += 1
+        self.durable_messages = self.statistics.message_count
+        return True
+
+    flush = checkpoint           # the name mcap's Writer gives it
+
+    def finish(self) -> None:
+        """The last checkpoint; the file is then final (nothing more can be added)."""
+        if not self._finished and not self._failed:
+            self.checkpoint()
+            self._finished = True
+
+    def _close_chunk(self, position: int) -> list[bytes]:
+        """The open chunk's record and its message index records, for ``position`` in the file."""
+        raw = self._chunk.end()
+        data = lz4.frame.compress(raw) if self._compression == "lz4" else raw
+        chunk = _record(Chunk(compression=self._compression, data=data,
+                              message_start_time=self._chunk_start_time, message_end_time=self._chunk_end_time,
+                              uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw)))
+        indexes = RecordBuilder()
+        offsets = {}
+        for channel_id, entries in self._chunk_index.items():
+            offsets[channel_id] = position + len(chunk) + indexes.count
+            MessageIndex(channel_id=channel_id, records=entries).write(indexes)
+        index_records = indexes.end()
+        chunk_index = _record(ChunkIndex(
+            message_start_time=self._chunk_start_time, message_end_time=self._chunk_end_time,
+            chunk_start_offset=position, chunk_length=len(chunk), message_index_offsets=offsets,
+            message_index_length=len(index_records), compression=self._compression,
+            compressed_size=len(data), uncompressed_size=len(raw)))
+        self._chunk_indexes += chunk_index
+        if self._prefix_crc is not None:
+            self._prefix_crc = zlib.crc32(chunk_index, self._prefix_crc)
+        self.statistics.chunk_count += 1
+        self._chunk_index = {}
+        self._chunk_messages = 0
+        return [chunk, index_records]
+
+    def _tail(self, data_end: int) -> list:
+        """DataEnd, the summary, the summary offsets, the footer and the magic, for a data
+        section ending at ``data_end``.
+
+        The summary's groups: schemas, channels, chunk indexes, then statistics, attachment and
+        metadata indexes (summary offsets point at each; readers take them in any order). The
+        chunk indexes, the one group that grows all along (~100 bytes a chunk), come before the
+        statistics, which change at every checkpoint. So the CRC of everything up to them is
+        carried from checkpoint to checkpoint, not recomputed over the whole summary."""
+        summary_start = data_end + len(_DATA_END)
+        if self._prefix_crc is None:
+            self._prefix_crc = zlib.crc32(self._chunk_indexes, zlib.crc32(self._channels, zlib.crc32(self._schemas)))
+        crc = self._prefix_crc
+        parts = [_DATA_END]
+        offsets = RecordBuilder()
+        position = summary_start
+        for opcode, group in ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
+                              (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                              (Opcode.STATISTICS, _record(self.statistics)),
+                              (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+                              (Opcode.METADATA_INDEX, self._metadata_indexes)):
+            if group:
+                SummaryOffset(group_opcode=opcode, group_start=position, group_length=len(group)).write(offsets)
+                parts.append(group)
+                position += len(group)
+                if opcode not in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.CHUNK_INDEX):
+                    crc = zlib.crc32(group, crc)
+        parts.append(offsets.end())
+        crc = zlib.crc32(parts[-1], crc)
+        footer = Footer(summary_start=summary_start, summary_offset_start=position, summary_crc=0)
+        # the CRC covers the summary, the summary offsets and the footer up to the CRC itself
+        footer.summary_crc = zlib.crc32(_record(footer)[:-4], crc)
+        parts += [_record(footer), MAGIC]
+        return parts
+
+
+class McapFile:
+    """One recording being written: the recording channels and the ``csr`` metadata record, on
+    disk as a complete MCAP file from the start. Checkpoints come when :meth:`flush_if_due` finds
+    ``flush_s`` elapsed, and when a chunk fills. Not thread-safe (the :class:`Recorder` serialises
+    calls)."""
+
+    def __init__(self, path: Path, metadata: Mapping[str, object], *, flush_s: float = 0.5,
+                 chunk_size: int = CHUNK_SIZE, clock: Callable[[], float] = time.monotonic):
+        self.path = Path(path)
+        self.flush_s = flush_s
+        self._clock = clock
+        self._file = _RecordingFile(self.path)
+        try:
+            self._writer = CheckpointWriter(self._file, chunk_size=chunk_size)
+            self._channels: dict[str, int] = {}
+            for topic, (name, schema) in channel_schemas().items():
+                sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+                self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                                      schema_id=sid)
+            self._writer.add_metadata("csr", {k: str(v) for k, v in metadata.items()})
+            self._writer.checkpoint()
+        except BaseException:
+            self._file.close()
+            raise
+        self._last_checkpoint = clock()
         self.messages = 0
 
+    @property
+    def durable_messages(self) -> int:
+        """Messages on disk (as of the last checkpoint): what a killed process would leave."""
+        return self._writer.durable_messages
+
     def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        checkpoints = self._writer.checkpoints
         self._writer.add_message(self._channels[topic], log_time_ns, data, log_time_ns, sequence=self.messages)
         self.messages += 1
+        if self._writer.checkpoints != checkpoints:          # the chunk filled
+            self._last_checkpoint = self._clock()
 
-    def flush_if_due(self, every: float) -> None:
-        if time.monotonic() - self._last_flush >= every:
-            self._writer.flush()
-            self._last_flush = time.monotonic()
+    def add_metadata(self, name: str, data: Mapping[str, object]) -> None:
+        """A metadata record (on disk from the next checkpoint)."""
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        """An attachment, e.g. a file the recording refers to (on disk from the next checkpoint)."""
+        self._writer.add_attachment(name, media_type, data, log_time=log_time_ns, create_time=log_time_ns)
+
+    def checkpoint(self) -> None:
+        """Everything written so far on disk now, as a complete MCAP file."""
+        self._writer.checkpoint()
+        self._last_checkpoint = self._clock()
+
+    def flush_if_due(self, every: float | None = None) -> None:
+        """A checkpoint if the last one is ``every`` (default ``flush_s``) or more ago."""
+        if self._clock() - self._last_checkpoint >= (self.flush_s if every is None else every):
+            self.checkpoint()
 
     def close(self) -> None:
         try:
@@ -112,49 +420,139 @@ class McapFile:
             self._file.close()
 
 
-def is_complete(path: Path) -> bool:
-    """True when the file ends with the MCAP footer magic (it was closed properly)."""
+def is_complete(path: Path, *, verify: bool = False) -> bool:
+    """True when the file is a whole MCAP file, readable by seeking readers: a recording closed
+    properly, or one whose server was killed between two checkpoints.
+
+    Without ``verify`` (the recordings listing, every few seconds) only the footer and magic at
+    the end are read. With ``verify`` (the check at start-up, a repair follows if it fails) the
+    summary's CRC must match, the record before the summary must be DataEnd, and the last chunk
+    must read back with its CRC. Those are the parts a kill inside a checkpoint's write, or a
+    power loss, tears.
+    """
     try:
-        size = path.stat().st_size
-        if size < 2 * len(MAGIC):
-            return False
         with open(path, "rb") as f:
-            f.seek(size - len(MAGIC))
-            return f.read() == MAGIC
-    except OSError:
+            size = os.fstat(f.fileno()).st_size
+            footer_at = size - _FOOTER_SIZE - len(MAGIC)
+            if footer_at < 2 * len(MAGIC):
+                return False
+            f.seek(footer_at)
+            tail = f.read()
+            if tail[-len(MAGIC):] != MAGIC:
+                return False
+            footer = next(StreamReader(io.BytesIO(tail), skip_magic=True).records)
+            if not isinstance(footer, Footer):
+                return False
+            if footer.summary_start == 0:
+                return True                                   # no summary: nothing more to check
+            if not len(MAGIC) + len(_DATA_END) <= footer.summary_start <= footer_at:
+                return False
+            if not verify:
+                return True
+            f.seek(footer.summary_start)
+            summary = f.read(footer_at - footer.summary_start)
+            if footer.summary_crc and zlib.crc32(tail[:_FOOTER_SIZE - 4], zlib.crc32(summary)) != footer.summary_crc:
+                return False
+            f.seek(footer.summary_start - len(_DATA_END))
+            if not isinstance(next(StreamReader(io.BytesIO(f.read(len(_DATA_END))), skip_magic=True).records), DataEnd):
+                return False
+            chunks = [r for r in StreamReader(io.BytesIO(summary + tail), skip_magic=True).records
+                      if isinstance(r, ChunkIndex)]
+            if not chunks:
+                return True
+            last = max(chunks, key=lambda c: c.chunk_start_offset)
+            f.seek(last.chunk_start_offset)
+            raw = f.read(last.chunk_length)
+            chunk = next(StreamReader(io.BytesIO(raw), skip_magic=True, emit_chunks=True,
+                                      record_size_limit=len(raw)).records)
+            if not isinstance(chunk, Chunk) or len(raw) != last.chunk_length:
+                return False
+            breakup_chunk(chunk, validate_crc=True)
+            return True
+    except Exception:  # noqa: BLE001 - OSError, McapError, CRC, struct, lz4 errors...: not a whole file
         return False
+
+
+def _data_records(path: Path) -> Iterator[McapRecord]:
+    """The records of a recording's data section in file order, chunks opened (and their CRCs
+    checked), up to its DataEnd or to the first record that does not read (a torn end)."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        records = StreamReader(f, skip_magic=False, validate_crcs=True, record_size_limit=size).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except Exception:  # noqa: BLE001 - McapError, CRC, struct, lz4 errors...: a torn tail ends the file
+                return
+            if isinstance(record, (DataEnd, Footer)):
+                return
+            yield record
 
 
 def read_messages(path: Path) -> Iterator[tuple[str, int, dict]]:
     """Every readable message of a recording as (topic, log_time ns, decoded JSON), in file order.
 
-    Reads a complete file and also one cut short by a crash (up to its last whole record).
+    Reads the data section in order, so also a file torn by a power loss (up to its last whole
+    chunk). Messages of channels not in JSON are skipped.
     """
-    topics: dict[int, str] = {}
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                elif isinstance(record, Message):
-                    yield topics.get(record.channel_id, "?"), record.log_time, json.loads(record.data)
-                elif isinstance(record, Footer):
-                    break
-        except Exception:  # noqa: BLE001 - McapError, struct.error, EOF...: a torn tail ends the file
-            return
+    channels: dict[int, Channel] = {}
+    for record in _data_records(path):
+        if isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is not None and channel.message_encoding != "json":
+                continue
+            try:
+                data = json.loads(record.data)
+            except ValueError:
+                continue
+            yield ("?" if channel is None else channel.topic), record.log_time, data
 
 
 def repair(path: Path) -> int:
-    """Rewrite an incomplete recording as a complete one (with summary); returns its message count."""
-    messages = list(read_messages(path))
+    """Rewrite a torn recording as a complete one from the records of its data section that read
+    (schemas, channels, messages, metadata, attachments, as they were), plus a metadata record
+    ``csr.repair``; returns its message count. The new file is fsynced before it replaces the old."""
+    path = Path(path)
     tmp = path.with_suffix(".repairing")
-    out = McapFile(tmp, {"repaired_from": path.name})
-    for topic, log_time, data in messages:
-        if topic in out._channels:
-            out.write(topic, log_time, json.dumps(data, separators=(",", ":")).encode())
-    out.close()
+    file = _RecordingFile(tmp)
+    try:
+        writer = CheckpointWriter(file)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        count = 0
+        for record in _data_records(path):
+            if isinstance(record, Schema):
+                if record.id not in schemas:
+                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel):
+                if record.id not in channels:
+                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                                  schemas.get(record.schema_id, 0), record.metadata)
+            elif isinstance(record, Message):
+                if record.channel_id in channels:
+                    writer.add_message(channels[record.channel_id], record.log_time, record.data,
+                                       record.publish_time, record.sequence)
+                    count += 1
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, record.metadata)
+            elif isinstance(record, Attachment):
+                writer.add_attachment(record.name, record.media_type, record.data, log_time=record.log_time,
+                                      create_time=record.create_time)
+        writer.add_metadata("csr.repair", {"repaired_from": path.name, "messages": str(count),
+                                           "wall_time": str(time.time())})
+        writer.finish()
+        file.sync()
+    except BaseException:
+        file.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    file.close()
     os.replace(tmp, path)
-    return len(messages)
+    return count
 
 
 class Recorder:
@@ -168,7 +566,7 @@ class Recorder:
                  record_motion: bool = True, motion_idle_s: float = 1.5, live=None):
         self.loop = loop
         self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.rate_hz = rate_hz
         self.flush_s = flush_s
         self.record_motion = record_motion
@@ -176,6 +574,7 @@ class Recorder:
         self.live = live                       # a FoxgloveLive or None
         self._lock = threading.Lock()
         self._file: McapFile | None = None
+        self._name: str | None = None          # the current recording's, set before its file exists
         self._kind: str | None = None          # "job" or "motion"
         self._job: str | None = None
         self._still_since: float | None = None
@@ -183,17 +582,29 @@ class Recorder:
         self._last_state = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._cursor: int | None = None        # the snapshot ring's record the recorder has read up to
+        self._every = 1                        # ticks between two recorded snapshots
+        self.recorded = 0
+        self.dropped = 0                       # ring records lost before the recorder read them
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
         for path in sorted(self.directory.glob("*.mcap")):
-            if not is_complete(path):
+            make_private(path)                                   # files of older versions were 0644
+            if not is_complete(path, verify=True):               # a killed server's files are complete
                 try:
                     repair(path)
                 except Exception:  # noqa: BLE001 - leave an unreadable file as it is
                     pass
+        if hasattr(self.loop, "read_since"):               # the loop process's ring: every record, in order
+            self._every = max(1, int(round(self.loop.config.rate_hz / self.rate_hz)))
+            self._cursor = self.loop.ring.head
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
+
+    def stats(self) -> dict:
+        """Snapshots recorded (files or Foxglove) and ring records lost before the recorder read them."""
+        return {"recorded": self.recorded, "dropped": self.dropped}
 
     def stop(self) -> None:
         self._stop.set()
@@ -205,8 +616,9 @@ class Recorder:
 
     @property
     def current(self) -> str | None:
-        f = self._file
-        return None if f is None else f.path.name
+        """The name of the recording being written (already while its file is being created: the
+        file is a complete MCAP file from its first write on, only this tells it is still active)."""
+        return self._name
 
     def begin(self, job_id: str, metadata: dict) -> str:
         """Start the recording of job ``job_id`` (closing a motion recording); returns its name."""
@@ -231,7 +643,12 @@ class Recorder:
 
     # ------------------------------------------------------------------ internals (lock held)
     def _open(self, name: str, kind: str, metadata: dict) -> None:
-        self._file = McapFile(self.directory / name, {"kind": kind, **metadata})
+        self._name = name
+        try:
+            self._file = McapFile(self.directory / name, {"kind": kind, **metadata}, flush_s=self.flush_s)
+        except BaseException:
+            self._name = None
+            raise
         self._kind = kind
         self._still_since = None
 
@@ -241,6 +658,7 @@ class Recorder:
                 self._file.close()
             finally:
                 self._file = None
+                self._name = None
                 self._kind = None
                 self._job = None
 
@@ -260,20 +678,50 @@ class Recorder:
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
-            else:
+            elif delay < -period:      # a stall: skip the samples it missed, keep the rate from now on
                 next_t = time.monotonic()
+            # (woken less than a period late: sample now; the next wait is shorter and the rate holds)
             try:
                 self._step()
+                with self._lock:
+                    if self._file is not None:
+                        self._file.flush_if_due(self.flush_s)
             except Exception as exc:  # noqa: BLE001 - a full disk must not stop the service
                 with self._lock:
-                    self._close()
+                    try:
+                        self._close()
+                    except Exception:  # noqa: BLE001 - the file stays as its last checkpoint left it
+                        pass
                 print(f"csr: recording stopped: {exc!r}", flush=True)
 
     def _step(self) -> None:
-        snap = self.loop.snapshot
-        if snap is None or snap.tick == self._last_tick:
+        for snap, wall in self._samples():
+            self._record(snap, wall)
+
+    def _samples(self):
+        """The snapshots to record since the last call, with their publication times: every
+        ``every``-th tick from the loop process's ring (its lost records counted in ``dropped``),
+        or the newest snapshot of a loop in this process."""
+        if self._cursor is None:
+            snap = self.loop.snapshot
+            if snap is None or snap.tick == self._last_tick:
+                return
+            self._last_tick = snap.tick
+            yield snap, time.time()
             return
-        self._last_tick = snap.tick
+        from backend.loophost.ring import snapshot_of
+
+        records, self._cursor, lost = self.loop.read_since(self._cursor)
+        self.dropped += lost
+        for payload in records:
+            tick = int(payload["tick"])
+            if tick - self._last_tick < self._every and tick > self._last_tick:
+                continue
+            self._last_tick = tick
+            snap, wall, _ = snapshot_of(payload)
+            yield snap, wall
+
+    def _record(self, snap, wall: float) -> None:
         now = time.monotonic()
         with self._lock:
             moving = not snap.reference_done
@@ -285,11 +733,11 @@ class Recorder:
             need_live = self.live is not None and self.live.active
             if self._file is None and not need_live:
                 return
-            wall = time.time()
             data = json.dumps(snapshot_message(snap, wall), separators=(",", ":")).encode()
             stamp = int(wall * 1e9)
             if need_live:
                 self.live.log(SNAPSHOT_TOPIC, data, stamp)
+            self.recorded += 1
             if self._file is None:
                 return
             self._file.write(SNAPSHOT_TOPIC, stamp, data)
@@ -300,8 +748,6 @@ class Recorder:
                     self._still_since = now
                 elif now - self._still_since >= self.motion_idle_s:
                     self._close()
-                    return
-            self._file.flush_if_due(self.flush_s)
 
 
 class FoxgloveLive:

@@ -1,96 +1,63 @@
-"""The service's singleton: it owns the driver, the control loop, the recorder, the job runner,
-the telemetry hub, the 3D scene and the Foxglove server, and starts and stops them in order.
+"""The service's singleton: it owns the control loop (in a process of its own), the recorder,
+the job runner, the telemetry hub, the 3D scene and the Foxglove server, and starts and stops
+them in order.
 
 ``Runtime(settings).start()`` brings everything up; ``stop()`` takes it down in reverse (jobs
-cancelled and the robot held, recordings closed, the loop joined with the drives disabled,
-the driver closed, the ports freed). The FastAPI ``lifespan`` (``backend.app``) calls both.
-The control loop's thread owns the driver; everything else reads ``loop.snapshot`` and sends
-commands through the loop's public methods.
+cancelled and the robot held, recordings closed, the loop process ended with the drives
+disabled, the simulated robot's process ended, the ports freed). The FastAPI ``lifespan``
+(``backend.app``) calls both.
+
+The loop and its driver run in the loop process (:mod:`backend.loophost`): everything here
+reads ``loop.snapshot`` and sends commands through ``loop``'s public methods, the same as
+those of an in-process :class:`~backend.control.loop.ControlLoop` (``loop_process = false``,
+for debugging). The simulated robot runs in a process of its own too, as hardware would:
+it outlives a loop process that dies (:mod:`drivers.sim.device`).
 """
 
 from __future__ import annotations
 
 import gc
 import importlib
-import inspect
+import logging
 import sys
 import threading
 import time
 
-import numpy as np
-
 from backend.auth import LeaseManager, load_or_create_token
 from backend.console_state import ConsoleState
-from backend.config import Settings
+from backend.config import Settings, realtime_cpus
 from backend.control.loop import ControlLoop, LoopConfig
-from backend.control.snapshot import Snapshot
+from backend.loophost.child import LoopSpec
+from backend.loophost.client import LoopProcess
 from backend.jobs.kinds import HANDLERS
 from backend.jobs.runner import JobContext, JobRunner
 from backend.jobs.store import JobStore
 from backend.api.schemas import JobState
 from backend.recording import FoxgloveLive, Recorder
+from backend.scene_sessions import SceneSessions
 from backend.telemetry import TelemetryHub
 from model.params import RobotParams
 from model.warmup import compile_kernels
 
+log = logging.getLogger("csr")
+
 
 def make_driver(settings: Settings):
-    """The driver the settings name, connected and (for the simulator) paced to the wall clock."""
+    """The driver the settings name, connected, for a loop in this process (``loop_process =
+    false``): the simulator paced to the wall clock, the CAN driver, or a factory's."""
     if settings.driver == "sim":
         from drivers.sim.driver import SimDriver
 
-        kwargs = {"seed": settings.sim_seed}
-        accepts_realtime = "realtime" in inspect.signature(SimDriver.from_preset).parameters
-        if accepts_realtime:
-            kwargs["realtime"] = True
-        driver = SimDriver.from_preset(settings.sim_preset, **kwargs)
-        driver.connect(owner="csr-serve")
-        if not accepts_realtime and hasattr(driver, "start_realtime"):
-            driver.start_realtime()
-        return driver
-    if settings.driver == "can":
-        try:
-            module = importlib.import_module("drivers.can")
-        except ImportError as exc:
-            raise ValueError(f"the CAN driver is not available ({exc}); use driver = 'sim'") from None
-        factory = getattr(module, "from_settings", None) or getattr(module, "CanDriver", None)
-        if factory is None:
-            raise ValueError("drivers.can has no from_settings() or CanDriver")
-        driver = factory(settings) if factory.__name__ == "from_settings" else factory()
-        driver.connect(owner="csr-serve")
-        return driver
-    module_name, _, attr = settings.driver.partition(":")
-    factory = getattr(importlib.import_module(module_name), attr)
-    driver = factory(settings)
+        driver = SimDriver.from_preset(settings.sim_preset, seed=settings.sim_seed, realtime=True)
+    elif settings.driver == "can":
+        from drivers.can import from_settings
+
+        driver = from_settings(settings)
+    else:
+        module_name, _, attr = settings.driver.partition(":")
+        driver = getattr(importlib.import_module(module_name), attr)(settings)
     driver.connect(owner="csr-serve")
     return driver
-
-
-class TimingMonitor:
-    """Wall-clock time of every tick in a ring (a loop listener: O(1)); period errors from it."""
-
-    def __init__(self, period: float, size: int = 60_000):
-        self.period = period
-        self._t = np.zeros(size)
-        self._n = 0
-
-    def on_tick(self, snap: Snapshot) -> None:
-        self._t[self._n % len(self._t)] = time.perf_counter()
-        self._n += 1
-
-    def window(self, seconds: float) -> np.ndarray:
-        """Tick times (s, perf_counter) of the last ``seconds``, oldest first."""
-        n = min(self._n, len(self._t))
-        end = self._n % len(self._t)
-        t = np.concatenate([self._t[end:], self._t[:end]]) if self._n >= len(self._t) else self._t[:n].copy()
-        t = t[-n:]
-        if len(t) == 0:
-            return t
-        return t[t >= time.perf_counter() - seconds]
-
-    def errors(self, seconds: float) -> np.ndarray:
-        t = self.window(seconds)
-        return np.abs(np.diff(t) - self.period) if len(t) > 1 else np.zeros(0)
 
 
 class Runtime:
@@ -99,12 +66,16 @@ class Runtime:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.params = RobotParams.from_toml(settings.robot_params) if settings.robot_params else RobotParams()
-        self.driver = None
-        self.loop: ControlLoop | None = None
-        self.telemetry = TelemetryHub(settings.loop_rate_hz, settings.telemetry_rate_hz)
-        self.leases = LeaseManager(settings.lease_timeout_s)
+        self.driver = None                     # only with loop_process = false: the loop process owns it
+        self.loop: LoopProcess | ControlLoop | None = None
+        self.device = None                     # the simulated robot's process (driver = "sim")
+        self.can_emulator = None               # the emulated CAN devices' process (driver = "can", emulated)
+        self.telemetry = TelemetryHub(settings.loop_rate_hz, settings.telemetry_rate_hz,
+                                      wall_time=lambda: getattr(self.loop, "wall_time", None))
+        self.leases = LeaseManager(settings.lease_timeout_s, on_change=self._lease_changed)
         self.token, self.token_generated = load_or_create_token(
             settings.token.get_secret_value() if settings.token else None, settings.token_path)
+        self.scene_sessions = SceneSessions(self.leases)   # who may act in the 3D scene
         self.store: JobStore | None = None
         self.jobs: JobRunner | None = None
         self.recorder: Recorder | None = None
@@ -112,17 +83,17 @@ class Runtime:
         self.console = ConsoleState()          # the console's tip path draft, obstacles, scene mode
         self.teleop = None                     # backend.teleop.Teleop, once started
         self.foxglove: FoxgloveLive | None = None
-        self.timing: TimingMonitor | None = None
         self.started_at: float | None = None
         self.warmup_s: float | None = None     # s the numba kernels took at start (compiled or cached)
         self._previous_switch_interval = sys.getswitchinterval()
+        self._gc_threshold: tuple[int, int, int] | None = None     # while full collections are held off
         self._lock = threading.Lock()
         self.warnings: list[str] = []
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Runtime":
         s = self.settings
-        s.data_dir.mkdir(parents=True, exist_ok=True)
+        s.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
         if s.switch_interval_s is not None:
             sys.setswitchinterval(s.switch_interval_s)
         self.store = JobStore(s.database_path)
@@ -131,16 +102,13 @@ class Runtime:
                 self.warmup_s = compile_kernels(self.params)
             except Exception as exc:  # noqa: BLE001 - the kernels then compile on first use
                 self.warnings.append(f"kernel warm-up failed: {exc!r}")
-            self.driver = make_driver(s)
+            self._freeze_garbage(full=True)    # the big collection, before any real-time thread runs
             config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, gains=s.gains)
-            self.loop = ControlLoop(self.driver, self.params, config)
-            self.timing = TimingMonitor(self.loop.period)
-            self.loop.add_listener(self.timing.on_tick)
+            self.loop = self._start_loop(config) if s.loop_process else self._in_process_loop(config)
             self.loop.add_listener(self.telemetry.on_tick)
-            self.loop.start()
             if s.foxglove_port is not None:
                 try:
-                    self.foxglove = FoxgloveLive(s.host, s.foxglove_port)
+                    self.foxglove = FoxgloveLive("127.0.0.1", s.foxglove_port)   # browsers: /foxglove
                 except Exception as exc:  # noqa: BLE001 - Foxglove is an extra; the console still runs
                     self.warnings.append(f"Foxglove server not started on port {s.foxglove_port}: {exc}")
             self.recorder = Recorder(self.loop, s.recordings_dir, rate_hz=s.recording_rate_hz,
@@ -159,14 +127,91 @@ class Runtime:
                     self.scene = ConsoleScene(self, s.host, s.viser_port)
                 except Exception as exc:  # noqa: BLE001
                     self.warnings.append(f"3D scene not started: {exc}")
-            if s.gc_freeze:
-                gc.collect()
-                gc.freeze()
+            self._freeze_garbage(full=False)   # start-up's objects since, unwalked: the driver runs
+            if not s.loop_process:
+                self.loop.start()
             self.started_at = time.time()
         except BaseException:
             self.stop()
             raise
         return self
+
+    def _start_loop(self, config: LoopConfig) -> LoopProcess:
+        """The loop process (and, for the simulated robot, its device process first)."""
+        s = self.settings
+        device = None
+        loop_cpus, device_cpus = realtime_cpus(s)
+        if s.driver == "sim":
+            from drivers.sim.device import SimDeviceProcess
+
+            self.device = device = SimDeviceProcess(s.sim_preset, s.sim_seed,
+                                                    priority=max(s.loop_priority - 10, 0), cpus=device_cpus,
+                                                    sensor_rate_hz=min(s.loop_rate_hz, 1000.0),
+                                                    report_path=s.data_dir / "sim-device.json").start(wait=False)
+        can_config = None
+        if s.driver == "can":
+            from drivers.can import settings_config
+
+            can_cfg, emulated = settings_config(s)
+            if emulated:                           # the devices outlive the loop process, as hardware does
+                from drivers.can.device import CanEmulatorProcess
+
+                self.can_emulator = CanEmulatorProcess(can_cfg, s.sim_preset, s.sim_seed,
+                                                       priority=max(s.loop_priority - 10, 0), cpus=device_cpus,
+                                                       report_path=s.data_dir / "can-emulator.json").start()
+                can_config = self.can_emulator.master_config.model_dump(mode="json")
+        spec = LoopSpec(ring="", driver=s.driver, loop_config=config.model_dump(mode="json"), can_config=can_config,
+                        robot_params=None if s.robot_params is None else str(s.robot_params),
+                        sim_device=None if device is None else device.spec,
+                        settings=s.model_dump(mode="json", exclude={"token"}),
+                        priority=s.loop_priority, cpus=tuple(loop_cpus),
+                        report_path=str(s.data_dir / "loop-exit.json"))
+        loop = LoopProcess(spec, self.params, config, on_lost=self._loop_lost)
+        try:
+            loop.start()
+        except BaseException:
+            loop.stop()
+            raise
+        refused = loop.realtime.get("refused") or []
+        if refused:
+            self.warnings.append("the control loop runs without some real-time settings: " + "; ".join(refused))
+        return loop
+
+    def _in_process_loop(self, config: LoopConfig) -> ControlLoop:
+        self.driver = make_driver(self.settings)
+        return ControlLoop(self.driver, self.params, config)
+
+    def _loop_lost(self, why: str) -> None:
+        """The loop process died: say so, end what was moving (the drives brake by themselves)."""
+        log.error(why)
+        if self.teleop is not None:
+            self.teleop.end(why, hold=False)
+        if self.jobs is not None:
+            self.jobs.abort_robot_jobs(why)
+        if self.recorder is not None:
+            self.recorder.event("loop.lost", why)
+
+    def _freeze_garbage(self, full: bool) -> None:
+        """Collect, then move every object to the permanent generation (``gc_freeze``): later full
+        collections then walk only what is new (~1 ms instead of ~150 ms of a stalled interpreter).
+
+        ``full``: a full collection first (100-300 ms holding the GIL: only while nothing real-time
+        runs), then none until the second call: an automatic one would stall the driver's threads,
+        which run from the driver's connect on (the CAN bus: SYNC, heartbeats, emulated devices).
+        Not ``full``: the young generations only (milliseconds); start-up's objects that reached
+        the old generation meanwhile are frozen unwalked (measured: ~46,000 garbage, ~5 MB, once).
+        """
+        if not self.settings.gc_freeze:
+            return
+        if full:
+            gc.collect()
+            self._gc_threshold = gc.get_threshold()
+            gc.set_threshold(self._gc_threshold[0], self._gc_threshold[1], 1 << 30)   # no full ones
+        else:
+            gc.collect(1)
+        gc.freeze()
+        if not full and self._gc_threshold is not None:
+            gc.set_threshold(*self._gc_threshold)
 
     def stop(self) -> None:
         """Everything down, in reverse order; safe to call twice and after a failed start."""
@@ -195,12 +240,19 @@ class Runtime:
                     self.foxglove = None
             self.telemetry.detach()
             if self.loop is not None:
-                self.loop.stop(disable=True)
+                if isinstance(self.loop, LoopProcess):
+                    self.loop.stop()            # hold, drives off, the process ended
+                else:
+                    self.loop.stop(disable=True)
                 self.loop = None
+            if self.device is not None:
+                self.device.stop()              # brakes on, its process ended
+                self.device = None
+            if self.can_emulator is not None:
+                self.can_emulator.stop()        # drives faulted (brakes), its process ended
+                self.can_emulator = None
             if self.driver is not None:
                 try:
-                    if hasattr(self.driver, "stop_realtime"):
-                        self.driver.stop_realtime()
                     self.driver.close()
                 finally:
                     self.driver = None
@@ -210,17 +262,53 @@ class Runtime:
             sys.setswitchinterval(self._previous_switch_interval)
             if self.settings.gc_freeze:
                 gc.unfreeze()
+                if self._gc_threshold is not None:
+                    gc.set_threshold(*self._gc_threshold)
 
     # ------------------------------------------------------------------ actions
     def estop(self, reason: str) -> None:
-        """Drives off now; the running robot job fails and queued robot jobs are cancelled."""
-        self.loop.estop(reason)
+        """Drives off now; then the running robot job fails and queued robot jobs are cancelled."""
+        self.estop_drives(reason)
+        self.estop_followup(reason)
+
+    def estop_drives(self, reason: str) -> None:
+        """The stop itself, and nothing else: drives off, latched until reset (microseconds; the
+        e-stop route calls it on the event loop, never queued behind a thread pool). The loop
+        process takes it at its next tick from the ring's e-stop counter."""
+        if isinstance(self.loop, LoopProcess):
+            self.loop.request_estop()
+        else:
+            self.loop.estop(reason)
+
+    def estop_followup(self, reason: str) -> None:
+        """After the stop: the reason recorded with it, teleoperation ends, robot jobs fail or are
+        cancelled, the recording notes it."""
+        if isinstance(self.loop, LoopProcess) and self.loop.alive:
+            self.loop.explain_estop(reason)
         if self.teleop is not None:
             self.teleop.end(f"e-stop: {reason}", hold=False)
         if self.jobs is not None:
             self.jobs.abort_robot_jobs(f"e-stop: {reason}")
         if self.recorder is not None:
             self.recorder.event("estop", reason)
+
+    def explain_estop(self, reason: str) -> None:
+        """The reason a client gave for the e-stop it sent (read after the stop)."""
+        self.loop.explain_estop(reason)
+        if self.recorder is not None:
+            self.recorder.event("estop.reason", reason)
+
+    def _lease_changed(self, kind: str, lease, previous) -> None:
+        """Every change of the control lease's holder is logged, and noted in the recording."""
+        if kind == "takeover":
+            text = f"control lease taken over by {lease.operator!r} from {previous.operator!r}"
+        elif kind == "taken":
+            text = f"control lease taken by {lease.operator!r}"
+        else:
+            text = f"control lease released by {previous.operator!r}"
+        (log.warning if kind == "takeover" else log.info)(text)
+        if self.recorder is not None:
+            self.recorder.event("lease", text)
 
     def _job_started(self, ctx: JobContext) -> None:
         if self.scene is not None and hasattr(self.scene, "job_started"):

@@ -15,6 +15,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -60,8 +61,8 @@ def jsonable(value):
 @dataclass(eq=False)
 class _Client:
     min_interval: float
-    slot: tuple[int, str] | None = None       # (tick, JSON text): the one-frame mailbox
-    last_tick: int = -1
+    slot: tuple[int, str] | None = None       # (frame number, JSON text): the one-frame mailbox
+    last_frame: int = -1
     last_sent: float = 0.0
     sent: int = 0
     dropped: int = 0
@@ -71,10 +72,16 @@ class _Client:
 class TelemetryHub:
     """Fan-out of snapshots to WebSocket clients; see the module docstring."""
 
-    def __init__(self, loop_rate_hz: float, telemetry_rate_hz: float):
+    def __init__(self, loop_rate_hz: float, telemetry_rate_hz: float,
+                 wall_time: Callable[[], float | None] | None = None):
+        """``wall_time()``: when the snapshot given to :meth:`on_tick` was published (the loop
+        process's clock, s since the epoch); by default, when ``on_tick`` is called."""
         self.rate_hz = telemetry_rate_hz
         self._every = max(1, int(round(loop_rate_hz / telemetry_rate_hz)))
+        self._wall_time = wall_time
         self._latest: tuple[Snapshot, float] | None = None
+        self._next_due = -(1 << 62)         # the tick at which the next frame is due (a grid of ``_every``)
+        self._state = None                  # the loop state of the last publish
         self._aio: asyncio.AbstractEventLoop | None = None
         self._wake_pending = False
         self._clients: set[_Client] = set()
@@ -82,9 +89,17 @@ class TelemetryHub:
 
     # ------------------------------------------------------------------ loop thread
     def on_tick(self, snap: Snapshot) -> None:
-        """The loop's listener: O(1), never blocks."""
-        self._latest = (snap, time.time())
-        if snap.tick % self._every == 0 and self._aio is not None and not self._wake_pending:
+        """The loop's listener (every tick, or the newest one now and then): O(1), never blocks.
+        Publishes on a grid of ``loop_rate / telemetry_rate`` ticks (so a listener called every few
+        ticks still gives the telemetry rate on average), and at once when the state changes."""
+        wall = self._wall_time() if self._wall_time is not None else None
+        self._latest = (snap, time.time() if wall is None else wall)
+        due = snap.tick >= self._next_due or snap.state != self._state
+        if due and self._aio is not None and not self._wake_pending:
+            # the next grid point; after a gap (or a state change off the grid) restart the grid here
+            grid = self._next_due + self._every
+            self._next_due = grid if snap.tick < grid <= snap.tick + self._every else snap.tick + self._every
+            self._state = snap.state
             self._wake_pending = True
             try:
                 self._aio.call_soon_threadsafe(self._publish)
@@ -106,26 +121,18 @@ class TelemetryHub:
         latest = self._latest
         if latest is None or not self._clients:
             return
-        tick = latest[0].tick
         text = json.dumps(snapshot_message(*latest), separators=(",", ":"))
         self.frames += 1
+        frame = self.frames
         now = time.monotonic()
         slack = 0.5 / self.rate_hz           # publishes come with the loop's jitter: half a frame of slack
         for client in self._clients:
             if client.min_interval > slack * 2.0 and now - client.last_sent < client.min_interval - slack:
                 continue
-            if client.last_tick >= tick:
-                continue
             if client.slot is not None:
                 client.dropped += 1
-            client.slot = (tick, text)
+            client.slot = (frame, text)
             client.event.set()
-
-    def wall_time_of(self, snap: Snapshot) -> float | None:
-        """Wall clock at which ``snap`` was published, if it is the latest one."""
-        latest = self._latest
-        return latest[1] if latest is not None and latest[0] is snap else None
-
 
     @property
     def client_count(self) -> int:
@@ -136,7 +143,7 @@ class TelemetryHub:
         client = _Client(min_interval=1.0 / rate)
         latest = self._latest
         if latest is not None:                    # the first frame at once
-            client.slot = (latest[0].tick, json.dumps(snapshot_message(*latest), separators=(",", ":")))
+            client.slot = (self.frames, json.dumps(snapshot_message(*latest), separators=(",", ":")))
             client.event.set()
         self._clients.add(client)
         return client
@@ -152,9 +159,9 @@ class TelemetryHub:
             slot, client.slot = client.slot, None
             if slot is None:
                 return None
-            tick, text = slot
-            if tick > client.last_tick:
-                client.last_tick = tick
+            frame, text = slot
+            if frame > client.last_frame:
+                client.last_frame = frame
                 client.last_sent = time.monotonic()
                 client.sent += 1
                 return text

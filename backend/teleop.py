@@ -127,20 +127,6 @@ class Teleop:
         self._thread: threading.Thread | None = None
         self._closed = False
         self.last_end: dict | None = None       # {"reason", "time", "held"} of the last session
-        self._applying: tuple[int, _Segment, float] | None = None  # posted, not seen applied yet
-        self._previous_time = 0.0
-        if runtime.loop is not None:
-            runtime.loop.add_listener(self._on_tick)
-
-    def _on_tick(self, snap) -> None:
-        """Loop listener (O(1)): the tick that applied our trajectory fixes its start time. The
-        loop starts a trajectory at the reference time of the tick before (its clock is read after the
-        commands are applied), which is the time of the previous snapshot."""
-        applying = self._applying
-        if applying is not None and getattr(snap, "reference_id", None) == applying[0]:
-            applying[1].t0 = self._previous_time - applying[2]
-            self._applying = None
-        self._previous_time = snap.reference_time
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -380,21 +366,17 @@ class Teleop:
             if ratio <= 1.0:
                 break
             duration *= 1.05 * ratio
-        # Computing took a while and the loop went on along the old trajectory: the new one, which
-        # agrees with it in position, rate and acceleration at t_apply, is sent from where the loop
-        # is now (a tick may still pass before it takes it: micro-radians at the splice).
-        skip = max(0.0, loop.snapshot.reference_time - t_apply)
-        times, angles = new.sample(dt, skip)
+        # It agrees with the old trajectory in position, rate and acceleration at t_apply, and is
+        # stamped with that time: applied a few ticks later (computing, the command channel), the
+        # loop picks it up where it is by then, not from its start.
+        times, angles = new.sample(dt)
         angles = np.clip(angles, lim[..., 0], lim[..., 1])
         table = np.full(len(times), session.table)
         # continuing our own reference: refused if another command issued one since (a move, a
         # hold, a job), which ends the session instead of silently overriding that command
-        ref_id = loop.run_trajectory(times, angles, table, supersedes=session.reference_id)
+        ref_id = loop.run_trajectory(times, angles, table, supersedes=session.reference_id, start_at=t_apply)
         session.reference_id = ref_id if isinstance(ref_id, int) else None
         session.segment = new
-        if session.reference_id is not None:
-            # the tick that applies it tells when it really started: the next splice uses that
-            self._applying = (session.reference_id, new, skip)
 
 
 _CREATE_LOCK = threading.Lock()

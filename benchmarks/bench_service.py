@@ -1,163 +1,174 @@
-"""Benchmark of the service: the control loop's timing under telemetry and REST load.
+"""Benchmark of the service: the control loop's timing under the web side's load, beside the
+bare machine's limit.
 
-Run: ``.venv/bin/python -m benchmarks.bench_service [--seconds 10] [--clients 20]``.
+Run: ``.venv/bin/python -m benchmarks.bench_service [--seconds 15] [--loop-rate 500]``.
 
-Starts ``csr serve`` (default settings: the simulated robot in real time, the loop at its
-default rate, the viser scene; a temporary data dir) and measures, over ``--seconds`` each:
+Prints, side by side on this machine:
 
-1. idle: no clients;
-2. load: ``--clients`` WebSocket clients streaming telemetry at the default 50 Hz while REST
-   requests arrive (``--rest-rate`` per second, GET /api/state and /api/jobs and a command);
+- **bare**: a bare Python loop at ``SCHED_FIFO`` priority at the loop rate (the limit here),
+  alone and with two CPU hogs beside it;
+- **the service** (``csr serve``, default settings: the simulated prototype robot in dual
+  loop, its loop in a real-time process of its own), in each phase of ``--seconds``:
 
-the loop's period error |period - nominal| (p50, p99, max: from ``GET /api/state/timing``,
-the time between consecutive ticks as they publish) and the latency from a tick to a client
-receiving it (the frame's ``wall_time`` stamp against the client's clock: same machine).
+  1. idle: no clients;
+  2. load: ``--clients`` WebSocket clients streaming telemetry at 50 Hz, ``--rest-rate`` REST
+     requests/s (reads, and a small joint move every 2 s);
+  3. load + experiment: the same, and an experiment job computing in its subprocess;
+  4. load + experiment + browser: the same, and the console open in headless Chromium (when
+     Chromium and Playwright are installed).
+
+For each: period error p50/p99/max (between consecutive ticks' publications), tick compute p99,
+late ticks (more than a period late) and overruns in the phase, recorder drops, tick → client
+latency p99, and the ratio p99(service) / p99(bare with hogs). Targets: p99 ≤ 0.5 ms and ≤ 3×
+the bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import os
-import socket
-import subprocess
-import sys
-import tempfile
+import shutil
 import time
-from pathlib import Path
+from contextlib import contextmanager
 
-import httpx
-import numpy as np
-import websockets
+from benchmarks._service import Counters, Load, bare_loop, phase_figures, start_experiment, start_server
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+CHROMIUM = os.environ.get("CSR_CHROMIUM", "/usr/bin/chromium")
+TARGET_P99 = 0.5e-3
+TARGET_RATIO = 3.0
+TARGET_LATENCY = 10e-3
 
 
-def start_server(data_dir: Path, env: dict) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
-    cmd = [sys.executable, "-c", "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))",
-           "serve", "--port", str(port), "--data-dir", str(data_dir), "--viser-port", str(_free_port()),
-           "--no-foxglove"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, **env}, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
+@contextmanager
+def console_in_chromium(server):
+    """The console open in headless Chromium (software WebGL), signed in; None when unavailable."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        yield "Playwright is not installed"
+        return
+    if not (os.path.isfile(CHROMIUM) or shutil.which(CHROMIUM)):
+        yield f"no Chromium at {CHROMIUM}"
+        return
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--headless=new", "--no-sandbox", "--disable-gpu"])
         try:
-            if httpx.get(url + "/api/health", timeout=1).json().get("tick"):
-                return proc, url
-        except (httpx.HTTPError, ValueError):
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("csr serve did not start")
+            context = browser.new_context(viewport={"width": 1280, "height": 800})
+            context.add_init_script(f"sessionStorage.setItem('csr.token', {server.token!r});"
+                                    "localStorage.setItem('csr.operator', 'bench-browser');")
+            page = context.new_page()
+            page.goto(server.url + "/?sceneHost=localhost")
+            page.wait_for_function("window.csrConsole && window.csrConsole.snap !== null", timeout=60_000)
+            yield None
+        finally:
+            browser.close()
 
 
-def timing(url: str, seconds: float) -> dict:
-    t = httpx.get(url + "/api/state/timing", params={"seconds": seconds}, timeout=10).json()
-    stats = httpx.get(url + "/api/state", timeout=10).json()["snapshot"]["stats"]
-    return {**t, "loop_jitter_p99": stats["jitter_p99"], "compute_p99": stats["compute_p99"]}
+def _ms(x: float) -> str:
+    return f"{x * 1e3:7.3f}"
 
 
-async def _client(url: str, latencies: list, stop: asyncio.Event) -> int:
-    n = 0
-    async with websockets.connect(url.replace("http", "ws") + "/api/telemetry", max_size=2**22) as ws:
-        while not stop.is_set():
-            try:
-                text = await asyncio.wait_for(ws.recv(), timeout=0.5)
-            except asyncio.TimeoutError:
-                continue
-            received = time.time()
-            start = text.find('"wall_time":') + 12
-            wall = float(text[start:text.find(",", start)])
-            latencies.append(received - wall)
-            n += 1
-    return n
+def row(name: str, f: dict, bare_p99: float | None) -> str:
+    text = (f"{name:<30} {_ms(f['error_p50'])} {_ms(f['error_p99'])} {_ms(f['error_max'])} "
+            f"{_ms(f.get('compute_p99', float('nan')))} {f.get('late', 0):6d} {f.get('overruns_in_phase', 0):6d} "
+            f"{f.get('recorder_dropped', 0):6d}")
+    text += f" {_ms(f['latency_p99'])}" if "latency_p99" in f else f" {'-':>7}"
+    text += f" {f['error_p99'] / bare_p99:6.1f}x" if bare_p99 else f" {'-':>7}"
+    return text
 
 
-async def _rest(url: str, rate: float, stop: asyncio.Event, headers: dict) -> int:
-    n = 0
-    async with httpx.AsyncClient(base_url=url, timeout=10) as client:
-        paths = ["/api/state", "/api/jobs", "/api/state", "/api/gains"]
-        while not stop.is_set():
-            if n % 10 == 9:
-                await client.post("/api/commands/hold", headers=headers)
-            else:
-                await client.get(paths[n % len(paths)])
-            n += 1
-            await asyncio.sleep(1.0 / rate)
-    return n
-
-
-async def load_phase(url: str, clients: int, rest_rate: float, seconds: float, headers: dict):
-    latencies: list[float] = []
-    stop = asyncio.Event()
-    tasks = [asyncio.create_task(_client(url, latencies, stop)) for _ in range(clients)]
-    if rest_rate > 0:
-        tasks.append(asyncio.create_task(_rest(url, rest_rate, stop, headers)))
-    await asyncio.sleep(1.0)                      # connections up
-    latencies.clear()
-    await asyncio.sleep(seconds)
-    result = await asyncio.to_thread(timing, url, seconds)
-    stop.set()
-    counts = await asyncio.gather(*tasks)
-    return result, np.asarray(latencies), counts
-
-
-def _row(name: str, t: dict) -> str:
-    return (f"{name:<34} period error p50 {t['error_p50'] * 1e3:6.3f} ms  p99 {t['error_p99'] * 1e3:6.3f} ms  "
-            f"max {t['error_max'] * 1e3:6.2f} ms   ({t['ticks']} ticks, overruns so far {t['overruns']}, "
-            f"tick compute p99 {t['compute_p99'] * 1e3:.2f} ms)")
+def verdict(phases: dict, bare_p99: float) -> list[str]:
+    out = []
+    for name, f in phases.items():
+        bad = []
+        if f["error_p99"] > TARGET_P99:
+            bad.append(f"p99 {f['error_p99'] * 1e3:.2f} ms > {TARGET_P99 * 1e3:g} ms")
+        if f["error_p99"] > TARGET_RATIO * bare_p99:
+            bad.append(f"{f['error_p99'] / bare_p99:.1f}x the bare loop > {TARGET_RATIO:g}x")
+        if f.get("recorder_dropped", 0):
+            bad.append(f"{f['recorder_dropped']} recorder drops")
+        if f.get("latency_p99", 0) > TARGET_LATENCY:
+            bad.append(f"latency p99 {f['latency_p99'] * 1e3:.1f} ms > {TARGET_LATENCY * 1e3:g} ms")
+        out.append(f"  {name}: " + ("targets met" if not bad else "NOT met: " + "; ".join(bad)))
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seconds", type=float, default=15.0, help="length of each phase, s")
     ap.add_argument("--clients", type=int, default=20)
-    ap.add_argument("--rest-rate", type=float, default=50.0, help="REST requests per second")
-    ap.add_argument("--preset", default=None, help="simulator preset (default: the service's)")
-    ap.add_argument("--switch-interval", type=float, default=None,
-                    help="the server's Python thread switch interval, s (default: the service's 0.5 ms)")
+    ap.add_argument("--rest-rate", type=float, default=30.0, help="REST requests per second")
+    ap.add_argument("--loop-rate", type=float, default=500.0, help="control loop rate, Hz")
+    ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority of the loops")
+    ap.add_argument("--no-browser", action="store_true", help="skip the Chromium phase")
     args = ap.parse_args()
-    env = {} if args.preset is None else {"CSR_SIM_PRESET": args.preset}
-    if args.switch_interval is not None:
-        env["CSR_SWITCH_INTERVAL_S"] = str(args.switch_interval)
-    with tempfile.TemporaryDirectory() as tmp:
-        proc, url = start_server(Path(tmp) / "var", env)
+    rate = args.loop_rate
+
+    print(f"service benchmark: loop at {rate:g} Hz, {args.seconds:g} s per phase, {os.cpu_count()} CPUs")
+    bare = bare_loop(rate, args.seconds, args.priority)
+    bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
+    print(f"{'':30} {'period error, ms':^23} {'compute':>7} {'late':>6} {'overr.':>6} {'drops':>6} "
+          f"{'latency':>7} {'ratio':>7}")
+    print(f"{'':30} {'p50':>7} {'p99':>7} {'max':>7} {'p99 ms':>7} {'':6} {'':6} {'':6} {'p99 ms':>7} "
+          f"{'to bare':>7}")
+    print(row(f"bare loop ({bare['policy']})", bare, None))
+    print(row("bare loop + 2 CPU hogs", bare_hogs, None))
+    reference = bare_hogs["error_p99"]
+
+    phases: dict[str, dict] = {}
+    env = {"CSR_LOOP_RATE_HZ": str(rate), "CSR_LOOP_PRIORITY": str(args.priority),
+           "CSR_TELEMETRY_RATE_HZ": str(min(50.0, rate))}
+    with start_server(env) as server:
+        time.sleep(2.0)
+        health = server.get("/api/health")
+        rt = (health.get("loop_process") or {}).get("realtime") or {}
+        print(f"{'':30} (service loop: {rt.get('policy')} {rt.get('priority')}, memory locked "
+              f"{rt.get('memory_locked')}, refused: {rt.get('refused') or 'nothing'})")
+
+        before = Counters.read(server)
+        time.sleep(args.seconds)
+        phases["idle"] = phase_figures(server, args.seconds, before)
+        print(row("service: idle", phases["idle"], reference))
+
+        load = Load(server, args.clients, args.rest_rate).start()
         try:
-            token = (Path(tmp) / "var" / "token").read_text().strip()
-            lease = httpx.post(url + "/api/auth/lease", json={"operator": "bench"},
-                               headers={"Authorization": f"Bearer {token}"}).json()["lease_id"]
-            headers = {"Authorization": f"Bearer {token}", "X-CSR-Lease": lease}
-            time.sleep(3.0)                                    # past the start-up tension ramp
-            rate = httpx.get(url + "/api/robot").json()["loop_rate_hz"]
-            print(f"service benchmark: loop at {rate:g} Hz, {args.seconds:g} s per phase, "
-                  f"{os.cpu_count()} CPUs")
+            time.sleep(1.0)
+            load.reset()
+            before = Counters.read(server)
             time.sleep(args.seconds)
-            idle = timing(url, args.seconds)
-            print(_row("no clients", idle))
-            one, lat1, _ = asyncio.run(load_phase(url, 1, 0.0, args.seconds, headers))
-            print(_row("1 WebSocket client", one))
-            loaded, lat, counts = asyncio.run(load_phase(url, args.clients, args.rest_rate, args.seconds, headers))
-            print(_row(f"{args.clients} WebSocket clients + REST", loaded))
-            frames = counts[:args.clients]
-            rest = counts[args.clients] if len(counts) > args.clients else 0
-            print(f"{'':34} frames per client {np.mean(frames) / (args.seconds + 1):.1f}/s, "
-                  f"REST {rest / (args.seconds + 1):.0f} requests/s")
-            for name, l in (("tick -> client, 1 client", lat1), (f"tick -> client, {args.clients} clients", lat)):
-                print(f"{name:<34} latency median {np.median(l) * 1e3:6.2f} ms  p99 "
-                      f"{np.percentile(l, 99) * 1e3:6.2f} ms  max {l.max() * 1e3:6.2f} ms  ({len(l)} frames)")
-            snap = httpx.get(url + "/api/state").json()["snapshot"]
-            print(f"loop state at the end: {snap['state']}")
+            name = f"+ {args.clients} WS + {args.rest_rate:g} REST/s"
+            phases[name] = phase_figures(server, args.seconds, before, load.latencies)
+            print(row(name, phases[name], reference))
+            frames_per_client = load.frames / args.clients / args.seconds
+
+            start_experiment(server)
+            time.sleep(2.0)                                   # its subprocess up and computing
+            load.reset()
+            before = Counters.read(server)
+            time.sleep(args.seconds)
+            phases["+ experiment job"] = phase_figures(server, args.seconds, before, load.latencies)
+            print(row("+ experiment job", phases["+ experiment job"], reference))
+
+            if not args.no_browser:
+                with console_in_chromium(server) as why_not:
+                    if why_not:
+                        print(f"{'+ console in Chromium':<30} skipped: {why_not}")
+                    else:
+                        time.sleep(3.0)
+                        load.reset()
+                        before = Counters.read(server)
+                        time.sleep(args.seconds)
+                        phases["+ console in Chromium"] = phase_figures(server, args.seconds, before,
+                                                                        load.latencies)
+                        print(row("+ console in Chromium", phases["+ console in Chromium"], reference))
         finally:
-            proc.terminate()
-            proc.wait(20)
+            load.stop()
+        state = server.get("/api/state")["snapshot"]
+    print(f"telemetry: {frames_per_client:.1f} frames/s per client in the load phase; REST errors: "
+          f"{len(load.errors)}{' (' + load.errors[0] + ')' if load.errors else ''}")
+    print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")
+    print("targets (p99 <= 0.5 ms, <= 3x the bare loop with hogs, latency p99 <= 10 ms, no drops):")
+    print("\n".join(verdict(phases, reference)))
 
 
 if __name__ == "__main__":

@@ -172,6 +172,20 @@ def validate_command(cmd: MotorCommand, motor_travel: np.ndarray, table_travel: 
                            f"[{table_travel[0]:.6g}, {table_travel[1]:.6g}] m")
 
 
+@dataclass(frozen=True)
+class DriverCapabilities:
+    """What a driver offers beyond the interface, declared rather than probed for.
+
+    lockstep  ``advance(dt)`` steps the robot's time by ``dt`` s: batch runs (experiments,
+              tests) go as fast as the machine allows, in step with the control loop
+    truth     ``truth()`` returns the robot's true state (a simulator's), beside what the
+              sensors say: the 3D scene's truth layer, the experiments' true errors
+    """
+
+    lockstep: bool = False
+    truth: bool = False
+
+
 # (method, state) -> next state. Anything absent is refused with DriverStateError.
 TRANSITIONS: dict[tuple[str, DriverState], DriverState] = {
     ("connect", DriverState.DISCONNECTED): DriverState.INACTIVE,
@@ -192,8 +206,11 @@ TRANSITIONS: dict[tuple[str, DriverState], DriverState] = {
 class RobotDriver(ABC):
     """Abstract robot driver; see the module docstring for the lifecycle and fault rules.
 
-    Public methods are thread-safe (one re-entrant lock per driver).
+    Public methods are thread-safe (one re-entrant lock per driver). ``capabilities`` says what
+    the driver offers beyond the interface (lockstep time, the true state).
     """
+
+    capabilities = DriverCapabilities()
 
     def __init__(self) -> None:
         self._lock = threading.RLock()

@@ -53,25 +53,66 @@ class App {
   }
 
   setupScene() {
-    const meta = document.querySelector('meta[name="csr-viser-port"]');
-    let port = meta && /^\d+$/.test(meta.content) ? meta.content : this.config.viser_port;
     const frame = $("#scene");
-    if (!port) {
+    if (!this.config.scene_path) {
       frame.hidden = true;
       $(".scene-tools").hidden = true;
       $("#scene-off").hidden = false;
       return;
     }
-    // ?sceneDpr=0.5 renders the 3D view at a lower resolution (a weak GPU, or software WebGL)
-    const dpr = new URLSearchParams(location.search).get("sceneDpr");
-    const query = dpr && /^\d*\.?\d+$/.test(dpr) ? `?fixedDpr=${dpr}` : "";
-    frame.src = `${location.protocol}//${location.hostname}:${port}/${query}`;
-    $("#scene-link").href = frame.src;
-    // keyboard focus inside the iframe (another origin) never reaches this page: say so
-    window.addEventListener("blur", () => setTimeout(() => {
-      $("#focus-hint").hidden = document.activeElement !== frame;
-    }, 0));
-    window.addEventListener("focus", () => { $("#focus-hint").hidden = true; });
+    // ?sceneDpr=0.5 renders the 3D view at a lower resolution (a weak GPU, or software WebGL);
+    // ?sceneHost=<another name of this machine> loads it from another site, which the browser
+    // renders in a process of its own: with software WebGL the panels then stay responsive
+    const params = new URLSearchParams(location.search);
+    const dpr = params.get("sceneDpr");
+    this.sceneQuery = dpr && /^\d*\.?\d+$/.test(dpr) ? `?fixedDpr=${dpr}` : "";
+    const host = params.get("sceneHost");
+    this.sceneOrigin = host && /^[A-Za-z0-9.-]+$/.test(host)
+      ? `${location.protocol}//${host}${location.port ? ":" + location.port : ""}` : "";
+    this.sceneSession = null;
+    this.sceneBoundTo = undefined;
+    // the 3D view is served on this origin, so Esc (e-stop) works while it has the keyboard too;
+    // its other keys (WASD, arrows) stay the camera's
+    frame.addEventListener("load", () => {
+      try {
+        frame.contentWindow.addEventListener("keydown", (ev) => {
+          if (ev.key !== "Escape") return;
+          ev.preventDefault();
+          this.estop();
+        }, true);
+      } catch { /* not loaded from this origin */ }
+    });
+  }
+
+  /**
+   * Point the 3D view at a scene session that acts for this console's lease (a view only without
+   * the token): the service lets drags and clicks act only through such a session. Called when
+   * the token or the lease changes; the view reloads only when its session does.
+   */
+  async syncScene() {
+    if (!this.config.scene_path) return;
+    const bound = `${session.token ? "t" : ""}:${session.lease}`;
+    if (bound === this.sceneBoundTo) return;
+    this.sceneBoundTo = bound;
+    let path = this.config.scene_path;
+    if (session.token) {
+      try {
+        const out = await post("/api/console/scene-session", this.sceneSession ? { session: this.sceneSession } : {});
+        this.sceneSession = out.session;
+        path = out.path;
+      } catch (e) {
+        this.sceneBoundTo = undefined;
+        if (e.status === 404 && this.sceneSession) {           // the service restarted: a new session
+          this.sceneSession = null;
+          return this.syncScene();
+        }
+        if (this.sceneSession) return;                          // keep the view it has; retried later
+      }
+    }
+    const src = this.sceneOrigin + path + this.sceneQuery;
+    const frame = $("#scene");
+    if (frame.getAttribute("src") !== src) frame.src = src;
+    $("#scene-link").href = this.sceneOrigin + this.config.scene_path + this.sceneQuery;
   }
 
   // ---------------------------------------------------------------- telemetry
@@ -225,6 +266,7 @@ class App {
     }
     this.auth = { authenticated: who.authenticated, holdsLease: who.holds_lease, lease: who.lease };
     this.renderAuth();
+    this.syncScene();
   }
 
   renderAuth() {
@@ -382,27 +424,29 @@ class App {
   }
 
   setupKeyboard() {
-    window.addEventListener("keydown", (ev) => {
-      if (ev.key === "Escape") {
-        ev.preventDefault();
-        this.estop();
-        return;
-      }
-      if (ev.altKey && /^[1-6]$/.test(ev.key)) {
-        ev.preventDefault();
-        this.showTab(["joints", "path", "teleop", "control", "jobs", "log"][Number(ev.key) - 1]);
-        return;
-      }
-      const inField = ev.target instanceof HTMLElement && ev.target.closest("input, select, textarea, dialog");
-      if (inField) return;
-      if (ev.key === "?") {
-        this.showTab("log");
-        return;
-      }
-      this.panels.teleop.onKey(ev, true);
-    }, true);
+    window.addEventListener("keydown", (ev) => this.onKeyDown(ev), true);
     window.addEventListener("keyup", (ev) => this.panels.teleop.onKey(ev, false), true);
     window.addEventListener("blur", () => this.panels.teleop.releaseAll());
+  }
+
+  onKeyDown(ev) {
+    if (ev.key === "Escape") {
+      ev.preventDefault();
+      this.estop();
+      return;
+    }
+    if (ev.altKey && /^[1-6]$/.test(ev.key)) {
+      ev.preventDefault();
+      this.showTab(["joints", "path", "teleop", "control", "jobs", "log"][Number(ev.key) - 1]);
+      return;
+    }
+    const inField = typeof ev.target?.closest === "function" && ev.target.closest("input, select, textarea, dialog");
+    if (inField) return;
+    if (ev.key === "?") {
+      this.showTab("log");
+      return;
+    }
+    this.panels.teleop.onKey(ev, true);
   }
 
   // ---------------------------------------------------------------- shared scene state

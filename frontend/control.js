@@ -8,10 +8,34 @@ const GAINS = {
   k_pa: "PID P", k_da: "PID D", k_ia: "PID I", rho: "history weight ρ (eq 33)",
 };
 
+// Units when the service sends no bounds (older service): the form still works, unchecked.
+const UNITS = { k_pf: "m/N", k_df: "m/N", e1_clamp: "m", e2_clamp: "m" };
+
+/** 4 significant digits, small values as 2.306e-5. */
+function fmtBound(v) {
+  const x = Number(Number(v).toPrecision(4));
+  return x !== 0 && Math.abs(x) < 1e-3 ? x.toExponential() : String(x);
+}
+
+/** "[0, 3]" or "(0, 0.0001] m" for a bound {min, max, unit, min_exclusive}. */
+function rangeText(b) {
+  return `${b.min_exclusive ? "(" : "["}${fmtBound(b.min)}, ${fmtBound(b.max)}]${b.unit ? " " + b.unit : ""}`;
+}
+
+/** Why value v of a gain is out of its bound b, or "" when it is inside (or there is no bound). */
+export function boundProblem(name, v, b) {
+  if (!b || !Number.isFinite(b.min) || !Number.isFinite(b.max)) return "";
+  const low = b.min_exclusive ? v <= b.min : v < b.min;
+  if (!low && v <= b.max) return "";
+  const unit = b.unit ? " " + b.unit : "";
+  return `${name} = ${v}${unit} is outside ${rangeText(b)}: ${b.reason}`;
+}
+
 export class ControlPanel {
   constructor(app) {
     this.app = app;
     this.gains = null;
+    this.bounds = {};                          // {name: {min, max, unit, reason, min_exclusive}} from the service
     for (const b of $$("#mode-switch button")) {
       b.addEventListener("click", async () => {
         try {
@@ -25,9 +49,10 @@ export class ControlPanel {
     $("#gain-preset-apply").addEventListener("click", async () => {
       try {
         if (!sel.value) return;
-        await app.call("PUT", "/api/gains", { preset: sel.value }, { what: "gain preset" });
+        const r = await app.call("PUT", "/api/gains", { preset: sel.value }, { what: "gain preset" });
         await this.load();
         app.log("info", `gains: preset ${sel.value}`);
+        this.showWarnings(r);
       } catch { /* reported */ }
     });
     $("#gains-apply").addEventListener("click", () => this.apply());
@@ -47,6 +72,7 @@ export class ControlPanel {
     } catch {
       return;                                   // the service is starting
     }
+    this.bounds = r.bounds && typeof r.bounds === "object" ? r.bounds : {};
     this.render(r.gains);
     // show the preset the gains in use are, if they are one
     const same = Object.entries(r.presets).find(([, g]) => JSON.stringify(g) === JSON.stringify(r.gains));
@@ -64,10 +90,18 @@ export class ControlPanel {
     const rows = Object.entries(GAINS).map(([name, what]) => {
       const v = gains[name];
       const perCable = Array.isArray(v);
+      const b = this.bounds[name];
+      const unit = b ? b.unit : UNITS[name] || "";
       const input = h("input.num", { type: "text", inputmode: "decimal", id: `gain-${name}`, "aria-label": name,
-        value: perCable ? "" : String(v), placeholder: perCable ? `per cable ${Math.min(...v).toPrecision(3)}…${Math.max(...v).toPrecision(3)}` : "" });
+        value: perCable ? "" : String(v), placeholder: perCable ? `per cable ${Math.min(...v).toPrecision(3)}…${Math.max(...v).toPrecision(3)}` : "",
+        min: b ? String(b.min) : undefined, max: b ? String(b.max) : undefined,
+        title: b ? `${name} in ${rangeText(b)}: ${b.reason}` : undefined });
       input.dataset.original = perCable ? "" : String(v);
-      return h("tr", { title: what }, h("td", {}, h("code", { text: name })), h("td", {}, input), h("td.hint", { text: what }));
+      input.addEventListener("input", () => this.check(name, input));
+      const tip = b ? `${what}; allowed ${rangeText(b)}: ${b.reason}` : what;
+      return h("tr", { title: tip }, h("td", {}, h("code", { text: name })),
+        h("td", {}, input, unit ? h("span.unit", { text: ` ${unit}` }) : null),
+        h("td.hint", { text: b ? `${what}, ${rangeText(b)}` : what }));
     });
     rows.push(h("tr", {}, h("td", {}, h("code", { text: "preload" })),
       h("td", {}, h("input", { type: "checkbox", id: "gain-preload", checked: gains.preload })),
@@ -75,17 +109,30 @@ export class ControlPanel {
     $("#gain-rows").replaceChildren(...rows);
   }
 
+  /** Mark an input whose value is not a number or out of its bound; returns the problem or "". */
+  check(name, input) {
+    let problem = "";
+    if (input.value.trim() !== "" && input.value !== input.dataset.original) {
+      const v = num(input);
+      problem = Number.isFinite(v) ? boundProblem(name, v, this.bounds[name]) : `${name}: not a number`;
+    }
+    input.classList.toggle("invalid", Boolean(problem));
+    input.setAttribute("aria-invalid", String(Boolean(problem)));
+    return problem;
+  }
+
   async apply() {
     const gains = {};
     for (const name of Object.keys(GAINS)) {
       const input = $(`#gain-${name}`);
       if (input.value.trim() === "" || input.value === input.dataset.original) continue;
-      const v = num(input);
-      if (!Number.isFinite(v)) {
-        this.app.notify(`${name}: not a number`, "bad");
+      const problem = this.check(name, input);
+      if (problem) {
+        this.app.notify(`Not sent: ${problem}`, "bad", 12);
+        input.focus();
         return;
       }
-      gains[name] = v;
+      gains[name] = num(input);
     }
     const preload = $("#gain-preload").checked;
     if (this.gains && preload !== this.gains.preload) gains.preload = preload;
@@ -94,10 +141,18 @@ export class ControlPanel {
       return;
     }
     try {
-      await this.app.call("PUT", "/api/gains", { gains }, { what: "gains" });
+      const r = await this.app.call("PUT", "/api/gains", { gains }, { what: "gains" });
       await this.load();
       this.app.log("info", `gains: ${Object.entries(gains).map(([k, v]) => `${k}=${v}`).join(", ")}`);
+      this.showWarnings(r);
     } catch { /* reported */ }
+  }
+
+  /** The advisory warnings of a PUT /api/gains answer (accepted gains beyond measured limits). */
+  showWarnings(r) {
+    const warnings = r && Array.isArray(r.warnings) ? r.warnings.filter((w) => typeof w === "string") : [];
+    for (const w of warnings) this.app.log("warn", `gains: ${w}`);
+    if (warnings.length) this.app.notify(`Gains accepted with ${warnings.length === 1 ? "a warning" : `${warnings.length} warnings`}: ${warnings.join(" · ")}`, "warn", 20);
   }
 
   onFrame(s) {

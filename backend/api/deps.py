@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from typing import Annotated
-from urllib.parse import urlsplit
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -62,6 +61,9 @@ Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 def require_running(runtime: Runtime, what: str) -> None:
     """409 unless the loop runs (after an e-stop or a trip, commands wait for a reset)."""
+    lost = getattr(runtime.loop, "lost", None)
+    if lost is not None:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"cannot {what}: {lost}")
     snap = runtime.loop.snapshot
     if snap is None or snap.state is not LoopState.RUNNING:
         state = "starting" if snap is None else snap.state.value
@@ -77,21 +79,7 @@ def require_robot_free(runtime: Runtime, what: str) -> None:
                             f"(cancel it with POST /api/jobs/{busy}/cancel)")
 
 
-def origin_allowed(origin: str | None, host_header: str | None, runtime: Runtime) -> bool:
-    """WebSocket origins: none (not a browser), the server's own, loopback pages of a loopback
-    server, and the configured ``allowed_origins``; anything else is foreign."""
-    if origin is None:
-        return True
-    settings = runtime.settings
-    if origin.rstrip("/") in {o.rstrip("/") for o in settings.allowed_origins}:
-        return True
-    try:
-        parts = urlsplit(origin)
-    except ValueError:
-        return False
-    if parts.scheme not in ("http", "https") or not parts.netloc:
-        return False
-    if host_header and parts.netloc.lower() == host_header.lower():
-        return True
-    loopback = {"localhost", "127.0.0.1", "::1"}
-    return settings.is_loopback and (parts.hostname or "").lower() in loopback
+def origin_allowed(origin: str | None, host_header: str | None, app) -> bool:
+    """WebSocket origins (see :class:`backend.api.guard.HostPolicy`): none (not a browser), the
+    server's own, loopback pages of a loopback server, and the configured ``allowed_origins``."""
+    return app.state.host_policy.origin_allowed(origin, host_header)

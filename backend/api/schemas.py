@@ -18,11 +18,15 @@ JointAngles = Annotated[list[Row], Field(min_length=6, max_length=6, description
 JointAnglesDeg = Annotated[list[Row], Field(min_length=6, max_length=6, description="6 rows [alpha_i, beta_i], deg")]
 CableVector = Annotated[list[float | None], Field(min_length=18, max_length=18)]
 Point3 = Annotated[list[Finite], Field(min_length=3, max_length=3, description="x, y, z in m")]
-Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[\w .@\-]+$")]
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[\w.@\-]([\w .@\-]*[\w.@\-])?$",
+                            description="letters, digits, '_', '.', '@', '-' and inner spaces")]
 
 
 class Request(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A request body: unknown fields are refused, and types are strict (no "0.01" for a
+    number, no 1.0 for an integer, no "true" for a boolean)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 # ============================================================================ state
@@ -80,11 +84,31 @@ class LeaseInfo(BaseModel):
     since: float = Field(description="when it was taken, s since the epoch")
 
 
+class RecorderStats(BaseModel):
+    recorded: int = Field(description="snapshots written to recordings since the service started")
+    dropped: int = Field(description="snapshots the recorder should have written but lost (it fell more "
+                                     "than the ring's length behind the loop); 0 is the norm")
+
+
+class LoopProcessStatus(BaseModel):
+    alive: bool = Field(description="the loop process runs")
+    pid: int | None = None
+    lost: str | None = Field(None, description="why it does not, in plain words (reset starts a new one)")
+    restarts: int = Field(0, description="loop processes started by a reset after one died")
+    lost_at: float | None = Field(None, description="when the server noticed it died (monotonic clock, s)")
+    noticed_after_s: float | None = Field(None, description="s from its last tick to the server noticing")
+    realtime: dict[str, Any] = Field(default_factory=dict, description="scheduling policy and priority, "
+                                     "CPUs, locked memory, garbage collector; 'refused': what the OS refused")
+
+
 class StateResponse(BaseModel):
     snapshot: Snapshot | None = Field(description="latest snapshot (null before the first tick)")
     lease: LeaseInfo | None = Field(description="who holds the control lease (null: free)")
     active_jobs: list[str] = Field(description="ids of the running jobs")
     recording: str | None = Field(description="name of the recording being written, if any")
+    recorder: RecorderStats | None = None
+    loop_process: LoopProcessStatus | None = Field(None, description="the loop process (null: the loop runs "
+                                                                      "in the server's process)")
 
 
 class RobotInfo(BaseModel):
@@ -107,7 +131,11 @@ class LoopTiming(BaseModel):
     error_p50: float = Field(description="median period error, s")
     error_p99: float
     error_max: float
-    overruns: int
+    late: int = Field(description="ticks in the window that came more than a whole period late")
+    compute_p50: float = Field(description="median tick compute time (sense to command), s")
+    compute_p99: float
+    compute_max: float
+    overruns: int = Field(description="overruns since the loop started")
 
 
 # ============================================================================ commands
@@ -167,6 +195,8 @@ class GainsModel(Request):
     k_ia: float | list[float] | None = None
     rho: float | list[float] | None = None
     preload: bool | None = None
+    force_error: Literal["cable", "joint_common"] | None = Field(
+        None, description="what the force loop acts on: each cable's error, or each joint's common mode")
 
 
 class GainsRequest(Request):
@@ -182,9 +212,21 @@ class GainsRequest(Request):
         return self
 
 
+class GainBoundOut(BaseModel):
+    min: float
+    max: float
+    min_exclusive: bool = Field(False, description="the value must be above min, not equal to it")
+    unit: str
+    reason: str = Field(description="why the bound is where it is (docs/control.md, 'Gain bounds')")
+
+
 class GainsResponse(BaseModel):
     gains: dict[str, Any] = Field(description="the gains in use")
     presets: dict[str, dict[str, Any]]
+    bounds: dict[str, GainBoundOut] = Field(default_factory=dict, description="what each gain may be: values "
+                                            "outside are refused (422)")
+    warnings: list[str] = Field(default_factory=list, description="combinations beyond the measured dynamic "
+                                "stability limits of the simulated robot: accepted, but expect trips")
 
 
 # ============================================================================ auth

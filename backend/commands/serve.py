@@ -19,7 +19,8 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--preset", dest="sim_preset", help="simulator preset (prototype, ideal)")
     parser.add_argument("--seed", dest="sim_seed", type=int, help="simulator seed")
     parser.add_argument("--data-dir", dest="data_dir", help="jobs database, recordings and token (default var/)")
-    parser.add_argument("--viser-port", dest="viser_port", type=int, help="3D scene port (default 8080)")
+    parser.add_argument("--viser-port", dest="viser_port", type=int,
+                        help="loopback port of the viser server behind /scene/ (default: any free one)")
     parser.add_argument("--no-viser", dest="viser", action="store_const", const=False, help="no 3D scene server")
     parser.add_argument("--foxglove-port", dest="foxglove_port", type=int, help="Foxglove WebSocket port (8765)")
     parser.add_argument("--no-foxglove", dest="no_foxglove", action="store_true", help="no Foxglove server")
@@ -73,10 +74,10 @@ def banner(runtime) -> None:
              f"  API docs:  http://{host}:{s.port}/docs",
              f"  driver:    {s.driver}" + (f" (preset {s.sim_preset}, seed {s.sim_seed})" if s.driver == "sim" else ""),
              f"  data:      {s.data_dir}"]
-    if runtime.scene is not None:
-        lines.append(f"  3D scene:  http://{host}:{runtime.scene.port}/")
+    if runtime.scene is None:
+        lines.append("  3D scene:  off")
     if runtime.foxglove is not None:
-        lines.append(f"  Foxglove:  ws://{host}:{runtime.foxglove.port}")
+        lines.append(f"  Foxglove:  ws://{host}:{s.port}/foxglove")
     if runtime.token_generated:
         lines.append(f"  operator token (shown once, stored in {s.token_path}): {runtime.token}")
     else:

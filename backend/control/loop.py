@@ -18,7 +18,6 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections import deque
 from typing import Callable
 
 import numpy as np
@@ -34,6 +33,10 @@ from model.params import N_CABLES, RobotParams
 # A tick advances the references by at most this many periods: a longer stall delays them.
 # Ticks a few milliseconds late (a loaded machine) still advance in full.
 MAX_REFERENCE_STEP = 5.0
+# A trajectory may start at most this long before the tick that applies it (s, the references' clock).
+MAX_START_AGE = 0.25
+TICK_HISTORY = 1 << 16          # ticks whose wall-clock times are kept (a minute at 1 kHz)
+TICK_TIMES = np.dtype([("wall_time", "<f8"), ("compute", "<f8")])    # what tick_times() returns
 
 
 class LoopConfig(BaseModel):
@@ -53,6 +56,9 @@ class LoopConfig(BaseModel):
     table_accel: float = Field(0.2, gt=0.0, description="m/s^2, table moves")
     supervisor: SupervisorLimits = Field(default_factory=SupervisorLimits)
     stats_window: int = Field(2000, ge=10, description="ticks kept for the period statistics")
+    spin_s: float = Field(0.0, ge=0.0, le=2e-3, description="s; in real time the loop sleeps until this "
+                          "long before a tick is due, then waits on the clock (0: sleep only; at SCHED_FIFO a "
+                          "sleep wakes within ~0.1 ms here, and waiting on the clock costs a CPU's time)")
     tension_up_time: float = Field(1.0, ge=0.0, description="s; at start-up the motors move smoothly "
                                    "from where they are to the model's command for the measured pose")
     tension_up_timeout: float = Field(1.0, gt=0.0, description="s after the ramp for every cable to "
@@ -70,7 +76,9 @@ class ReferenceSuperseded(LoopCommandError):
 class ControlLoop:
     """The control loop around one driver; see the module docstring."""
 
-    def __init__(self, driver, params: RobotParams, config: LoopConfig | None = None):
+    def __init__(self, driver, params: RobotParams, config: LoopConfig | None = None, *, first_tick: int = 1):
+        """``first_tick``: the number of the first tick (a loop that takes over from an earlier one
+        continues its numbering, so readers of the snapshots see ticks only ever increase)."""
         self.driver = driver
         self.params = params
         self.config = config or LoopConfig()
@@ -84,11 +92,15 @@ class ControlLoop:
         self._trips: tuple[Trip, ...] = ()
         self._hold_command: np.ndarray | None = None
         self._last_command: np.ndarray | None = None
-        self._tick = 0
+        self._tick = first_tick - 1
+        self._first_tick = first_tick
         self._overruns = 0
         self._consecutive_overruns = 0
-        self._periods: deque[float] = deque(maxlen=self.config.stats_window)
-        self._computes: deque[float] = deque(maxlen=self.config.stats_window)
+        # the last stats_window tick periods and compute times (s), as rings: NaN until filled
+        self._periods = np.full(self.config.stats_window, np.nan)
+        self._computes = np.full(self.config.stats_window, np.nan)
+        self._samples = 0                   # periods written so far (the ring's cursor)
+        self._compute_samples = 0
         self._stats = LoopStats(self.period)
         self._last_start: float | None = None
         self._snapshot: Snapshot | None = None
@@ -107,6 +119,13 @@ class ControlLoop:
         self._slack_armed = True
         self._pending_mode: ControlMode | None = None
         self._ramp_end: float | None = None
+        self._before_tick: Callable[[], None] | None = None
+        self.last_compute = 0.0                # s the last tick took, sense to publish
+        self._estop_label: str | None = None   # a reason that arrived before its e-stop was latched
+        self._tick_walls = np.zeros(TICK_HISTORY)  # wall clock of the last ticks' starts, s
+        self._tick_computes = np.zeros(TICK_HISTORY)  # and their compute times, s
+        self.last_start_wall = 0.0             # wall clock when the last tick started, s
+        self._published_wall: float | None = None
 
     # ------------------------------------------------------------------ reading
     @property
@@ -117,6 +136,39 @@ class ControlLoop:
     @property
     def state(self) -> LoopState:
         return self._state
+
+    @property
+    def gains(self) -> ControlGains:
+        """The gains in use."""
+        return self.controller.gains
+
+    @property
+    def limits(self) -> SupervisorLimits:
+        """The supervisor's limits (tension window, joint limits, staleness, overruns)."""
+        return self.supervisor.limits
+
+    @property
+    def wall_time(self) -> float | None:
+        """When the newest snapshot was published (s since the epoch)."""
+        return self._published_wall
+
+    def tick_times(self, seconds: float) -> np.ndarray:
+        """The ticks of the last ``seconds``, oldest first: a structured array of ``wall_time``
+        (s since the epoch, when each started) and ``compute`` (s it took, sense to command)."""
+        n = min(self._tick - self._first_tick + 1, int(seconds / self.period) + 2, TICK_HISTORY - 1)
+        if n <= 0:
+            return np.zeros(0, TICK_TIMES)
+        idx = np.arange(self._tick - n + 1, self._tick + 1) % TICK_HISTORY
+        out = np.empty(n, TICK_TIMES)
+        out["wall_time"], out["compute"] = self._tick_walls[idx], self._tick_computes[idx]
+        return out[out["wall_time"] >= time.time() - seconds]
+
+    def truth(self):
+        """The driver's true pose now (``.angles`` (6, 2) rad, ``.table_position`` m) if it has one
+        (a simulator: ``driver.capabilities.truth``), else None."""
+        if not self.driver.capabilities.truth:
+            return None
+        return self.driver.truth()
 
     def add_listener(self, fn: Callable[[Snapshot], None]) -> None:
         """Call ``fn(snapshot)`` from the loop thread after every tick; it must not block."""
@@ -177,14 +229,26 @@ class ControlLoop:
         """True while the start-up tension ramp runs or the slack check is not armed yet."""
         return self._tension_up is not None or not self._slack_armed
 
-    def start(self) -> None:
-        """Run the loop in a background thread, paced to the monotonic clock."""
+    def start(self, *, thread_started: Callable[[], None] | None = None,
+              before_tick: Callable[[], None] | None = None) -> None:
+        """Run the loop in a background thread, paced to the monotonic clock.
+
+        ``thread_started()`` runs first in the new thread (its real-time priority, say);
+        ``before_tick()`` in the thread before every tick (a host's watchdogs); neither may block.
+        """
         if self._thread is not None:
             raise LoopCommandError("the loop is already running")
         if self._state is LoopState.IDLE:
             self.activate()
+        self._before_tick = before_tick
         self._running.set()
-        self._thread = threading.Thread(target=self._run_realtime, name="control-loop", daemon=True)
+
+        def run() -> None:
+            if thread_started is not None:
+                thread_started()
+            self._run_realtime()
+
+        self._thread = threading.Thread(target=run, name="control-loop", daemon=True)
         self._thread.start()
 
     def stop(self, disable: bool = True) -> None:
@@ -228,11 +292,14 @@ class ControlLoop:
 
     def _run_realtime(self) -> None:
         clock = time.monotonic
+        spin = min(self.config.spin_s, 0.5 * self.period)
         next_tick = clock()
         while self._running.is_set():
             now = clock()
-            if now < next_tick:
-                time.sleep(next_tick - now)
+            if now < next_tick - spin:
+                time.sleep(next_tick - spin - now)
+            while clock() < next_tick:
+                pass
             late = clock() - next_tick
             if late > self.period:
                 self._overruns += 1
@@ -242,6 +309,8 @@ class ControlLoop:
                 self._consecutive_overruns = 0
             next_tick += self.period
             try:
+                if self._before_tick is not None:
+                    self._before_tick()
                 self.tick()
             except Exception as exc:  # noqa: BLE001 - the loop must stop safely, not die silently
                 self._trip_now([Trip("loop.exception", f"control loop error: {exc!r}", self._time)])
@@ -295,12 +364,16 @@ class ControlLoop:
             self._check_table(table)
         return self._post_reference(lambda ref_id: self._start_move(target, table, ref_id))
 
-    def run_trajectory(self, times, angles, table, *, supersedes: int | None = None) -> int:
-        """Follow a time-parameterised trajectory, starting now; returns its reference id.
+    def run_trajectory(self, times, angles, table, *, supersedes: int | None = None,
+                       start_at: float | None = None) -> int:
+        """Follow a time-parameterised trajectory; returns its reference id.
 
-        ``supersedes``: the id of the caller's own current reference, which this one continues
-        (a stream of re-planned segments): refused with :class:`ReferenceSuperseded` if any other
-        command issued a reference since.
+        ``start_at``: the time on the references' clock (``snapshot.reference_time``) at which
+        ``times[0]`` falls; by default the tick that applies it. A stream of re-planned segments
+        gives each one the time it was planned from, so a segment applied a few ticks after it
+        was planned continues the one before exactly, however long the command took to arrive.
+        ``supersedes``: the id of the caller's own current reference, which this one continues:
+        refused with :class:`ReferenceSuperseded` if any other command issued a reference since.
         """
         angles = np.asarray(angles, dtype=float)
         try:
@@ -319,7 +392,14 @@ class ControlLoop:
             raise LoopCommandError(
                 f"trajectory needs cable C{j + 1} at {speeds[k, j] * 1e3:.1f} mm/s at t = {probe.times[k]:.2f} s, "
                 f"above the {self.config.max_cable_speed * 1e3:.0f} mm/s cable speed limit; slow it down")
-        return self._post_reference(lambda ref_id: self._start_trajectory(probe, ref_id), supersedes)
+        if start_at is not None:
+            if not np.isfinite(start_at):
+                raise LoopCommandError(f"start_at must be a finite time in s; got {start_at!r}")
+            if start_at < self._ref_clock - MAX_START_AGE:
+                raise LoopCommandError(f"the trajectory was planned from the reference at {start_at:.3f} s, "
+                                       f"{self._ref_clock - start_at:.3f} s ago (more than {MAX_START_AGE:g} s): "
+                                       f"plan it again from the current reference")
+        return self._post_reference(lambda ref_id: self._start_trajectory(probe, ref_id, start_at), supersedes)
 
     def hold(self, *, supersedes: int | None = None) -> int:
         """Stop the current motion where the reference is; returns the hold's reference id.
@@ -335,6 +415,15 @@ class ControlLoop:
             self.driver.estop()
         finally:
             self._post(lambda: self._latch_estop(reason))
+
+    def trip(self, code: str, message: str) -> None:
+        """A protective stop for a reason outside the loop (its host lost the server, say): hold
+        the motors where they are measured, latched until :meth:`reset`."""
+        self._post(lambda: self._trip_now([Trip(code, message, self._time)]))
+
+    def explain_estop(self, reason: str) -> None:
+        """Replace the message of the latest e-stop trip by ``reason`` (a client's, read after the stop)."""
+        self._post(lambda: self._relabel_estop(reason))
 
     def reset(self) -> None:
         """Clear a protective stop or an e-stop once its cause is gone; resume from the measured state."""
@@ -383,11 +472,12 @@ class ControlLoop:
         slope = np.abs(np.diff(lengths, axis=0)).max() * (samples - 1)  # max |dC/ds|, m
         return PEAK_RATE * slope / self.config.max_cable_speed
 
-    def _start_trajectory(self, probe: TrajectoryReference, ref_id: int) -> None:
+    def _start_trajectory(self, probe: TrajectoryReference, ref_id: int, start_at: float | None = None) -> None:
         self._reference_id = ref_id
         if self._state is not LoopState.RUNNING:
             return
-        self._reference = TrajectoryReference(probe.times, probe.angles, probe.table, self._ref_clock)
+        t0 = self._ref_clock if start_at is None else min(float(start_at), self._ref_clock)
+        self._reference = TrajectoryReference(probe.times, probe.angles, probe.table, t0)
 
     def _hold_here(self, ref_id: int) -> None:
         self._reference_id = ref_id
@@ -396,7 +486,16 @@ class ControlLoop:
 
     def _latch_estop(self, reason: str) -> None:
         self._state = LoopState.ESTOP
+        reason, self._estop_label = self._estop_label or reason, None
         self._trips = self._trips + (Trip("estop", reason, self._time),)
+
+    def _relabel_estop(self, reason: str) -> None:
+        for k in range(len(self._trips) - 1, -1, -1):
+            if self._trips[k].code == "estop":
+                trip = self._trips[k]
+                self._trips = self._trips[:k] + (Trip("estop", reason, trip.time),) + self._trips[k + 1:]
+                return
+        self._estop_label = reason             # the stop itself is still on its way: it takes this label
 
     def _apply_reset(self) -> None:
         if self._state not in (LoopState.ESTOP, LoopState.PROTECTIVE_STOP):
@@ -446,14 +545,17 @@ class ControlLoop:
                 self._reference = HoldReference(angles, float(table))
             except Exception:  # noqa: BLE001 - no reading: hold the last command
                 self._hold_command = self._last_command
-        self._trips = self._trips + tuple(trips)
+        known = {(t.code, t.message) for t in self._trips}
+        self._trips = self._trips + tuple(t for t in trips if (t.code, t.message) not in known)
 
     # ------------------------------------------------------------------ one tick
     def tick(self) -> Snapshot:
         """One control period. Returns the snapshot it published."""
         start = time.perf_counter()
+        self.last_start_wall = time.time()
         if self._last_start is not None:
-            self._periods.append(start - self._last_start)
+            self._periods[self._samples % len(self._periods)] = start - self._last_start
+            self._samples += 1
         self._last_start = start
         while True:
             try:
@@ -509,7 +611,9 @@ class ControlLoop:
             command = self._hold_command
         else:
             command = self._last_command if self._last_command is not None else command
-        self._computes.append(time.perf_counter() - start)
+        self.last_compute = time.perf_counter() - start
+        self._computes[self._compute_samples % len(self._computes)] = self.last_compute
+        self._compute_samples += 1
         self._tick += 1
         if self._tick % 50 == 0:
             self._stats = self._compute_stats()
@@ -524,6 +628,9 @@ class ControlLoop:
             tension_problems=tuple(inv.problems), reference_time=self._ref_clock,
             tensioning=self.tensioning)
         self._snapshot = snap
+        self._published_wall = time.time()
+        self._tick_walls[self._tick % TICK_HISTORY] = self.last_start_wall
+        self._tick_computes[self._tick % TICK_HISTORY] = self.last_compute
         with self._tick_event:
             self._tick_event.notify_all()
         for fn in self._listeners:
@@ -576,13 +683,24 @@ class ControlLoop:
             self._trip_now([Trip("driver.write", f"driver refused the command: {exc}", self._time)])
 
     def _compute_stats(self) -> LoopStats:
-        periods = np.fromiter(self._periods, float) if self._periods else np.zeros(1)
-        computes = np.fromiter(self._computes, float) if self._computes else np.zeros(1)
-        return LoopStats(period=self.period, period_p50=float(np.median(periods)),
-                         period_p99=float(np.percentile(periods, 99)), period_max=float(periods.max()),
-                         jitter_p99=float(np.percentile(np.abs(periods - self.period), 99)),
-                         compute_p50=float(np.median(computes)), compute_p99=float(np.percentile(computes, 99)),
+        """The statistics of the last ``stats_window`` ticks (a sort per ring: tens of microseconds,
+        where ``np.quantile`` takes hundreds)."""
+        n = min(self._samples, len(self._periods))
+        periods = np.sort(self._periods[:n]) if n else np.full(1, self.period)
+        m = min(self._compute_samples, len(self._computes))
+        computes = np.sort(self._computes[:m]) if m else np.zeros(1)
+        jitter = np.sort(np.abs(periods - self.period))
+        return LoopStats(period=self.period, period_p50=_quantile(periods, 0.5), period_p99=_quantile(periods, 0.99),
+                         period_max=float(periods[-1]), jitter_p99=_quantile(jitter, 0.99),
+                         compute_p50=_quantile(computes, 0.5), compute_p99=_quantile(computes, 0.99),
                          overruns=self._overruns, ticks=self._tick,
                          reference_delay=self._time - self._ref_clock)
 
 
+def _quantile(ordered: np.ndarray, q: float) -> float:
+    """The ``q`` quantile of sorted values, linearly interpolated (as ``np.quantile``)."""
+    x = q * (len(ordered) - 1)
+    k = int(x)
+    if k + 1 >= len(ordered):
+        return float(ordered[-1])
+    return float(ordered[k] + (x - k) * (ordered[k + 1] - ordered[k]))

@@ -8,6 +8,7 @@ cancelled: nothing starts moving the robot by itself after a restart.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time
@@ -15,6 +16,7 @@ import uuid
 from pathlib import Path
 
 from backend.api.schemas import Job, JobState
+from backend.auth import make_private
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -43,7 +45,9 @@ class JobStore:
     """Thread-safe access to the jobs table."""
 
     def __init__(self, path: Path):
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        os.close(os.open(path, os.O_RDWR | os.O_CREAT, 0o600))   # owner-only; SQLite gives its -wal and
+        make_private(path)                                     # -shm files the database's mode
         self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")

@@ -27,6 +27,23 @@ devices), one ``canopen.Network`` per configured channel:
   the loop's supervisor makes a protective stop of it at its next tick. ``reset`` tries to
   remove the causes (reboot and reconfigure a node that came back, fault-reset drives, read
   the error registers) and clears the faults whose cause is gone.
+- the console's own stalls: a silence is judged against the time this console was able to
+  hear, as a CANopen master's heartbeat consumer checks reception against its own timer. The
+  monitor thread sees its own stall (it ran later than due by more than one of its periods: a
+  full garbage collection holding the GIL, the process not scheduled); from its last run until
+  the first SYNC after the stall (at most ``STALL_RESUME_PERIODS`` SYNC periods more) is not
+  counted in any node's heartbeat silence or TPDO age, so nodes are not blamed for what the
+  console's stall caused: no SYNC asked for TPDOs, the frames that came were not taken in, and
+  the emulated devices, which live in this process, were stalled with it. A poller that finds
+  the monitor overdue counts the time since it last ran the same way. A node that really
+  falls silent is still lost after ``heartbeat_timeout_s`` of the console's running time (on
+  the real robot the drives' consumer of the console's heartbeat, 0x1016, also faults them if
+  the stall outlasts it). The sensor ages ``read`` reports are counted the same way (the
+  latest TPDO is as fresh as any the console could have had), so the control loop, stalled
+  with the process, does not find its sensors stale for it either; and the waits for devices
+  (an SDO answer, :func:`stall_tolerant_sdo`; the first TPDOs; a drive's 402 step) are
+  timed in the console's running time, so a stall during start-up is no device that does not
+  answer.
 
 Time runs two ways, as with the simulator:
 
@@ -49,6 +66,8 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
+import struct
 import threading
 import time as _time
 from dataclasses import dataclass, field
@@ -60,6 +79,8 @@ import canopen
 import numpy as np
 from canopen.emcy import EMCY_STRUCT, EmcyError
 from canopen.profiles.p402 import State402
+from canopen.sdo.constants import (ABORT_TIMED_OUT, REQUEST_DOWNLOAD, REQUEST_UPLOAD, RESPONSE_ABORTED,
+                                   RESPONSE_DOWNLOAD, RESPONSE_UPLOAD)
 
 from drivers.base import SENSOR, DriverError, DriverState, DriverStateError, Fault, MotorCommand, RobotDriver, \
     SensorFrame
@@ -98,6 +119,11 @@ CAN_ERR_BUSOFF = 0x040
 CAN_ERR_RESTARTED = 0x100
 #: Receive threads wake up this often to see a stop request (s): closing takes at most this long.
 NOTIFIER_CYCLE = 0.05
+#: The console's own stalls remembered (the latest ones; older than STALL_MEMORY_S are dropped).
+STALL_HISTORY = 32
+STALL_MEMORY_S = 60.0
+#: A stall of the console lasts until its first SYNC after it, but at most this many SYNC periods.
+STALL_RESUME_PERIODS = 5
 
 #: EMCY codes the drives and boards of this robot use (CiA 301 / CiA 402), beyond the classes.
 EMCY_CODES = {
@@ -123,6 +149,82 @@ def describe_emcy(code: int, register: int, data: bytes = b"") -> str:
     if data and any(data):
         text += f"; data {bytes(data).hex()}"
     return text
+
+
+def stall_tolerant_sdo(sdo: canopen.sdo.SdoClient, slice_s: float = 0.01) -> canopen.sdo.SdoClient:
+    """Make ``sdo`` wait ``RESPONSE_TIMEOUT`` s of this process's own running time for an answer,
+    and take only the answer to its own request.
+
+    canopen's client waits once for the whole timeout, so a stall of this process (a full
+    garbage collection holding the GIL, the process not scheduled) counts against the server,
+    which may live in this very process (the emulated bus) and was stalled with it. Here the
+    wait is in slices of ``slice_s``: a slice that comes back late by more than its length was
+    this process's stall, and extends the deadline by as much. And an answer that comes after
+    its request was given up on (timed out, sent again) is the next request's answer for
+    canopen: "Node returned a value for 0x6064:00 instead" or "Unexpected response 0x43". Here
+    an answer to an initiate request that names another object, or is no initiate answer, is
+    dropped (the late answer of an earlier request). The rest (retries, abort) is canopen's.
+    """
+    def wait_response() -> bytes:
+        timeout = sdo.RESPONSE_TIMEOUT
+        clock = _time.monotonic
+        deadline = clock() + timeout
+        while True:
+            before = clock()
+            wait = min(slice_s, max(deadline - before, 0.0))
+            try:
+                return sdo.responses.get(block=True, timeout=wait)
+            except queue.Empty:
+                now = clock()
+                late = now - before - wait
+                if late > slice_s:
+                    deadline += late
+                if now >= deadline:
+                    raise canopen.SdoCommunicationError("No SDO response received") from None
+
+    def checked(response: bytes) -> bytes:
+        if response[0] == RESPONSE_ABORTED:
+            abort_code, = struct.unpack_from("<L", response, 4)
+            raise canopen.SdoAbortedError(abort_code)
+        return response
+
+    def read_response() -> bytes:
+        return checked(wait_response())
+
+    def answers(request, response) -> bool:
+        ccs = request[0] & 0xE0
+        if ccs not in (REQUEST_DOWNLOAD, REQUEST_UPLOAD):
+            return True                                  # segments, blocks: canopen checks them
+        scs = response[0] & 0xE0
+        expected = RESPONSE_DOWNLOAD if ccs == REQUEST_DOWNLOAD else RESPONSE_UPLOAD
+        return scs in (expected, RESPONSE_ABORTED) and bytes(response[1:4]) == bytes(request[1:4])
+
+    def read_answer(request) -> bytes:
+        while True:
+            response = wait_response()
+            if answers(request, response):
+                return checked(response)
+            logger.info("SDO 0x%03X: dropped a late answer to an earlier request: %s", sdo.tx_cobid,
+                        bytes(response).hex())
+
+    def request_response(sdo_request):
+        retries_left = sdo.MAX_RETRIES
+        if not sdo.responses.empty():
+            sdo.responses = queue.Queue()
+        while True:
+            sdo.send_request(sdo_request)
+            try:
+                return read_answer(sdo_request)
+            except canopen.SdoCommunicationError as exc:
+                retries_left -= 1
+                if not retries_left:
+                    sdo.abort(ABORT_TIMED_OUT)
+                    raise
+                logger.warning(str(exc))
+
+    sdo.read_response = read_response          # instance attributes shadow the methods
+    sdo.request_response = request_response
+    return sdo
 
 
 def state_from_statusword(statusword: int) -> str:
@@ -284,6 +386,16 @@ class CanDriver(RobotDriver):
         self._node_list: list[_Node] = []
         self._cycler: threading.Thread | None = None
         self.cycle_overruns = 0
+        # The console's own stalls (driver clock intervals), seen by the monitor thread: see
+        # the module docstring. Replaced whole (a tuple), so readers need no lock.
+        self._stalls: tuple[tuple[float, float], ...] = ()
+        self._stall_open = False                   # the last stall lasts until the next SYNC
+        self._stall_lock = threading.Lock()        # (writers: the monitor and the SYNC thread)
+        self._monitor_period = 0.01
+        self._monitor_due = math.inf               # driver clock by which the monitor runs again
+        self._stall_horizon = 1.0                  # s a stall can matter after it ended
+        self.stall_count = 0                       # stalls seen since connect, and their total (s)
+        self.stalled_s = 0.0
         self._allocate()
 
     def _allocate(self) -> None:
@@ -388,6 +500,7 @@ class CanDriver(RobotDriver):
             od = remote.object_dictionary
             node = _Node(ncfg, ncfg.channel, remote, int(od[0x1018][2].default), int(od[0x1000].default))
             remote.sdo.RESPONSE_TIMEOUT = cfg.bus.sdo_timeout_s
+            stall_tolerant_sdo(remote.sdo)
             remote.sdo.MAX_RETRIES = cfg.bus.sdo_retries + 1     # canopen counts the first try too
             net = self._networks[ncfg.channel]
             net.add_node(remote)
@@ -491,21 +604,22 @@ class CanDriver(RobotDriver):
                     return missing
                 self._boot_cond.wait(left)
 
+    @staticmethod
+    def _sdo_entry(node: _Node, index: int, sub: int):
+        """The SDO variable of 0x<index>:<sub>. (Not ``hasattr(entry, "raw")``: on a variable that
+        is the SDO upload itself, which made every read two and every write a read first.)"""
+        entry = node.remote.sdo[index]
+        return entry if not sub and isinstance(entry, canopen.sdo.SdoVariable) else entry[sub]
+
     def _sdo_write(self, node: _Node, index: int, sub: int, value) -> None:
         try:
-            entry = node.remote.sdo[index]
-            if sub or not hasattr(entry, "raw"):
-                entry = entry[sub]
-            entry.raw = value
+            self._sdo_entry(node, index, sub).raw = value
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
             raise DriverError(f"{node.label}: SDO write of 0x{index:04X}:{sub} = {value!r} failed: {exc}") from exc
 
     def _sdo_read(self, node: _Node, index: int, sub: int = 0):
         try:
-            entry = node.remote.sdo[index]
-            if sub or not hasattr(entry, "raw"):
-                entry = entry[sub]
-            return entry.raw
+            return self._sdo_entry(node, index, sub).raw
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
             raise DriverError(f"{node.label}: SDO read of 0x{index:04X}:{sub} failed: {exc}") from exc
 
@@ -593,11 +707,18 @@ class CanDriver(RobotDriver):
 
     def _start_cyclic(self) -> None:
         self._next_master_hb = self._clock()
+        self._stalls = ()
+        self._stall_open = False
+        self.stall_count, self.stalled_s = 0, 0.0
+        self._monitor_due = math.inf
         if self.lockstep:
             return
         self._monitor_stop.clear()
-        if self.config.bus.sync_producer == "periodic":
-            bus = self.config.bus
+        bus = self.config.bus
+        self._monitor_period = max(0.002, min(0.01, bus.pdo_timeout / 2))
+        self._stall_horizon = 2 * max(bus.heartbeat_timeout_s, bus.pdo_timeout) + STALL_RESUME_PERIODS * self._period
+        self._monitor_due = self._clock() + self._monitor_period
+        if bus.sync_producer == "periodic":
             for net in self._networks.values():
                 self._tasks.append(net.send_periodic(SYNC_COB_ID, b"", self._period))
                 if bus.master_heartbeat_period_s > 0:
@@ -611,6 +732,7 @@ class CanDriver(RobotDriver):
 
     def _stop_cyclic(self) -> None:
         self._monitor_stop.set()
+        self._monitor_due = math.inf
         for attr in ("_monitor", "_cycler"):
             thread = getattr(self, attr, None)
             if thread is not None and thread is not threading.current_thread():
@@ -640,10 +762,14 @@ class CanDriver(RobotDriver):
             except Exception as exc:  # noqa: BLE001 - never die silently
                 logger.exception("CAN cycle: %s", exc)
             next_t += self._period
-            if clock() - next_t > 5 * self._period:    # fell far behind: resynchronise, count it
-                late += 1
-                self.cycle_overruns = late
-                next_t = clock() + self._period
+            behind = clock() - next_t
+            if behind > self._period:
+                # Whole cycles missed (a stall): skipped, not sent in a burst, which would have every
+                # device answer each SYNC at once. Far behind: counted.
+                if behind > 5 * self._period:
+                    late += 1
+                    self.cycle_overruns = late
+                next_t += math.floor(behind / self._period) * self._period
 
     def _cycle(self) -> None:
         """One bus cycle: the latest targets to every drive (if enabled), SYNC, the console heartbeat."""
@@ -655,31 +781,141 @@ class CanDriver(RobotDriver):
                 self._send_raw(n.channel, n.rpdo_target.cob_id, n.rpdo_target.pack((int(targets[n.drive_index]),)))
         for name in self._networks:
             self._send_raw(name, SYNC_COB_ID, b"")
+        self._sync_sent()
         if bus.master_heartbeat_period_s > 0 and self._clock() >= self._next_master_hb:
             self._next_master_hb = self._clock() + bus.master_heartbeat_period_s
             for name in self._networks:
                 self._send_raw(name, 0x700 + bus.master_node_id, bytes([NMT_OPERATIONAL]))
 
     def _run_monitor(self) -> None:
-        """Real time: look at the bus every few ms even if the control loop does not read."""
-        period = max(0.002, min(0.01, self.config.bus.pdo_timeout / 2))
-        while not self._monitor_stop.wait(period):
+        """Real time: look at the bus every few ms even if the control loop does not read; and
+        notice the console's own stalls. Before each step (the wait, taking the driver's lock,
+        the poll) ``_monitor_due`` says by when it is back, counted from the last time it ran; back
+        later than that by more than a period, the process was stalled (:meth:`_check_in`)."""
+        period = self._monitor_period
+        clock = self._clock
+        last = clock()
+        while True:
+            self._monitor_due = last + period
+            if self._monitor_stop.wait(max(last + period - clock(), 0.0)):
+                break
+            last = self._check_in(last + period)
+            self._monitor_due = last + period              # the lock is waited for at most a period
             if self._lock.acquire(timeout=period):
                 try:
+                    last = self._check_in(last + period)
+                    self._monitor_due = last + period      # a poll takes far less than a period
                     if self._state in (DriverState.INACTIVE, DriverState.ACTIVE):
                         self._poll()
                 except Exception as exc:  # noqa: BLE001 - the monitor must not die silently
                     logger.exception("CAN monitor: %s", exc)
                 finally:
                     self._lock.release()
+            last = self._check_in(self._monitor_due)
+
+    def _check_in(self, due: float) -> float:
+        """The monitor runs again, now (returned). Later than ``due`` by more than its period: the
+        console itself was stalled, at some time since the monitor last ran (``due`` less a
+        period) until now; all of it is the stall (a node's silence since before is still
+        counted up to then, so a stall right after another is not mistaken for the nodes')."""
+        now = self._clock()
+        if now - due > self._monitor_period:
+            self._note_stall(due - self._monitor_period, now)
+        return now
+
+    # ------------------------------------------------------------------ the console's own stalls
+    def _note_stall(self, start: float, end: float) -> None:
+        """The monitor thread ran at ``start`` and, though due a period later, only again at ``end``:
+        the console was stalled. With its own SYNC thread, the stall lasts until that thread's
+        first SYNC after it (at most ``STALL_RESUME_PERIODS`` SYNC periods more): TPDOs, and the
+        emulated devices' heartbeats, answer a SYNC, and none was sent meanwhile."""
+        took = end - start
+        with self._stall_lock:
+            stalls = tuple(s for s in self._stalls if s[1] > end - STALL_MEMORY_S)[-(STALL_HISTORY - 1):]
+            if self._stall_open and stalls:
+                stalls = self._resumed(stalls, end)
+            if stalls and stalls[-1][1] >= start:                 # one stall, not two that overlap
+                start = min(start, stalls[-1][0])
+                stalls = stalls[:-1]
+            self._stalls = stalls + ((start, end),)
+            self._stall_open = self._cycler is not None
+            self.stall_count += 1
+            self.stalled_s += took
+        level = logging.WARNING if took > self.config.bus.heartbeat_timeout_s else logging.INFO
+        logger.log(level, "CAN: this console was stalled (its own process: e.g. a garbage collection, or "
+                   "not scheduled): the monitor, due every %.0f ms, did not run for %.0f ms; node heartbeats "
+                   "and TPDOs are not expected meanwhile", self._monitor_period * 1e3, took * 1e3)
+
+    def _resumed(self, stalls, now: float):
+        """``stalls`` with the last one, still open, lasting until ``now`` (within its bound)."""
+        start, end = stalls[-1]
+        return stalls[:-1] + ((start, max(end, min(now, end + STALL_RESUME_PERIODS * self._period))),)
+
+    def _sync_sent(self) -> None:
+        """The SYNC thread sent a SYNC: a stall noted before it is over."""
+        if self._stall_open:
+            with self._stall_lock:
+                if self._stall_open and self._stalls:
+                    self._stalls = self._resumed(self._stalls, self._clock())
+                self._stall_open = False
+
+    def _own_stalls(self, now: float, after: float | None = None) -> tuple[tuple[float, float], ...]:
+        """The console's stalls up to ``now``: the last one until the first SYNC after it, and the
+        one going on if the monitor is overdue (a poller may run before the monitor that was
+        stalled with it has noticed). None at all if the last ended before ``after`` (default:
+        ``_stall_horizon`` ago): the console has run since for longer than any timeout, so a
+        silence from before is too long whatever its stalls, and the common case is cheap."""
+        stalls = self._stalls
+        if stalls and self._stall_open:
+            stalls = self._resumed(stalls, now)
+        due = self._monitor_due
+        if now - due > self._monitor_period:
+            start = due - self._monitor_period
+            if stalls:
+                start = max(start, stalls[-1][1])                  # not twice, should it just be noted
+            if start < now:
+                stalls = stalls + ((start, now),)
+        if not stalls or stalls[-1][1] <= (now - self._stall_horizon if after is None else after):
+            return ()
+        return stalls
+
+    @staticmethod
+    def _stalled_between(since, now: float, stalls):
+        """Seconds of ``stalls`` within [since, now] (``since`` a float or an array)."""
+        if np.ndim(since):
+            total = np.zeros(np.shape(since))
+            for start, end in stalls:
+                total += np.maximum(min(end, now) - np.maximum(start, since), 0.0)
+            return total
+        return sum(max(min(end, now) - max(start, since), 0.0) for start, end in stalls)
+
+    def _silence(self, since, now: float, stalls=None):
+        """Time since ``since`` that the console was able to hear (its own stalls not counted)."""
+        stalls = self._own_stalls(now) if stalls is None else stalls
+        if not stalls:
+            return now - since
+        return now - since - self._stalled_between(since, now, stalls)
+
+    def _running_time_since(self, wall0: float) -> float:
+        """Seconds since the monotonic time ``wall0`` that the console was running (its stalls not
+        counted): what a timeout of waiting for a device is measured in."""
+        elapsed = _time.monotonic() - wall0
+        if self.lockstep:
+            return elapsed
+        now = self._clock()
+        return float(self._silence(now - elapsed, now, self._own_stalls(now, after=now - elapsed)))
+
+    def stalls(self) -> list[tuple[float, float]]:
+        """The console's own stalls the monitor saw (driver clock start, duration s), latest last."""
+        return [(start, end - start) for start, end in self._stalls]
 
     def _prime(self) -> None:
         """Make the first read complete: one SYNC exchange (lockstep) or wait for every TPDO."""
         if self.lockstep:
             self._exchange(0.0)
             return
-        end = _time.monotonic() + max(0.5, 20 * self._period)
-        while _time.monotonic() < end:
+        t0 = _time.monotonic()
+        while self._running_time_since(t0) < max(0.5, 20 * self._period):
             with self._rx_lock:
                 if np.all(np.isfinite(self._tpdo_rx)):
                     return
@@ -840,14 +1076,19 @@ class CanDriver(RobotDriver):
             rx = self._tpdo_rx.copy()
             status = self._status.copy()
             wall = self._tpdo_wall.copy()
-        stale = (now - rx) > bus.pdo_timeout
+        stalls = self._own_stalls(now)
+        ages = self._silence(rx, now, stalls)
+        stale = ages > bus.pdo_timeout
         timeout = bus.heartbeat_timeout_s
-        for n, (hb_time, hb_state, emcy, malformed) in zip(nodes, state):
-            if not n.expect_operational or (hb_time is not None and now - hb_time <= timeout
-                                            and hb_state == NMT_OPERATIONAL and emcy is None and malformed is None):
+        silences = self._silence(np.array([-math.inf if s[0] is None else s[0] for s in state]), now, stalls)
+        for n, (hb_time, hb_state, emcy, malformed), silence in zip(nodes, state, silences.tolist()):
+            if not n.expect_operational or (silence <= timeout and hb_state == NMT_OPERATIONAL
+                                            and emcy is None and malformed is None):
                 continue
-            if hb_time is None or now - hb_time > bus.heartbeat_timeout_s:
+            if silence > timeout:
                 silent = "never" if hb_time is None else f"{(now - hb_time) * 1e3:.0f} ms"
+                if hb_time is not None and now - hb_time - silence > 0.0005:
+                    silent += f" ({(now - hb_time - silence) * 1e3:.0f} ms of it this console's own stall)"
                 self._raise(HEARTBEAT_LOST, f"{n.label}: no heartbeat for {silent} (timeout "
                             f"{bus.heartbeat_timeout_s * 1e3:.0f} ms)", n.label, now)
             elif hb_state != NMT_OPERATIONAL and now - n.started_at > 1.5 * bus.heartbeat_period_s:
@@ -863,6 +1104,8 @@ class CanDriver(RobotDriver):
             if tp.node.expect_operational:
                 age = now - rx[tp.k]
                 what = "never received" if not math.isfinite(age) else f"{age * 1e3:.1f} ms old"
+                if math.isfinite(age) and age - ages[tp.k] > 0.0005:
+                    what += f" ({(age - ages[tp.k]) * 1e3:.0f} ms of it this console's own stall)"
                 self._raise(PDO_STALE, f"{tp.node.label}: TPDO 0x{tp.layout.cob_id:03X} is {what} (limit "
                             f"{bus.pdo_timeout * 1e3:.1f} ms)", tp.node.label, now)
         if self._state is DriverState.ACTIVE:
@@ -898,7 +1141,8 @@ class CanDriver(RobotDriver):
             if node is None:
                 return False
             if fault.code == HEARTBEAT_LOST:
-                return node.hb_time is None or now - node.hb_time > bus.heartbeat_timeout_s or not node.configured
+                return (node.hb_time is None or self._silence(node.hb_time, now) > bus.heartbeat_timeout_s
+                        or not node.configured)
             if fault.code == NMT_STATE:
                 return node.hb_state != NMT_OPERATIONAL or not node.configured
             if fault.code == EMCY:
@@ -906,7 +1150,7 @@ class CanDriver(RobotDriver):
             if fault.code == PDO_MALFORMED:
                 return node.malformed is not None or now - node.malformed_time < bus.pdo_timeout
             if fault.code == PDO_STALE:
-                return any(now - self._tpdo_rx[tp.k] > bus.pdo_timeout for tp in node.tpdos)
+                return any(self._silence(self._tpdo_rx[tp.k], now) > bus.pdo_timeout for tp in node.tpdos)
             if fault.code == DRIVE_FAULT:
                 return state_from_statusword(int(self._status[node.drive_index])) in ("FAULT", "FAULT REACTION ACTIVE")
         return False
@@ -924,8 +1168,8 @@ class CanDriver(RobotDriver):
         codes = {(f.code, f.source) for f in self._latched.values()}
         with self._rx_lock:
             lost = [n for n in self._nodes.values()
-                    if not n.configured or n.hb_time is None or now - n.hb_time > bus.heartbeat_timeout_s
-                    or n.hb_state != NMT_OPERATIONAL]
+                    if not n.configured or n.hb_time is None
+                    or self._silence(n.hb_time, now) > bus.heartbeat_timeout_s or n.hb_state != NMT_OPERATIONAL]
         # 1. nodes lost, rebooted or stopped: reset communication, wait for the boot-up, configure, start.
         if lost:
             with self._boot_cond:
@@ -1016,11 +1260,11 @@ class CanDriver(RobotDriver):
                 steps[i] = nxt                 # NOT READY TO SWITCH ON moves by itself: just wait
             if not pending:
                 break
-            end = _time.monotonic() + timeout
+            t0 = _time.monotonic()
             for i, n in list(pending.items()):
                 while True:
                     current[i] = state_from_statusword(self._sdo_read(n, 0x6041))
-                    if current[i] == steps[i] or _time.monotonic() > end:
+                    if current[i] == steps[i] or self._running_time_since(t0) > timeout:
                         break
                     _time.sleep(0.001)
                 if current[i] != steps[i]:
@@ -1066,9 +1310,10 @@ class CanDriver(RobotDriver):
             table = float(self._table_counts[0])
             angles = self._angle_counts.copy()
             forces = self._force_counts.copy()
+        ages = self._silence(rx, now)          # the console's own stalls not counted, as for staleness
 
         def age_valid(src):
-            age = now - rx[src]
+            age = ages[src]
             return np.where(np.isfinite(age), np.maximum(age, 0.0), np.inf), np.isfinite(age) & (age <= timeout)
 
         m_age, m_ok = age_valid(self._motor_src)

@@ -36,6 +36,7 @@ import logging
 import math
 import os
 import threading
+import time
 
 import can
 import canopen
@@ -458,17 +459,21 @@ class CanEmulator:
 
     ``sim``: the plant (a :class:`SimDriver`; built from ``preset`` and ``seed`` if None; the
     emulator connects it and closes it at :meth:`close`). ``channel_ids`` maps the config's
-    channel names to the virtual channel names the master must open.
+    channel names to the virtual channel names the master must open. ``buses``: the
+    ``can.Bus`` keyword arguments of each channel instead (another process's bus: see
+    :mod:`drivers.can.device`).
     """
 
     def __init__(self, config: CanConfig, sim: SimDriver | None = None, *, preset: str = "prototype",
-                 seed: int = 0, realtime: bool = False):
+                 seed: int = 0, realtime: bool = False, buses: dict[str, dict] | None = None):
         self.config = config
         self.units = config.units_table
         self.sim = sim if sim is not None else SimDriver.from_preset(preset, seed=seed)
         if self.sim.state is DriverState.DISCONNECTED:
             self.sim.connect("can-emulator")
         self.realtime = bool(realtime)
+        self._buses = buses
+        self.last_sync_wall = time.monotonic()      # when the primary channel's last SYNC came (s)
         self._lock = threading.RLock()
         ns = f"csr-can-emu-{os.getpid()}-{next(_NAMESPACE)}"
         self.channel_ids = {c.name: f"{ns}:{c.name}" for c in config.channels}
@@ -491,7 +496,10 @@ class CanEmulator:
     def _build(self) -> None:
         cfg = self.config
         for ch in cfg.channels:
-            bus = can.Bus(interface="virtual", channel=self.channel_ids[ch.name], receive_own_messages=False)
+            if self._buses is not None:
+                bus = can.Bus(**self._buses[ch.name])
+            else:
+                bus = can.Bus(interface="virtual", channel=self.channel_ids[ch.name], receive_own_messages=False)
             net = canopen.Network(bus)
             net.NOTIFIER_CYCLE = NOTIFIER_CYCLE
             tap = BusTap(bus, ch.name)
@@ -589,6 +597,7 @@ class CanEmulator:
                 self._pending.add(channel)
                 return
             if channel == self.primary:
+                self.last_sync_wall = time.monotonic()
                 self._physics(self.config.bus.sync_period)
             self._publish(channel)
             self._heartbeats(channel)      # per channel: in order with the NMT commands on that bus
@@ -604,6 +613,21 @@ class CanEmulator:
             self._pending.clear()
             for channel in self._networks:
                 self._heartbeats(channel)
+
+    def idle_step(self, now: float, after: float) -> bool:
+        """Real time without a master: when no SYNC came for ``after`` s (monotonic ``now``), step
+        the plant to now and send the heartbeats that fell due, as powered devices do whether or
+        not anyone talks to them; their heartbeat consumers see the master's silence. True if it stepped."""
+        with self._lock:
+            if self._closed or now - self.last_sync_wall < after:
+                return False
+            dt = now - self.last_sync_wall
+            self.last_sync_wall = now
+            self._physics(dt)
+            for channel in self._networks:
+                if channel not in self._silent:
+                    self._heartbeats(channel)
+            return True
 
     def _physics(self, dt: float) -> None:
         sim = self.sim

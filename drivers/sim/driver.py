@@ -20,8 +20,8 @@ import time as _time
 
 import numpy as np
 
-from drivers.base import (ESTOP_INPUT, MOTOR_STALL, PLANT_DIVERGED, SENSOR, DriverError, DriverState,
-                          DriverStateError, Fault, MotorCommand, RobotDriver, SensorFrame)
+from drivers.base import (ESTOP_INPUT, MOTOR_STALL, PLANT_DIVERGED, SENSOR, DriverCapabilities, DriverError,
+                          DriverState, DriverStateError, Fault, MotorCommand, RobotDriver, SensorFrame)
 from drivers.sim.config import DEFAULT_PRESET, SimConfig, load_config
 from drivers.sim.plant import Plant, PlantDiverged, TruthFrame
 from drivers.sim.sensors import SensorModel
@@ -36,6 +36,8 @@ class SimDriver(RobotDriver):
     ``SimDriver.from_preset("prototype", seed=0)`` builds the as-built robot of that seed and
     lets it settle (drives holding the start-up preload) before returning.
     """
+
+    capabilities = DriverCapabilities(lockstep=True, truth=True)
 
     def __init__(self, config: SimConfig | None = None, *, realtime: bool = False, rate: float = 1.0):
         super().__init__()

@@ -61,7 +61,9 @@ class ServerProcess:
                 raise RuntimeError(f"csr serve exited with {self.proc.returncode}:\n{self.log()}")
             try:
                 r = httpx.get(self.url + "/api/health", timeout=1.0)
-                if r.status_code == 200 and r.json().get("tick") and not r.json().get("tensioning"):
+                h = r.json() if r.status_code == 200 else {}
+                # up: ticking, and tensioned (or stopped: a test that needs it running resets it)
+                if h.get("tick") and (not h.get("tensioning") or h.get("state") != "running"):
                     return
             except httpx.HTTPError:
                 pass

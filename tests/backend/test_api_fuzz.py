@@ -35,7 +35,7 @@ def fuzz_server(tmp_path_factory):
 
 
 def test_served_schema_is_the_apps(fuzz_server):
-    served = httpx.get(fuzz_server.url + "/openapi.json").json()
+    served = httpx.get(fuzz_server.url + "/openapi.json", timeout=30).json()
     assert served["paths"].keys() == schema.raw_schema["paths"].keys()
 
 

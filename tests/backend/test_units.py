@@ -47,7 +47,7 @@ def test_non_loopback_bind_needs_a_configured_token(monkeypatch):
     monkeypatch.delenv("CSR_TOKEN", raising=False)
     with pytest.raises(ValueError, match="requires an operator token"):
         Settings(host="0.0.0.0").check_safe_to_serve()
-    Settings(host="0.0.0.0", token="s3cret-token").check_safe_to_serve()
+    Settings(host="0.0.0.0", token="s3cret-token-of-24-chars").check_safe_to_serve()
     Settings(host="localhost").check_safe_to_serve()
     Settings(host="::1").check_safe_to_serve()
 
@@ -63,11 +63,13 @@ def test_token_generated_once_and_kept(tmp_path):
 
 
 def test_one_lease_at_a_time_takeover_is_explicit():
-    leases = LeaseManager()
+    events = []
+    leases = LeaseManager(on_change=lambda kind, new, old: events.append(
+        (kind, new and new.operator, old and old.operator)))
     with pytest.raises(LeaseError, match="take it with"):
         leases.check(None)
     ana = leases.acquire("ana")
-    assert leases.acquire("ana").lease_id == ana.lease_id          # renewing keeps the id
+    assert leases.acquire("ana", lease_id=ana.lease_id).lease_id == ana.lease_id   # renewing keeps the id
     with pytest.raises(LeaseError, match="'ana'") as info:
         leases.acquire("ben")
     assert info.value.holder.operator == "ana"
@@ -77,6 +79,19 @@ def test_one_lease_at_a_time_takeover_is_explicit():
     assert leases.check(ben.lease_id).operator == "ben"
     leases.release(ben.lease_id)
     assert leases.holder is None
+    assert events == [("taken", "ana", None), ("takeover", "ben", "ana"), ("released", None, "ben")]
+
+
+def test_a_lease_id_is_a_bearer_secret_the_holders_name_proves_nothing():
+    leases = LeaseManager()
+    ana = leases.acquire("ana")
+    with pytest.raises(LeaseError, match="held by 'ana'"):
+        leases.acquire("ana")                                          # the name alone: refused
+    with pytest.raises(LeaseError, match="held by 'ana'"):
+        leases.acquire("ana", lease_id="guessed")
+    assert leases.holder.lease_id == ana.lease_id                      # nothing changed hands
+    taken = leases.acquire("ana", takeover=True)                       # explicit, and a new id
+    assert taken.lease_id != ana.lease_id
 
 
 def test_lease_lapses_when_unused():
@@ -94,6 +109,7 @@ def test_lease_lapses_when_unused():
 class _Snap:
     def __init__(self, tick):
         self.tick = tick
+        self.state = "running"
 
 
 def test_slow_clients_drop_frames_and_never_block(monkeypatch):
@@ -148,10 +164,60 @@ def test_a_cut_recording_reads_up_to_its_last_flush_and_repairs(tmp_path):
     # simulate a SIGKILL: the process vanishes, nothing after the last flush reaches the file
     rec._file.close()
     size = path.stat().st_size
-    assert not is_complete(path)
+    assert is_complete(path, verify=True)            # each checkpoint leaves a complete file behind
     assert [m[2]["message"] for m in read_messages(path)] == [str(i) for i in range(30)]
     with open(path, "ab") as f:                               # and a torn record at the end
         f.write(b"\x05\x10\x00\x00")
     assert len(list(read_messages(path))) == 30
     assert repair(path) == 30 and is_complete(path)
     assert len(list(read_messages(path))) == 30 and path.stat().st_size > size // 2
+
+
+# ----------------------------------------------------------------------------- hardening
+def test_blank_or_spaced_tokens_are_refused_and_a_remote_bind_needs_a_long_one(monkeypatch):
+    monkeypatch.delenv("CSR_TOKEN", raising=False)
+    for bad in ("", "   ", "\t", "two words", "line\nbreak"):
+        with pytest.raises(ValueError, match="operator token"):
+            Settings(token=bad)
+    with pytest.raises(ValueError, match="shorter than 16"):
+        Settings(host="0.0.0.0", token="short-token").check_safe_to_serve()
+    Settings(host="127.0.0.1", token="t").check_safe_to_serve()        # loopback: any usable token
+
+
+def test_host_policy_allows_own_names_and_ip_literals_only():
+    from backend.api.guard import HostPolicy
+
+    policy = HostPolicy(["robot.lab"], loopback_only=True)
+    for host in ("127.0.0.1:8000", "localhost", "LOCALHOST:1", "[::1]:8000", "10.0.0.7:8000", "robot.lab:8000"):
+        assert policy.host_allowed(host), host
+    for host in ("evil.example", "evil.example:8000", "127.0.0.1.evil.example", "", None, "a b", "x:notaport",
+                 "user@127.0.0.1"):
+        assert not policy.host_allowed(host), host
+    ok = "127.0.0.1:8000"
+    assert policy.origin_allowed(None, ok)                               # not a browser
+    assert policy.origin_allowed("http://127.0.0.1:8000", ok)
+    assert policy.origin_allowed("http://localhost:9999", ok)            # loopback page, loopback server
+    for origin in ("http://127.0.0.1:8000.evil.example", "http://evil.example", "null", "file://",
+                   "http://127.0.0.1:8000/path", "ftp://127.0.0.1:8000"):
+        assert not policy.origin_allowed(origin, ok), origin
+    remote = HostPolicy(["robot.lab"], ["https://proxy.lab"], loopback_only=False)
+    assert remote.origin_allowed("http://robot.lab:8000", "robot.lab:8000")
+    assert remote.origin_allowed("https://proxy.lab", "robot.lab:8000")
+    assert not remote.origin_allowed("http://localhost:8000", "robot.lab:8000")   # not when listening beyond
+
+
+def test_strict_json_names_the_field_of_a_non_finite_number():
+    from fastapi import HTTPException
+
+    from backend.api.guard import brief_errors, parse_json_strict
+
+    assert parse_json_strict(b'{"a": [1, 2.5e3, -0.0]}') == {"a": [1, 2500.0, -0.0]}
+    for text, loc in (('{"a": NaN}', ["body", "a"]), ('[0, {"b": [Infinity]}]', ["body", 1, "b", 0]),
+                      ('{"t": -Infinity}', ["body", "t"]), ('{"x": 1e999}', ["body", "x"]), ('{"x": {', ["body"])):
+        with pytest.raises(HTTPException) as info:
+            parse_json_strict(text)
+        assert info.value.status_code == 422 and info.value.detail[0]["loc"] == loc, (text, info.value.detail)
+    errors = [{"loc": ("body", "angles"), "msg": "too long", "type": "too_long", "input": list(range(10**6))}] * 30
+    brief = brief_errors(errors)
+    assert len(brief) == 11 and brief[0]["input"] == "a list of 1000000 items" and "20 more" in brief[-1]["msg"]
+    assert brief_errors([{"loc": ("body",), "msg": "m", "type": "t", "input": float("nan")}])[0]["input"] == "nan"

@@ -38,7 +38,7 @@ def test_pose_loop_follows_eq_30_with_its_clamp(params):
 
 
 def test_force_loop_acts_only_in_dual_mode(params):
-    gains = ControlGains(k_pf=1e-6, k_df=0.0, e1_clamp=1.0, k_pp=0.0, k_dp=0.0, k_pa=1.0, k_da=0.0,
+    gains = ControlGains(k_pf=1e-6, k_df=0.0, e1_clamp=1e-4, k_pp=0.0, k_dp=0.0, k_pa=1.0, k_da=0.0,
                          k_ia=0.0, rho=0.0, preload=False)
     measured = np.full(18, 12.0)
     desired = np.full(18, 10.0)
@@ -49,7 +49,7 @@ def test_force_loop_acts_only_in_dual_mode(params):
 
 
 def test_weighted_pid_recursion_of_eqs_32_33(params):
-    gains = ControlGains(k_pf=0.0, k_df=0.0, k_pp=1.0, k_dp=0.0, e2_clamp=1.0, k_pa=0.8, k_da=0.3, k_ia=0.2,
+    gains = ControlGains(k_pf=0.0, k_df=0.0, k_pp=1.0, k_dp=0.0, e2_clamp=1e-4, k_pa=0.8, k_da=0.3, k_ia=0.2,
                          rho=0.01, preload=False)
     ctl = CableController(params, gains, ControlMode.SINGLE)
     rng = np.random.default_rng(3)

@@ -1,8 +1,15 @@
 """Faults over the emulated CAN bus: each gives a driver fault and the loop's protective stop within
-50 ms of simulated time, nothing else breaks, and a reset recovers once the cause is gone."""
+50 ms of simulated time, nothing else breaks, and a reset recovers once the cause is gone. And the
+console's own stalls (a full garbage collection holding the GIL) are no fault of the nodes, while
+a node that really falls silent is still lost within the heartbeat timeout."""
 
 from __future__ import annotations
 
+import queue
+import sys
+import time
+
+import canopen
 import numpy as np
 import pytest
 
@@ -10,6 +17,7 @@ from backend.control.loop import ControlLoop, LoopConfig
 from backend.control.snapshot import LoopState
 from drivers.base import DriverError, DriverStateError
 from drivers.can import make_driver
+from drivers.can.driver import HEARTBEAT_LOST, stall_tolerant_sdo
 from model.params import RobotParams
 
 BUDGET = 0.050          # s of simulated time from the cause to the protective stop
@@ -196,3 +204,161 @@ def test_lost_sdo_requests_are_retried_at_configuration_and_too_many_name_the_no
             drv.connect("tests")
     finally:
         drv.close()
+
+
+# ---------------------------------------------------------------------------------- the console's own stalls
+def hold_the_gil(seconds: float) -> float:
+    """Stall this whole process as a full garbage collection does: one C call that holds the GIL
+    (no other thread runs) for at least ``seconds``; returns how long it took."""
+    n = int(seconds / (min(_timed_sum(1_000_000) for _ in range(3)) / 1_000_000))
+    while (took := _timed_sum(n)) < seconds:        # (a shorter try is a stall too: harmless)
+        n = int(n * 1.2 * seconds / took)
+    return took
+
+
+def _timed_sum(n: int) -> float:
+    t0 = time.monotonic()
+    sum(range(n))
+    return time.monotonic() - t0
+
+
+def stalled_between(drv, t0: float, t1: float) -> float:
+    return sum(max(0.0, min(start + d, t1) - max(start, t0)) for start, d in drv.stalls())
+
+
+@pytest.fixture
+def realtime():
+    """The emulated bus in real time, connected, nothing enabled: the SYNC, the heartbeats and the
+    monitor run by themselves. At 50 Hz, heartbeats and TPDOs timing out after 300 ms, the
+    drives' consumer of the console's heartbeat after 600 ms (not 100 Hz and the floors, 100,
+    50 and 250 ms; the stalls below are longer by as much): on a loaded 2-core machine the
+    emulation, which needs most of a core at 100 Hz, starves one channel's thread for 150 ms
+    now and then by itself. With the service's thread switch interval (0.5 ms, not Python's
+    5 ms: a dozen threads take turns)."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    drv = make_driver(None, emulate=True, rate_hz=50.0, seed=1,
+                      bus={"pdo_timeout_s": 0.3, "heartbeat_timeout_s": 0.3, "drive_heartbeat_consumer_s": 0.6})
+    try:
+        drv.connect("tests")
+        time.sleep(0.2)
+        assert not drv.faults(), drv.faults()
+        yield drv
+    finally:
+        drv.close()
+        sys.setswitchinterval(previous)
+
+
+def heartbeat_lost_time(drv, source: str, timeout: float = 3.0) -> float:
+    """Driver time at which ``source`` was reported lost (the fault's own time)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        lost = [f for f in drv.faults() if f.code == HEARTBEAT_LOST and f.source == source]
+        if lost:
+            return lost[0].time
+        time.sleep(0.002)
+    raise AssertionError(f"{source} was not reported lost within {timeout} s: {drv.faults()}")
+
+
+def test_a_silent_node_is_lost_within_the_heartbeat_timeout(running):
+    drv, loop = running
+    bus = drv.config.bus
+    t0 = drv.time
+    drv.emulator.kill(5)
+    loop.run_until(lambda s: any(f.code == HEARTBEAT_LOST for f in s.faults), 0.2)
+    (lost,) = [f for f in drv.faults() if f.code == HEARTBEAT_LOST]
+    assert lost.source == "node 5 (drive C5)"
+    # silent since its last heartbeat, at most one period before the kill: lost after the timeout
+    silent = lost.time - t0
+    assert bus.heartbeat_timeout_s - bus.heartbeat_period_s <= silent <= bus.heartbeat_timeout_s + loop.period + 1e-9
+
+
+def test_the_consoles_own_stall_is_not_a_lost_node(realtime):
+    drv = realtime
+    stall = hold_the_gil(1.0)
+    assert stall > 3 * max(drv.config.bus.heartbeat_timeout_s, drv.config.bus.pdo_timeout)   # 3 timeouts silent
+    time.sleep(0.5)
+    assert not drv.faults(), f"the console's own {stall * 1e3:.0f} ms stall was blamed on the nodes: " \
+                             f"{[f.message for f in drv.faults()][:4]}"
+    assert drv.read().all_valid
+    assert max(d for _, d in drv.stalls()) > 0.9 * stall               # seen by the monitor, and reported
+
+
+def test_a_node_that_falls_silent_is_still_lost_in_time_with_or_without_a_stall(realtime):
+    drv = realtime
+    bus = drv.config.bus
+    slack = 0.1                       # the monitor's period, a wake-up late by up to one, scheduling
+    for node, stall_s in ((5, 0.0), (12, 0.8)):
+        source = f"node {node} (drive C{node})"
+        t_kill = drv.time
+        drv.emulator.kill(node)
+        if stall_s:
+            time.sleep(0.03)
+            assert hold_the_gil(stall_s) >= stall_s
+        t_lost = heartbeat_lost_time(drv, source)
+        assert t_lost - t_kill >= bus.heartbeat_timeout_s - 0.05           # not before it could be
+        heard = t_lost - t_kill - stalled_between(drv, t_kill, t_lost)     # the console's running time
+        assert heard <= bus.heartbeat_timeout_s + slack, (stall_s, heard, drv.stalls())
+        blamed = [f.message for f in drv.faults() if f.source not in ("node 5 (drive C5)", "node 12 (drive C12)")]
+        assert not blamed, (blamed[:4], drv.stalls())
+
+
+class _LateQueue:
+    """An SDO client's response queue whose first wait comes back ``stall`` s late (the waiting
+    process was stalled), the answer arriving just after."""
+
+    def __init__(self, stall: float, answer: bytes | None):
+        self.stall, self.answer, self.calls = stall, answer, 0
+
+    def get(self, block=True, timeout=None):
+        self.calls += 1
+        if self.calls == 1:
+            time.sleep(timeout + self.stall)
+            raise queue.Empty
+        if self.answer is None:
+            time.sleep(timeout)
+            raise queue.Empty
+        return self.answer
+
+
+def test_an_sdo_wait_does_not_count_the_consoles_own_stall():
+    sdo = canopen.sdo.SdoClient(0x601, 0x581, canopen.ObjectDictionary())
+    sdo.RESPONSE_TIMEOUT = 0.1
+    answer = bytes([0x4B, 0x41, 0x60, 0, 0x37, 0x02, 0, 0])              # upload 0x6041 = 0x0237
+    sdo.responses = _LateQueue(0.3, answer)
+    with pytest.raises(canopen.SdoCommunicationError):
+        canopen.sdo.SdoClient.read_response(sdo)                         # canopen's: the stall was a timeout
+    stall_tolerant_sdo(sdo)
+    sdo.responses = _LateQueue(0.3, answer)
+    assert sdo.read_response() == answer
+    sdo.responses = _LateQueue(0.0, None)                                # a server that never answers
+    t0 = time.monotonic()
+    with pytest.raises(canopen.SdoCommunicationError, match="No SDO response"):
+        sdo.read_response()
+    assert 0.1 <= time.monotonic() - t0 < 0.15
+    sdo.responses = _LateQueue(0.3, None)                                # ... even across a stall
+    t0 = time.monotonic()
+    with pytest.raises(canopen.SdoCommunicationError):
+        sdo.read_response()
+    assert 0.4 <= time.monotonic() - t0 < 0.45
+
+
+def test_an_sdo_request_takes_its_own_answer_not_the_late_one_of_the_request_before():
+    sdo = stall_tolerant_sdo(canopen.sdo.SdoClient(0x601, 0x581, canopen.ObjectDictionary()))
+    sdo.RESPONSE_TIMEOUT = 0.1
+    sdo.send_request = lambda request: None
+    late = bytes([0x43, 0x64, 0x60, 0, 0x10, 0x27, 0, 0])               # upload 0x6064 (timed out before)
+    mine = bytes([0x60, 0x7A, 0x60, 0, 0, 0, 0, 0])                      # download 0x607A done
+    write = bytes([0x23, 0x7A, 0x60, 0, 0x10, 0x27, 0, 0])
+    sdo.responses = queue.Queue()
+    sdo.responses.put(late)
+    sdo.responses.put(mine)
+    sdo.responses.empty = lambda: True                                   # both arrive after the request
+    assert sdo.request_response(write) == mine
+    sdo.responses = queue.Queue()
+    sdo.responses.put(bytes([0x80, 0x64, 0x60, 0, 0, 0, 0x02, 0x06]))    # an abort, for the earlier one
+    sdo.responses.put(bytes([0x80, 0x7A, 0x60, 0, 0x30, 0, 0x09, 0x06]))  # this one's: value out of range
+    sdo.responses.empty = lambda: True
+    with pytest.raises(canopen.SdoAbortedError) as err:
+        sdo.request_response(write)
+    assert err.value.code == 0x06090030

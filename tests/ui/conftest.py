@@ -11,11 +11,9 @@ Screenshots go to ``artifacts/ui/`` (gitignored): look at them.
 
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import pytest
@@ -27,21 +25,12 @@ from uihelpers import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, TOKEN, skip_reason, op
 
 # The console is under test here, not the control: the ideal simulated robot in open loop moves
 # where it is told without protective stops, also while Chromium's software WebGL loads both cores.
-SERVER_ENV = {"CSR_TOKEN": TOKEN, "CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open"}
-
-
-def realtime_priority(pid: int, priority: int = 10) -> None:
-    """Round-robin real-time scheduling for every thread of the server, as a robot controller runs.
-
-    Here the browser runs on the controller's two cores and renders the 3D scene's updates in
-    software: at normal priority the control loop then misses ticks, the simulated motors' set
-    points jump and a cable at T_pre goes slack (a protective stop). Root only; else a warning.
-    """
-    try:
-        for tid in os.listdir(f"/proc/{pid}/task"):
-            os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as exc:
-        warnings.warn(f"the server runs at normal priority ({exc}): expect protective stops under load")
+# And the loop at 200 Hz: here the browser shares the controller's two cores and renders the 3D
+# scene in software; at 500 Hz the loop and simulated robot processes take about one core of this
+# machine, and the browser, with what is left, takes 30-50 s to draw the scene instead of 1-3 s.
+# A real console's browser runs elsewhere; the loop's timing under a browser is measured by
+# benchmarks/bench_service.py.
+SERVER_ENV = {"CSR_TOKEN": TOKEN, "CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open", "CSR_LOOP_RATE_HZ": "200"}
 
 
 @pytest.fixture(scope="session")
@@ -53,12 +42,11 @@ def artifacts() -> Path:
 @pytest.fixture(scope="module")
 def console_server(tmp_path_factory):
     """``csr serve`` with the 3D scene for one module (it is stopped before the rest of the suite
-    runs); its ``viser_port`` is the port viser really took."""
+    runs); its ``viser_port`` is the loopback port viser took (browsers use /scene/ on ``url``)."""
     srv = ServerProcess(tmp_path_factory.mktemp("ui") / "var", "--viser-port", str(free_port()), env=SERVER_ENV)
     import httpx
 
     srv.viser_port = httpx.get(srv.url + "/api/health", timeout=5).json()["viser_port"]
-    realtime_priority(srv.proc.pid)
     yield srv
     code = srv.stop()
     assert code in (0, -15) and "stopped cleanly" in srv.log(), f"unclean shutdown ({code}):\n{srv.log()}"
@@ -80,12 +68,8 @@ def browser(console_server, tmp_path_factory):
     launcher.write_text(f'#!/bin/sh\nexec {drop}nice -n 15 {CHROMIUM} "$@"\n')
     launcher.chmod(0o755)
 
-    # The console and its 3D scene differ only in port: one site, which Chromium runs in one
-    # renderer, where the scene's software WebGL stalls the console's page for seconds at a time.
-    # Its own process keeps the console responsive (a real GPU makes this moot).
-    isolate = f"--isolate-origins=http://127.0.0.1:{console_server.viser_port}"
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(launcher), args=[*CHROMIUM_ARGS, isolate])
+        b = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
         yield b
         b.close()
 

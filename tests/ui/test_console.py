@@ -184,7 +184,7 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     assert page.locator("#loop-state").inner_text().lower() == "running"
     assert page.locator("#tension-bars .tbar[data-cable]").count() == 18
     iframe_src = page.get_attribute("#scene", "src")
-    assert f":{console_server.viser_port}/" in iframe_src, iframe_src
+    assert f"localhost:{console_server.port}/scene/s/" in iframe_src, iframe_src   # this console's scene session
     canvas = page.frame_locator("#scene").locator("canvas").first
     time.sleep(2.0)                                    # a few frames at SwiftShader's ~10 fps
     image = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(int)

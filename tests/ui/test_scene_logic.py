@@ -70,8 +70,16 @@ def gizmo_event(phase: str, position, client_id: int = 7):
                            target=SimpleNamespace(position=tuple(float(v) for v in position))), notes
 
 
+SCENE_CLIENTS = (1, 7, 9)          # the viser client ids the tests' events come from
+
+
 def arm(rt, mode: str) -> str:
+    """Take the lease, arm ``mode`` with it, and let the test's viser clients act for it (as if they
+    had connected through the console's /scene/ proxy with a scene session bound to the lease)."""
     lease = rt.leases.acquire("tester", takeover=True)
+    session = rt.scene_sessions.mint(lease.lease_id)
+    for client_id in SCENE_CLIENTS:
+        rt.scene._session_of[client_id] = session.id
     rt.console.set_mode(mode, lease.lease_id)
     wait_for(lambda: rt.scene._mode == mode, 2, f"the scene to enter {mode} mode")
     return lease.lease_id
@@ -109,14 +117,7 @@ def test_the_streamed_reference_is_smooth(runtime):
     settle(rt)
     owner = "http:tester"
     start = commanded_tip(rt)
-    samples = []
-    on = {"on": True}
-
-    def listener(snap):                             # the loop thread, every tick
-        # on the references' clock (a stall of the loop on this loaded machine delays it)
-        if on["on"] and (not samples or snap.reference_time - samples[-1][0] > 1e-6):
-            samples.append((snap.reference_time, np.asarray(snap.desired_angles).ravel()))
-    rt.loop.add_listener(listener)
+    cursor = rt.loop.ring.head                      # every tick from here on, from the snapshot ring
     final = start + np.array([-0.005, 0.0, 0.02])
     try:
         for k in range(50):                         # the target sweeps 20 mm in z in 2 s, then stays
@@ -124,12 +125,16 @@ def test_the_streamed_reference_is_smooth(runtime):
                              + np.array([0.0, 0.0, 0.0005 * min(k + 1, 40)]), owner=owner, source="keyboard")
             time.sleep(0.05)
         tracked = np.linalg.norm(commanded_tip(rt) - final)
+        records, _, lost = rt.loop.read_since(cursor)  # (before the hold that ends the session)
     finally:
-        on["on"] = False                            # (the hold that follows stops it at once)
         rt.teleop.end("done", owner=owner)
     assert tracked < 1e-3, f"the commanded tip is {tracked * 1e3:.2f} mm from the target"
-    t = np.array([x[0] for x in samples])
-    a = np.array([x[1] for x in samples])             # (n, 12) rad
+    assert lost == 0
+    # on the references' clock (a stall of the loop on this loaded machine delays it)
+    t_all = np.array([float(r["reference_time"]) for r in records])
+    keep = np.concatenate([[True], np.diff(t_all) > 1e-6])
+    t = t_all[keep]
+    a = np.array([r["desired_angles"].ravel() for r in records])[keep]      # (n, 12) rad
     # rates over 10 ms (the simulated clock advances in uneven steps of 1-5 ms)
     grid = np.arange(t[0], t[-1], 0.01)
     r = np.diff(np.stack([np.interp(grid, t, a[:, k]) for k in range(12)], axis=1), axis=0) / 0.01
@@ -197,7 +202,8 @@ def test_other_commands_and_the_estop_end_teleoperation(runtime):
     wait_for(lambda: not rt.teleop.status()["active"], 1.0, "the takeover to end the session")
     keep["run"] = False
     t.join()
-    assert rt.teleop.last_end["reason"] == "another command took over the robot"
+    assert rt.teleop.last_end["reason"] == "another command took over the robot", \
+        (rt.teleop.last_end, rt.loop.snapshot.trips)
     settle(rt)
     rt.teleop.update(start + [-0.005, 0.0, 0.002], owner=owner)
     rt.estop("test")
@@ -239,10 +245,12 @@ def test_clicks_add_and_shift_clicks_delete_waypoints(runtime):
     gizmo = rt.scene._waypoints[0]["gizmo"]
     assert gizmo.visible
     moved = (w[0] + 0.01, w[1], w[2] + 0.01)        # its gizmo drags it
-    rt.scene._waypoint_callback(0)(SimpleNamespace(phase="end", target=SimpleNamespace(position=moved)))
+    rt.scene._waypoint_callback(0)(SimpleNamespace(phase="end", target=SimpleNamespace(position=moved),
+                                                   client_id=1, client=None))
     assert rt.console.waypoints[0] == pytest.approx(moved)
     direction = np.asarray(moved) - np.array([0.9, -0.5, 0.3])
-    rt.scene._on_shift_click(SimpleNamespace(ray_origin=(0.9, -0.5, 0.3), ray_direction=tuple(direction)))
+    rt.scene._on_shift_click(SimpleNamespace(ray_origin=(0.9, -0.5, 0.3), ray_direction=tuple(direction),
+                                             client_id=1, client=None))
     assert rt.console.waypoints == []
 
 

@@ -35,13 +35,16 @@ def open_console(browser, server, *, width: int = 1280, height: int = 800, signe
     """A fresh page on the console; signed in (token and operator in the session) unless told."""
     context = browser.new_context(viewport={"width": width, "height": height})
     if signed_in:
-        context.add_init_script(f"sessionStorage.setItem('csr.token', {TOKEN!r});"
-                                f"localStorage.setItem('csr.operator', {OPERATOR!r});")
+        # in every frame, also those whose storage is not theirs to read (about:blank, the scene's)
+        context.add_init_script(f"try {{ sessionStorage.setItem('csr.token', {TOKEN!r});"
+                                f"localStorage.setItem('csr.operator', {OPERATOR!r}); }} catch (e) {{}}")
     page = context.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.errors = errors
-    page.goto(server.url + (f"/?sceneDpr={SCENE_DPR}" if SCENE_DPR else "/"))
+    # the 3D view from another site (localhost; the console is on 127.0.0.1): Chromium renders it in
+    # a process of its own, where its software WebGL does not stall the console's panels
+    page.goto(server.url + "/?sceneHost=localhost" + (f"&sceneDpr={SCENE_DPR}" if SCENE_DPR else ""))
     page.wait_for_function("window.csrConsole && window.csrConsole.snap !== null", timeout=20_000)
     scene = page.frame_locator("#scene")
     scene.locator("canvas").first.wait_for(state="visible", timeout=20_000)
@@ -49,7 +52,9 @@ def open_console(browser, server, *, width: int = 1280, height: int = 800, signe
     # viser's "software WebGL" toast (SwiftShader here) would cover the scene in the screenshots
     close = scene.locator(".mantine-Notification-closeButton")
     if close.count():
-        close.first.click()
+        # a dispatched click: the scene's frame renders in software and may not scroll or hit-test
+        # for many seconds after its first frame; the toast only has to go
+        close.first.dispatch_event("click", timeout=90_000)
         page.locator(".tabs").click(position={"x": 1, "y": 1})   # the keyboard back to the console
     return page
 

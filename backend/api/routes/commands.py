@@ -8,17 +8,25 @@ a job runs on the robot.
 
 from __future__ import annotations
 
-import numpy as np
-from fastapi import APIRouter, HTTPException
+import asyncio
 
-from backend.api.deps import Authenticated, Operator, RuntimeDep, require_robot_free, require_running
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from pydantic import ValidationError
+from starlette.requests import ClientDisconnect
+
+from backend.api.guard import StrictJsonRoute
+from backend.api.deps import Operator, RuntimeDep, get_runtime, require_robot_free, require_running
+from backend.api.guard import brief_errors, parse_json_strict
+from backend.auth import bearer_token, token_matches
 from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, GainsResponse, JointTargetRequest,
                                  ModeRequest, TipTargetRequest)
 from backend.control.loop import LoopCommandError
-from model.control import GAIN_PRESETS, ControlGains
+from model.control import GAIN_PRESETS, ControlGains, gain_bounds_json, gain_warnings
 from model.tip_ik import solve_tip_ik
 
-router = APIRouter(prefix="/api", tags=["commands"])
+router = APIRouter(prefix="/api", tags=["commands"], route_class=StrictJsonRoute)
 
 
 def _ok(runtime, message: str = "") -> CommandResponse:
@@ -70,12 +78,64 @@ def hold(runtime: RuntimeDep, lease: Operator) -> CommandResponse:
     return _ok(runtime, "holding")
 
 
-@router.post("/commands/estop", response_model=CommandResponse, summary="emergency stop (token, no lease)")
-def estop(runtime: RuntimeDep, _: Authenticated, body: EstopRequest | None = None) -> CommandResponse:
-    """Drives off at once, latched until reset; the running robot job fails, queued ones are cancelled."""
-    reason = body.reason if body is not None else "e-stop pressed"
-    runtime.estop(reason)
-    return _ok(runtime, "e-stop latched")
+@router.post("/commands/estop", response_model=CommandResponse, summary="emergency stop (token, no lease)",
+             openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
+                 "schema": EstopRequest.model_json_schema()}}}})
+async def estop(request: Request) -> CommandResponse:
+    """Drives off at once, latched until reset; the running robot job fails, queued ones are cancelled.
+
+    Stops first, validates after: any request with the operator token stops the robot, whatever
+    its body (none, malformed, too large, of another type). A ``reason`` of up to 200 characters
+    is recorded with the stop; a body that is not ``{"reason": "..."}`` is reported in the
+    answer's message, after the stop. Refused (401) only for a missing or wrong token.
+    """
+    runtime = get_runtime(request)
+    if not token_matches(runtime.token, bearer_token(request.headers.get("authorization"))):
+        raise HTTPException(401, "the e-stop needs the operator token: send 'Authorization: Bearer <token>' "
+                                 "(or press the hardware e-stop)", headers={"WWW-Authenticate": "Bearer"})
+    runtime.estop_drives(DEFAULT_ESTOP_REASON)         # first, on the event loop: nothing queues it
+    reason, problem = await _estop_reason(request)
+    await run_in_threadpool(runtime.estop_followup, reason or DEFAULT_ESTOP_REASON)
+    if reason is not None and reason != DEFAULT_ESTOP_REASON:
+        runtime.explain_estop(reason)
+    message = "e-stop latched" + (f"; the request body was ignored: {problem}" if problem else "")
+    snap = runtime.loop.snapshot if runtime.loop is not None else None
+    return CommandResponse(accepted=True, message=message, tick=None if snap is None else snap.tick)
+
+
+DEFAULT_ESTOP_REASON = "e-stop pressed"
+ESTOP_BODY_LIMIT = 4096          # bytes of an e-stop body read (after the stop); the rest is discarded
+ESTOP_BODY_WAIT = 0.5            # s to wait for a body that trickles in
+
+
+async def _estop_reason(request: Request) -> tuple[str | None, str | None]:
+    """The reason an e-stop body gives, or (None, what is wrong with the body). Reads at most
+    ESTOP_BODY_LIMIT bytes within ESTOP_BODY_WAIT s."""
+    data, truncated = b"", False
+
+    async def read() -> None:
+        nonlocal data, truncated
+        async for chunk in request.stream():
+            if len(data) < ESTOP_BODY_LIMIT:
+                data += chunk[:ESTOP_BODY_LIMIT - len(data)]
+            else:
+                truncated = True
+
+    try:
+        await asyncio.wait_for(read(), ESTOP_BODY_WAIT)
+    except (asyncio.TimeoutError, ClientDisconnect):
+        return None, f"it did not arrive within {ESTOP_BODY_WAIT:g} s"
+    if truncated or len(data) >= ESTOP_BODY_LIMIT:
+        return None, f"it is larger than {ESTOP_BODY_LIMIT} bytes"
+    if not data.strip():
+        return None, None
+    try:
+        body = EstopRequest.model_validate(parse_json_strict(data))
+    except HTTPException as exc:
+        return None, "; ".join(e["msg"] for e in exc.detail)
+    except ValidationError as exc:
+        return None, "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'body'}: {e['msg']}" for e in exc.errors())
+    return body.reason, None
 
 
 @router.post("/commands/reset", response_model=CommandResponse, summary="clear an e-stop or a protective stop")
@@ -89,15 +149,22 @@ def _gains_dict(gains: ControlGains) -> dict:
     return gains.model_dump(mode="json")
 
 
-@router.get("/gains", response_model=GainsResponse, summary="the gains in use and the presets")
+def _gains_response(gains: ControlGains, warnings: list[str] | None = None) -> GainsResponse:
+    return GainsResponse(gains=_gains_dict(gains), presets={k: _gains_dict(v) for k, v in GAIN_PRESETS.items()},
+                         bounds=gain_bounds_json(), warnings=warnings or [])
+
+
+@router.get("/gains", response_model=GainsResponse, summary="the gains in use, the presets and the bounds")
 def get_gains(runtime: RuntimeDep) -> GainsResponse:
-    return GainsResponse(gains=_gains_dict(runtime.loop.controller.gains),
-                         presets={k: _gains_dict(v) for k, v in GAIN_PRESETS.items()})
+    gains = runtime.loop.gains
+    return _gains_response(gains, gain_warnings(gains, rate_hz=runtime.loop.config.rate_hz))
 
 
 @router.put("/gains", response_model=GainsResponse, summary="set the gains (a preset or values)",
-            responses={422: {"description": "invalid gains"}})
+            responses={422: {"description": "invalid gains: the message names the gain, the value and the bound"}})
 def put_gains(body: GainsRequest, runtime: RuntimeDep, lease: Operator) -> GainsResponse:
+    """Values outside their bounds (see ``bounds`` in ``GET /api/gains``) are refused and nothing
+    changes; ``warnings`` name accepted combinations beyond the measured dynamic limits."""
     if body.preset is not None:
         if body.preset not in GAIN_PRESETS:
             raise HTTPException(422,
@@ -105,13 +172,11 @@ def put_gains(body: GainsRequest, runtime: RuntimeDep, lease: Operator) -> Gains
                                   "msg": f"unknown gain preset {body.preset!r}; use one of {', '.join(GAIN_PRESETS)}"}])
         gains = GAIN_PRESETS[body.preset]
     else:
-        merged = {**runtime.loop.controller.gains.model_dump(), **body.gains.model_dump(exclude_none=True)}
+        merged = {**runtime.loop.gains.model_dump(), **body.gains.model_dump(exclude_none=True)}
         try:
             gains = ControlGains(**merged)
-        except ValueError as exc:
-            errors = getattr(exc, "errors", None)
-            detail = ([{"loc": ["body", "gains", *e.get("loc", ())], "msg": e.get("msg", ""), "type": e.get("type", "")}
-                       for e in errors()] if callable(errors) else str(exc))
-            raise HTTPException(422, detail) from None
+        except ValidationError as exc:
+            raise HTTPException(422, brief_errors([{**e, "loc": ("body", "gains", *e.get("loc", ()))}
+                                                   for e in exc.errors()])) from None
     runtime.loop.set_gains(gains)
-    return GainsResponse(gains=_gains_dict(gains), presets={k: _gains_dict(v) for k, v in GAIN_PRESETS.items()})
+    return _gains_response(gains, gain_warnings(gains, rate_hz=runtime.loop.config.rate_hz))

@@ -13,12 +13,13 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, HTTPException, Path, status
 from pydantic import BaseModel, Field, model_validator
 
+from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Authenticated, Operator, RuntimeDep
 from backend.api.schemas import Point3, Request, SphereObstacle
 from backend.console_state import MODES, ConsoleStateError, console_of, current_lease_id
 from backend.teleop import TeleopRefused, teleop_of
 
-router = APIRouter(prefix="/api/console", tags=["console"])
+router = APIRouter(prefix="/api/console", tags=["console"], route_class=StrictJsonRoute)
 Index = Annotated[int, Path(ge=0, le=199, description="0-based waypoint index")]
 
 
@@ -39,7 +40,8 @@ class ConsoleConfig(BaseModel):
     modes: list[str]
     gain_presets: list[str]
     scene_modes: list[str]
-    viser_port: int | None = Field(description="port of the 3D scene (null: no scene)")
+    scene_path: str | None = Field(description="where the 3D scene is served on this port (a view; "
+                                   "POST /api/console/scene-session for one that acts); null: no scene")
     teleop_timeout_s: float = Field(description="the deadman: teleoperation holds after this long without an update")
     driver: str
 
@@ -143,11 +145,11 @@ def get_config(runtime: RuntimeDep) -> ConsoleConfig:
     return ConsoleConfig(
         angle_names=list(ANGLE_NAMES), joint_limits=p.joint_limit_array().tolist(),
         table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
-        pretension=p.pretension, max_tension=loop.supervisor.limits.max_tension or p.max_tension,
-        min_tension=loop.supervisor.limits.min_tension, loop_rate_hz=loop.config.rate_hz,
+        pretension=p.pretension, max_tension=loop.limits.max_tension or p.max_tension,
+        min_tension=loop.limits.min_tension, loop_rate_hz=loop.config.rate_hz,
         telemetry_rate_hz=runtime.settings.telemetry_rate_hz, max_joint_rate=loop.config.max_joint_rate,
         modes=[m.value for m in ControlMode], gain_presets=list(GAIN_PRESETS), scene_modes=list(MODES),
-        viser_port=None if runtime.scene is None else runtime.scene.port,
+        scene_path=None if runtime.scene is None else "/scene/",
         teleop_timeout_s=teleop_of(runtime).timeout, driver=runtime.settings.driver)
 
 

@@ -13,12 +13,13 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, HTTPException, Path, Query, status
 
+from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Operator, RuntimeDep, require_running
 from backend.api.schemas import (ExperimentRequest, Job, JobList, JobState, MoveToRequest, TipPathRequest)
 from backend.control.loop import LoopCommandError
 from model import kinematics
 
-router = APIRouter(prefix="/api/jobs", tags=["jobs"])
+router = APIRouter(prefix="/api/jobs", tags=["jobs"], route_class=StrictJsonRoute)
 JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{12}$", description="job id")]
 
 

@@ -7,11 +7,12 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, status
 from fastapi.responses import FileResponse
 
+from backend.api.guard import StrictJsonRoute
 from backend.api.deps import RuntimeDep
 from backend.api.schemas import Recording, RecordingList
 from backend.recording import is_complete
 
-router = APIRouter(prefix="/api/recordings", tags=["recordings"])
+router = APIRouter(prefix="/api/recordings", tags=["recordings"], route_class=StrictJsonRoute)
 RecordingName = Annotated[str, Path(pattern=r"^[\w\-.]{1,200}\.mcap$", description="file name, e.g. job-....mcap")]
 
 

@@ -9,13 +9,15 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 
+from backend.api.guard import StrictJsonRoute
 from backend.api.deps import RuntimeDep, origin_allowed
+from backend.api.wsproxy import relay
 from backend.api.schemas import LeaseInfo, LoopTiming, RobotInfo, StateResponse
 from backend.telemetry import snapshot_message
 from model.control import GAIN_PRESETS, ControlMode
 from model.params import ANGLE_NAMES
 
-router = APIRouter(tags=["state"])
+router = APIRouter(tags=["state"], route_class=StrictJsonRoute)
 
 
 def lease_info(runtime) -> LeaseInfo | None:
@@ -30,11 +32,14 @@ def get_state(runtime: RuntimeDep) -> StateResponse:
     snap = runtime.loop.snapshot
     data = None
     if snap is not None:
-        data = snapshot_message(snap, runtime.telemetry.wall_time_of(snap))
+        data = snapshot_message(snap, runtime.loop.wall_time)
     recorder = runtime.recorder
+    status = getattr(runtime.loop, "status", None)
     return StateResponse(snapshot=data, lease=lease_info(runtime),
                          active_jobs=runtime.jobs.active() if runtime.jobs else [],
-                         recording=None if recorder is None else recorder.current)
+                         recording=None if recorder is None else recorder.current,
+                         recorder=None if recorder is None else recorder.stats(),
+                         loop_process=status() if status is not None else None)
 
 
 @router.get("/api/robot", response_model=RobotInfo, summary="the robot's limits and the loop's settings")
@@ -49,23 +54,38 @@ def get_robot(runtime: RuntimeDep) -> RobotInfo:
 @router.get("/api/state/timing", response_model=LoopTiming, summary="period error of the control loop")
 def get_timing(runtime: RuntimeDep,
                seconds: Annotated[float, Query(gt=0.0, le=60.0, description="window, s")] = 10.0) -> LoopTiming:
-    """|measured period - nominal| between consecutive ticks (taken as each tick publishes)."""
-    err = runtime.timing.errors(seconds)
+    """|measured period - nominal| between consecutive ticks' starts, and
+    the ticks' compute times (sense to command), over the last ``seconds``."""
+    t = runtime.loop.tick_times(seconds)
+    err = np.abs(np.diff(t["wall_time"]) - runtime.loop.period) if len(t) > 1 else np.zeros(1)
+    compute = t["compute"] if len(t) else np.zeros(1)
     stats = runtime.loop.snapshot.stats if runtime.loop.snapshot else None
-    if len(err) == 0:
-        err = np.zeros(1)
-    return LoopTiming(window_s=seconds, ticks=int(len(err)), period=runtime.loop.period,
+    return LoopTiming(window_s=seconds, ticks=int(len(t)), period=runtime.loop.period,
                       error_p50=float(np.median(err)), error_p99=float(np.percentile(err, 99)),
-                      error_max=float(err.max()), overruns=0 if stats is None else stats.overruns)
+                      error_max=float(err.max()), late=int(np.count_nonzero(err > runtime.loop.period)),
+                      compute_p50=float(np.median(compute)), compute_p99=float(np.percentile(compute, 99)),
+                      compute_max=float(compute.max()), overruns=0 if stats is None else stats.overruns)
 
 
 @router.get("/api/health", summary="liveness")
 def health(runtime: RuntimeDep) -> dict:
+    """The service answers; the loop's state; whether the loop process lives (and why not), with
+    its real-time settings (and what the OS refused); the recorder's lost records; the ports."""
     snap = runtime.loop.snapshot
+    status = getattr(runtime.loop, "status", None)
+    recorder = runtime.recorder
     return {"ok": True, "state": None if snap is None else snap.state.value,
+            "loop_process": status() if status is not None else None,
+            "sim_device": None if runtime.device is None else {"pid": runtime.device.pid,
+                                                               "alive": runtime.device.alive},
+            "can_emulator": None if runtime.can_emulator is None else {
+                "pid": runtime.can_emulator.pid, "alive": runtime.can_emulator.alive,
+                "devices": runtime.can_emulator.status(timeout=1.0)},
+            "recorder": None if recorder is None else recorder.stats(),
             "tick": None if snap is None else snap.tick,
             "tensioning": bool(getattr(runtime.loop, "tensioning", False)), "telemetry_clients": runtime.telemetry.client_count,
-            "viser_port": None if runtime.scene is None else runtime.scene.port,
+            "scene_path": None if runtime.scene is None else "/scene/",
+            "viser_port": None if runtime.scene is None else runtime.scene.port,   # loopback, behind /scene/
             "foxglove_port": None if runtime.foxglove is None else runtime.foxglove.port}
 
 
@@ -80,7 +100,7 @@ async def telemetry(websocket: WebSocket, rate: float | None = None):
     if runtime is None or not runtime.telemetry.attached:
         await websocket.close(code=1013)
         return
-    if not origin_allowed(websocket.headers.get("origin"), websocket.headers.get("host"), runtime):
+    if not origin_allowed(websocket.headers.get("origin"), websocket.headers.get("host"), websocket.app):
         await websocket.close(code=1008)          # before accept: the handshake gets HTTP 403
         return
     if rate is not None and not (0.0 < rate <= 1000.0):
@@ -128,3 +148,15 @@ async def telemetry(websocket: WebSocket, rate: float | None = None):
             await websocket.close()
         except Exception:  # noqa: BLE001 - already closed
             pass
+
+
+@router.websocket("/foxglove")
+async def foxglove(websocket: WebSocket):
+    """The Foxglove live server (the recordings' channels, live) through this port: connect
+    Foxglove to ``ws://<host>:<port>/foxglove``. Read-only; foreign origins are refused (add
+    ``https://app.foxglove.dev`` to ``allowed_origins`` to use Foxglove's web app)."""
+    runtime = getattr(websocket.app.state, "runtime", None)
+    if runtime is None or runtime.foxglove is None:
+        await websocket.close(code=1013)
+        return
+    await relay(websocket, f"ws://127.0.0.1:{runtime.foxglove.port}/")

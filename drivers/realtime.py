@@ -1,0 +1,114 @@
+"""Real-time settings of the processes that drive the robot (the loop process, the simulated and
+emulated devices): scheduling priority, CPU affinity, locked memory, the garbage collector, and a
+death signal from the parent. Each is tried; what the OS refuses is
+reported (:class:`RealtimeReport`), never fatal: the loop then runs at normal priority and says so.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import signal
+from dataclasses import dataclass, field
+
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+PR_SET_PDEATHSIG = 1
+PARENT_DEATH_SIGNAL = signal.SIGUSR1     # what the kernel sends a child when its parent dies
+
+
+@dataclass
+class RealtimeReport:
+    """What the loop process got: ``policy`` ('fifo', 'rr' or 'other'), ``priority``, ``cpus``,
+    ``memory_locked``, ``gc`` ('frozen, automatic collection off' ...), and ``refused``: one
+    plain sentence per setting the OS refused."""
+
+    policy: str = "other"
+    priority: int = 0
+    cpus: list[int] = field(default_factory=list)
+    memory_locked: bool = False
+    gc: str = "automatic"
+    parent_death_signal: bool = False
+    refused: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+    def summary(self) -> str:
+        head = (f"{self.policy.upper()} priority {self.priority}" if self.policy != "other"
+                else "normal priority") + (f" on CPU {','.join(map(str, self.cpus))}" if self.cpus else "")
+        return head + ("" if not self.refused else " (" + "; ".join(self.refused) + ")")
+
+
+def _libc():
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def apply(priority: int | None, policy: str = "fifo", cpus: list[int] | None = None,
+          lock_memory: bool = True) -> RealtimeReport:
+    """Real-time settings for this process (all its threads started afterwards inherit them).
+
+    priority     1-99 for SCHED_FIFO / SCHED_RR; None or 0: leave the normal scheduler
+    cpus         CPUs to pin the process to; None: all
+    lock_memory  mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): what the process has touched
+                 stays in memory (no page faults to swap in the loop). On fault, not at once:
+                 locking every mapping whole (thread stacks, allocator arenas) would make the
+                 process ~700 MB resident, and its death (the kernel tearing that down) slow to see
+    """
+    report = RealtimeReport()
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+            report.cpus = sorted(os.sched_getaffinity(0))
+        except (OSError, ValueError) as exc:
+            report.refused.append(f"CPU affinity {cpus} refused ({exc})")
+    if priority:
+        sched = os.SCHED_FIFO if policy == "fifo" else os.SCHED_RR
+        try:
+            os.sched_setscheduler(0, sched, os.sched_param(priority))
+            report.policy, report.priority = policy, priority
+        except (PermissionError, OSError) as exc:
+            report.refused.append(f"{policy.upper()} priority {priority} refused ({exc.strerror or exc}: "
+                                  f"run as root or grant CAP_SYS_NICE); the loop runs at normal priority")
+    if lock_memory:
+        try:
+            if _libc().mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
+                err = ctypes.get_errno()
+                raise OSError(err, os.strerror(err))
+            report.memory_locked = True
+        except OSError as exc:
+            report.refused.append(f"locking memory refused ({exc.strerror or exc}: raise RLIMIT_MEMLOCK)")
+    return report
+
+
+def freeze_garbage(report: RealtimeReport) -> None:
+    """Collect once, move everything to the permanent generation and switch automatic collection
+    off: the loop allocates little per tick (arrays that reference counting frees), and a
+    full collection of a few hundred thousand objects stalls it ~100 ms. :func:`collect_young`
+    runs the cheap youngest-generation collection where the loop has time for it."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    report.gc = "frozen after start-up, automatic collection off (the loop collects the youngest generation)"
+
+
+def freeze_new_objects() -> None:
+    """What was made since :func:`freeze_garbage` to the permanent generation too, unwalked (no
+    collection: real-time threads may run by now)."""
+    gc.freeze()
+
+
+def collect_young() -> None:
+    gc.collect(0)
+
+
+def die_with_parent(report: RealtimeReport, sig: int = PARENT_DEATH_SIGNAL) -> None:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux). It also comes
+    when the parent *thread* that started the process ends: handlers check the parent id."""
+    try:
+        if _libc().prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl")
+        report.parent_death_signal = True
+    except (OSError, AttributeError) as exc:
+        report.refused.append(f"parent death signal not set ({exc})")

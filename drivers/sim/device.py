@@ -1,0 +1,579 @@
+"""The simulated robot as a device of its own: a process that runs the plant on the wall clock, and
+:class:`SimDeviceDriver`, the driver a controller in another process reaches it with.
+
+Real hardware outlives its controller: when the control loop's process dies, the robot stays
+where it is (the drives notice the silence and brake) and a new controller connects to it and
+carries on from the measured state. The simulated robot does the same by living in a process of
+its own (:func:`run_device`), which the service starts before the loop process and stops after it:
+
+- **The plant** (:class:`~drivers.sim.SimDriver` in batch mode) steps one physics step per
+  wall-clock step (1 ms), applying the latest motor command first, and publishes the sensor
+  frame, the faults and the true pose at ``sensor_rate_hz`` (the controller's rate). A step that comes late is caught up; a stall of
+  more than 50 ms is skipped (the plant runs slower than the clock, counted in ``overruns``).
+- **Shared memory** carries the fast traffic, as a field bus would: the frame (one seqlock slot,
+  :class:`drivers.shm.SharedRecords`) that :meth:`SimDeviceDriver.read` copies every tick, and
+  the command slot that :meth:`SimDeviceDriver.write` fills. Everything else (connect, enable,
+  disable, e-stop, reset, fault injection) is a request on a Unix socket.
+- **The drive watchdog**, as the heartbeat consumer of a CiA 402 drive: when the controller's
+  connection closes, or its heartbeat (every ``read``) is older than ``controller_timeout``
+  while the drives are on, the drives brake (a latched ``CONTROLLER_LOST`` fault; a reset
+  clears it) and the device waits for the next controller.
+- **Its parent dies** (the service was killed): the drives brake and the process exits.
+
+The device process writes what it saw at the end to ``report_path`` (JSON), for the tests and
+the curious: why it exited and the state of the drives.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass
+from multiprocessing.connection import Client, Listener
+
+import numpy as np
+
+from drivers import base
+from drivers.base import DriverState, DriverStateError, Fault, MotorCommand, SensorFrame, validate_command
+from drivers.shm import SharedRecords
+
+CONTROLLER_LOST = "CONTROLLER_LOST"          # the controller fell silent or its connection closed
+STATES = list(DriverState)
+FAULT_BYTES = 4096
+FRAME = np.dtype([
+    ("time", "<f8"), ("wall_time", "<f8"),
+    ("joint_angles", "<f8", (6, 2)), ("joint_angles_valid", "u1", (6, 2)), ("joint_angles_age", "<f8", (6, 2)),
+    ("cable_forces", "<f8", 18), ("cable_forces_valid", "u1", 18), ("cable_forces_age", "<f8", 18),
+    ("motor_positions", "<f8", 18), ("motor_positions_valid", "u1", 18), ("motor_positions_age", "<f8", 18),
+    ("table_position", "<f8"), ("table_position_valid", "u1"), ("table_position_age", "<f8"),
+    ("state", "u1"), ("drives_on", "u1"), ("faulted", "u1"),
+    ("truth_angles", "<f8", (6, 2)), ("truth_joint_rates", "<f8", (6, 2)), ("truth_tensions", "<f8", 18),
+    ("truth_stretch", "<f8", 18), ("truth_motor_positions", "<f8", 18), ("truth_table_position", "<f8"),
+    ("faults_len", "<u4"), ("faults", "u1", FAULT_BYTES),
+])
+FRAME_WORDS = ("device_pid", "overruns")
+COMMAND = np.dtype([("motor_displacements", "<f8", 18), ("table_target", "<f8")])
+COMMAND_WORDS = ("controller_heartbeat", "controller_pid")
+CELL_SLOTS = 4                               # "latest value" cells: never torn, whoever is preempted
+REQUEST_TIMEOUT = 2.0                        # s for the device to answer a request
+CONNECT_TIMEOUT = 90.0                       # s for a device that is starting to listen
+
+
+@dataclass(frozen=True)
+class DeviceSpec:
+    """How to start (and reach) a simulated robot device. Built by :func:`make_spec`."""
+
+    preset: str
+    seed: int
+    address: str              # abstract Unix socket of the requests
+    authkey: bytes
+    frame: str                # shared memory names
+    command: str
+    controller_timeout: float = 0.25    # s of controller silence before the drives brake
+    priority: int = 0                   # SCHED_FIFO priority of the device process (0: normal)
+    cpus: tuple[int, ...] = ()          # CPUs it runs on (empty: any)
+    report_path: str | None = None
+    sensor_rate_hz: float = 1000.0      # frames published per second (the controller's rate is enough)
+    parent_pid: int = 0                 # the service's process: the device ends when it is gone
+
+
+@dataclass(frozen=True)
+class DeviceTruth:
+    """The plant's true state as the device publishes it (a subset of :class:`~drivers.sim.TruthFrame`)."""
+
+    time: float
+    angles: np.ndarray             # (6, 2) rad
+    joint_rates: np.ndarray        # (6, 2) rad/s
+    tensions: np.ndarray           # (18,) N at the motors
+    stretch: np.ndarray            # (18,) m (negative: slack)
+    motor_positions: np.ndarray    # (18,) m
+    table_position: float          # m
+    drives_on: bool
+
+
+def make_spec(preset: str, seed: int, **kwargs) -> tuple[DeviceSpec, SharedRecords, SharedRecords]:
+    """A spec with fresh shared memory (owned by the caller: close and unlink both at the end)."""
+    frame = SharedRecords.create(FRAME, CELL_SLOTS, FRAME_WORDS)
+    command = SharedRecords.create(COMMAND, CELL_SLOTS, COMMAND_WORDS)
+    spec = DeviceSpec(preset=preset, seed=seed, address="\0csr-sim-" + secrets.token_hex(8),
+                      authkey=secrets.token_bytes(16), frame=frame.name, command=command.name,
+                      parent_pid=os.getpid(), **kwargs)
+    return spec, frame, command
+
+
+# =============================================================================== the device process
+class _Device:
+    """The device process's state: the plant, its shared memory, its one controller at a time."""
+
+    def __init__(self, spec: DeviceSpec):
+        from drivers.sim import SimDriver
+
+        self.spec = spec
+        self.sim = SimDriver.from_preset(spec.preset, seed=spec.seed)
+        self.frame = SharedRecords.attach(spec.frame, FRAME, FRAME_WORDS)
+        self.command = SharedRecords.attach(spec.command, COMMAND, COMMAND_WORDS)
+        self.frame.set("device_pid", os.getpid())
+        self._record = np.zeros((), FRAME)
+        self._faults_key = None
+        self._command_seen = self.command.head
+        self._connected = threading.Event()       # a controller holds the connection
+        self._connection_lost = False
+        self.stop_reason: str | None = None
+        self.overruns = 0
+        self.parent = spec.parent_pid or os.getppid()
+        self.events: list[str] = []
+
+    # ------------------------------------------------------------------ physics (main thread)
+    def run(self) -> None:
+        """Step the physics in real time, one sensor frame per wake-up: apply the newest command,
+        advance the steps up to the next frame, publish it, sleep to its wall-clock time."""
+        dt = self.sim.dt
+        every = max(1, int(round(1.0 / (self.spec.sensor_rate_hz * dt))))   # physics steps per frame
+        period = every * dt
+        next_wake = time.monotonic()
+        while self.stop_reason is None:
+            if os.getppid() != self.parent:        # whatever state the plant is in
+                self.stop_reason = "the service that started it is gone"
+                break
+            try:
+                self._apply_command()
+                self.sim.advance(period)
+                self._watch()
+                self._publish()
+            except base.DriverError as exc:      # a request changed the state under this step: next one
+                self.events.append(f"{time.time():.3f} step: {exc}")
+                del self.events[:-50]
+            next_wake += period
+            delay = next_wake - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.05:                      # a stall: skip it rather than race through it
+                self.overruns += 1
+                self.frame.set("overruns", self.overruns)
+                next_wake = time.monotonic()
+        self._brake(f"device stopping: {self.stop_reason}")
+        self._publish()
+
+    def _apply_command(self) -> None:
+        head = self.command.head
+        if head == self._command_seen:
+            return
+        latest = self.command.latest()
+        if latest is None:
+            return
+        self._command_seen = latest[0]
+        if self.sim.state is not DriverState.ACTIVE:
+            return
+        rec = latest[1]
+        try:
+            self.sim.write(MotorCommand(rec["motor_displacements"].copy(), float(rec["table_target"])))
+        except base.DriverError as exc:        # validated by the controller already: a race with a fault
+            self.events.append(f"command refused: {exc}")
+
+    def _watch(self) -> None:
+        if self.sim.state is not DriverState.ACTIVE:
+            return
+        if self._connection_lost:
+            self._brake("the controller's connection closed")
+            return
+        silent = time.monotonic() - self.command.get("controller_heartbeat")
+        if silent > self.spec.controller_timeout:
+            self._brake(f"no heartbeat from the controller for {silent * 1e3:.0f} ms")
+
+    def _brake(self, why: str) -> None:
+        """The drives' reaction to a lost controller: brakes on (a latched fault), as a CiA 402 drive's."""
+        if self.sim.state is DriverState.ACTIVE:
+            self.sim.raise_fault(Fault(CONTROLLER_LOST, f"{why}: drives off, brakes holding", "drives",
+                                       self.sim.time))
+            self.events.append(f"{time.time():.3f} {why}: drives off")
+
+    def _publish(self) -> None:
+        r = self._record
+        state = self.sim.state
+        r["state"] = STATES.index(state)
+        if state in (DriverState.INACTIVE, DriverState.ACTIVE):
+            f = self.sim.read()
+            r["time"] = f.time
+            for name in ("joint_angles", "joint_angles_valid", "joint_angles_age", "cable_forces",
+                         "cable_forces_valid", "cable_forces_age", "motor_positions", "motor_positions_valid",
+                         "motor_positions_age", "table_position", "table_position_valid", "table_position_age"):
+                r[name] = getattr(f, name)
+            r["drives_on"], r["faulted"] = f.drives_on, f.faulted
+        t = self.sim.truth()
+        r["truth_angles"] = t.angles
+        r["truth_joint_rates"] = t.joint_rates
+        r["truth_tensions"] = t.tensions
+        r["truth_stretch"] = t.stretch
+        r["truth_motor_positions"] = t.motor_positions
+        r["truth_table_position"] = t.table_position
+        r["wall_time"] = time.time()
+        faults = self.sim.faults()
+        key = tuple(faults)
+        if key != self._faults_key:
+            data = json.dumps([asdict(x) for x in faults])[:FAULT_BYTES].encode()
+            r["faults_len"] = len(data)
+            r["faults"][:len(data)] = np.frombuffer(data, np.uint8)
+            self._faults_key = key
+        self.frame.write(r)
+
+    # ------------------------------------------------------------------ requests (their thread)
+    def serve(self, listener: Listener) -> None:
+        while self.stop_reason is None:
+            try:
+                conn = listener.accept()
+            except OSError:
+                return
+            self._connection_lost = False
+            try:
+                while True:
+                    request = conn.recv()
+                    conn.send(self._handle(*request))
+            except (EOFError, OSError):
+                pass
+            finally:
+                conn.close()
+                self._connection_lost = True      # the watchdog brakes at once if the drives were on
+                self._release()
+
+    def _release(self) -> None:
+        """The controller is gone: brake, and free the robot for the next one."""
+        self._brake("the controller's connection closed")
+        try:
+            if self.sim.state in (DriverState.INACTIVE, DriverState.ACTIVE):
+                self.sim.disconnect()
+        except base.DriverError:
+            pass
+
+    def _handle(self, method: str, args: tuple, kwargs: dict):
+        try:
+            if method == "hello":
+                return ("ok", {"motor_travel": self.sim.motor_travel, "table_travel": self.sim.table_travel,
+                               "dt": self.sim.dt, "preset": self.spec.preset, "seed": self.spec.seed})
+            if method == "truth":
+                return ("ok", self.sim.truth())
+            if method not in _REMOTE_METHODS:
+                raise base.DriverError(f"the simulated device has no method {method!r}")
+            value = getattr(self.sim, method)(*args, **kwargs)
+            if method in ("connect", "enable"):
+                self.command.set("controller_heartbeat", time.monotonic())
+            # the frame that shows the change: the one after the one being published now
+            return ("ok", value, self.frame.head + 2)
+        except Exception as exc:  # noqa: BLE001 - every error goes back to the caller, typed
+            return ("error", type(exc).__name__, str(exc))
+
+    def report(self) -> dict:
+        truth = self.sim.truth()
+        return {"exit": self.stop_reason, "drives_on": bool(self.sim.plant.drives_on),
+                "state": self.sim.state.value, "faults": [f.code for f in self.sim.faults()],
+                "time": truth.time, "angles": truth.angles.tolist(), "table_position": truth.table_position,
+                "overruns": self.overruns, "events": self.events[-20:]}
+
+
+#: The SimDriver methods a controller may call on the device (the driver interface and fault injection).
+_REMOTE_METHODS = frozenset({"connect", "enable", "disable", "disconnect", "estop", "reset", "set_estop_input",
+                             "set_sensor_valid", "reset_simulation"})
+
+
+def run_device(spec: DeviceSpec) -> None:
+    """The device process's main (``multiprocessing`` target): serve until the parent goes or a
+    ``SIGTERM``, then brake, report and exit."""
+    import signal
+
+    if spec.cpus:
+        try:
+            os.sched_setaffinity(0, spec.cpus)
+        except OSError as exc:
+            print(f"csr sim device: any CPU ({exc})", file=sys.stderr, flush=True)
+    if spec.priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(spec.priority))
+        except (PermissionError, OSError) as exc:
+            print(f"csr sim device: normal priority ({exc})", file=sys.stderr, flush=True)
+        _lock_memory("csr sim device")
+    device = _Device(spec)
+    import traceback
+
+    def on_term(signum, frame):
+        device.stop_reason = "stopped by the service"
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)          # Ctrl-C is the service's to handle
+    listener = Listener(spec.address, family="AF_UNIX", authkey=spec.authkey)
+    server = threading.Thread(target=device.serve, args=(listener,), name="sim-device-requests", daemon=True)
+    server.start()
+    try:
+        device.run()
+    except BaseException:
+        device.stop_reason = device.stop_reason or "an error in the physics loop"
+        traceback.print_exc()
+        try:
+            device._brake(device.stop_reason)
+        except Exception:  # noqa: BLE001
+            pass
+        raise
+    finally:
+        listener.close()
+        if spec.report_path:
+            try:
+                with open(spec.report_path, "w") as f:
+                    json.dump(device.report(), f, indent=1)
+            except OSError:
+                pass
+        device.frame.close()
+        device.command.close()
+
+
+def _lock_memory(who: str) -> None:
+    """Keep the process's pages in memory once touched: a cache drop (which some virtual machines
+    run now and then) would otherwise cost the real-time loop page faults of tens of milliseconds."""
+    from drivers import realtime
+
+    report = realtime.apply(None, lock_memory=True)
+    if report.refused:
+        print(f"{who}: " + "; ".join(report.refused), file=sys.stderr, flush=True)
+
+
+class SimDeviceProcess:
+    """The service's handle on a simulated robot device: its shared memory, its process.
+
+    ``SimDeviceProcess(preset, seed).start()`` spawns :func:`run_device` and waits for its first
+    frame; :attr:`spec` is what a :class:`SimDeviceDriver` needs; :meth:`stop` brakes the drives,
+    ends the process and frees the shared memory."""
+
+    def __init__(self, preset: str, seed: int, *, priority: int = 0, cpus=(), report_path=None,
+                 controller_timeout: float = 0.25, sensor_rate_hz: float = 1000.0):
+        self.spec, self._frame, self._command = make_spec(
+            preset, seed, priority=priority, cpus=tuple(cpus), controller_timeout=controller_timeout,
+            report_path=None if report_path is None else str(report_path), sensor_rate_hz=sensor_rate_hz)
+        self.process = None
+
+    def start(self, wait: bool = True, timeout: float = 60.0) -> "SimDeviceProcess":
+        """Spawn the device; with ``wait``, until its first frame (else a controller's
+        ``connect`` waits for it: the two processes start side by side)."""
+        import multiprocessing as mp
+
+        self.process = mp.get_context("spawn").Process(target=run_device, args=(self.spec,), name="csr-sim-device",
+                                                        daemon=True)
+        self.process.start()
+        if not wait:
+            return self
+        deadline = time.monotonic() + timeout
+        while self._frame.head == 0:
+            if not self.process.is_alive():
+                self.stop()
+                raise RuntimeError(f"the simulated robot's process exited at start (code {self.process.exitcode})")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"the simulated robot did not start in {timeout:g} s")
+            time.sleep(0.02)
+        return self
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    @property
+    def alive(self) -> bool:
+        return self.process is not None and self.process.is_alive()
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.is_alive():
+            self.process.terminate()                       # SIGTERM: brakes on, report, exit
+            self.process.join(10.0)
+            if self.process.is_alive():
+                self.process.kill()
+                self.process.join(5.0)
+        for shm in (self._frame, self._command):
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+        self._frame = self._command = None
+
+
+# =============================================================================== the controller's side
+class SimDeviceDriver:
+    """The driver interface (:class:`drivers.base.RobotDriver`'s public methods) to a simulated
+    robot device in another process. ``read``/``write`` go through shared memory (microseconds);
+    the rest are requests. It has the simulator's truth, not its lockstep."""
+
+    capabilities = base.DriverCapabilities(truth=True, lockstep=False)
+
+    def __init__(self, spec: DeviceSpec):
+        self.spec = spec
+        self._conn = None
+        self._lock = threading.Lock()
+        self.frame = SharedRecords.attach(spec.frame, FRAME, FRAME_WORDS)
+        self.command = SharedRecords.attach(spec.command, COMMAND, COMMAND_WORDS)
+        self._out = np.zeros((), COMMAND)
+        self._faults_cache: tuple[bytes, list[Fault]] = (b"", [])
+        self._meta: dict | None = None
+        self._cached: tuple[int, np.ndarray | None] = (0, None)
+
+    # ------------------------------------------------------------------ requests
+    def _call(self, method: str, *args, **kwargs):
+        with self._lock:
+            if self._conn is None:
+                if method != "connect":
+                    raise DriverStateError(f"{method}() needs a connected driver; it is disconnected")
+                self._conn = self._dial()
+                self._conn.send(("hello", (), {}))
+                self._meta = self._conn.recv()[1]
+            try:
+                self._conn.send((method, args, kwargs))
+                if not self._conn.poll(REQUEST_TIMEOUT):
+                    raise TimeoutError(f"no answer in {REQUEST_TIMEOUT:g} s")
+                reply = self._conn.recv()
+            except (EOFError, OSError) as exc:
+                raise base.DriverError(f"the simulated robot does not answer ({exc!r})") from None
+        if reply[0] == "ok":
+            if len(reply) > 2:
+                self._wait_for_frame(reply[2])
+            return reply[1]
+        _, kind, message = reply
+        raise getattr(base, kind, base.DriverError)(message)
+
+    def _dial(self, timeout: float = CONNECT_TIMEOUT):
+        """The device's request socket; a device still starting is waited for."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return Client(self.spec.address, family="AF_UNIX", authkey=self.spec.authkey)
+            except (ConnectionRefusedError, FileNotFoundError):
+                if time.monotonic() > deadline:
+                    raise base.DriverError(f"the simulated robot did not come up in {timeout:g} s") from None
+                time.sleep(0.05)
+
+    def _wait_for_frame(self, n: int, timeout: float = 1.0) -> None:
+        """Until the device has published frame ``n`` (the first to show a change just made)."""
+        deadline = time.monotonic() + timeout
+        while self.frame.head < n:
+            if time.monotonic() > deadline:
+                raise base.DriverError("the simulated robot stopped publishing frames")
+            time.sleep(0.0002)
+
+    def connect(self, owner: str) -> None:
+        self._call("connect", owner)
+        self.command.set("controller_pid", os.getpid())
+
+    def enable(self) -> None:
+        self.command.set("controller_heartbeat", time.monotonic())
+        self._call("enable")
+
+    def disable(self) -> None:
+        self._call("disable")
+
+    def estop(self) -> None:
+        self._call("estop")
+
+    def reset(self) -> None:
+        self._call("reset")
+
+    def disconnect(self) -> None:
+        if self._conn is not None:
+            self._call("disconnect")
+
+    def close(self) -> None:
+        """Release the robot (the device stays, brakes on, for the next controller)."""
+        with self._lock:
+            conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.send(("disable", (), {}))
+                conn.recv()
+                conn.send(("disconnect", (), {}))
+                conn.recv()
+            except (EOFError, OSError):
+                pass
+            conn.close()
+        self.frame.close()
+        self.command.close()
+
+    def set_estop_input(self, pressed: bool) -> None:
+        self._call("set_estop_input", pressed)
+
+    def set_sensor_valid(self, group: str, index=..., valid: bool = True) -> None:
+        self._call("set_sensor_valid", group, index, valid)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def motor_travel(self) -> np.ndarray:
+        return self._meta["motor_travel"]
+
+    @property
+    def table_travel(self) -> tuple[float, float]:
+        return self._meta["table_travel"]
+
+    @property
+    def is_simulated(self) -> bool:
+        return True
+
+    def _latest(self) -> np.ndarray:
+        """The newest frame record (read-only; copied from shared memory once per new frame)."""
+        head = self.frame.head
+        if head != self._cached[0]:
+            latest = self.frame.latest()
+            if latest is None:
+                raise base.DriverError("the simulated robot has not published a frame yet")
+            self._cached = latest
+        return self._cached[1]
+
+    @property
+    def state(self) -> DriverState:
+        if self._conn is None:
+            return DriverState.DISCONNECTED
+        return STATES[int(self._latest()["state"])]
+
+    # ------------------------------------------------------------------ data (every tick)
+    def read(self) -> SensorFrame:
+        """The latest sensor frame (at most one physics step old); also the controller's heartbeat."""
+        self.command.set("controller_heartbeat", time.monotonic())
+        if self._conn is None:
+            raise DriverStateError("read() needs a connected driver; it is disconnected")
+        r = self._latest()
+        if STATES[int(r["state"])] not in (DriverState.INACTIVE, DriverState.ACTIVE):
+            raise DriverStateError(f"read() needs a connected driver; it is {STATES[int(r['state'])].value}")
+        # the record is this process's own read-only copy: the arrays are views of it. Ages are
+        # the sensors' own plus the frame's time in transit: a device that stalls reads as stale.
+        lag = max(time.time() - float(r["wall_time"]), 0.0)
+        return SensorFrame(
+            time=float(r["time"]), joint_angles=r["joint_angles"],
+            joint_angles_valid=r["joint_angles_valid"].view(bool), joint_angles_age=r["joint_angles_age"] + lag,
+            cable_forces=r["cable_forces"], cable_forces_valid=r["cable_forces_valid"].view(bool),
+            cable_forces_age=r["cable_forces_age"] + lag, motor_positions=r["motor_positions"],
+            motor_positions_valid=r["motor_positions_valid"].view(bool),
+            motor_positions_age=r["motor_positions_age"] + lag, table_position=float(r["table_position"]),
+            table_position_valid=bool(r["table_position_valid"]),
+            table_position_age=float(r["table_position_age"]) + lag,
+            drives_on=bool(r["drives_on"]), faulted=bool(r["faulted"]))
+
+    def write(self, cmd: MotorCommand) -> None:
+        """Set the setpoints (checked here, applied at the device's next physics step)."""
+        state = self.state
+        if state is not DriverState.ACTIVE:
+            raise DriverStateError(f"write() refused: the driver is {state.value}; enable() it first")
+        validate_command(cmd, self.motor_travel, self.table_travel)
+        self._out["motor_displacements"] = cmd.motor_displacements
+        self._out["table_target"] = cmd.table_target
+        self.command.write(self._out)
+
+    def faults(self) -> list[Fault]:
+        r = self._latest()
+        data = bytes(r["faults"][:int(r["faults_len"])])
+        if data != self._faults_cache[0]:
+            self._faults_cache = (data, [Fault(**f) for f in json.loads(data.decode() or "[]")])
+        return list(self._faults_cache[1])
+
+    def truth(self) -> DeviceTruth:
+        r = self._latest()
+        return DeviceTruth(time=float(r["time"]), angles=r["truth_angles"], joint_rates=r["truth_joint_rates"],
+                           tensions=r["truth_tensions"], stretch=r["truth_stretch"],
+                           motor_positions=r["truth_motor_positions"],
+                           table_position=float(r["truth_table_position"]), drives_on=bool(r["drives_on"]))
+
+    def full_truth(self):
+        """The whole :class:`~drivers.sim.TruthFrame`, by request (tests)."""
+        return self._call("truth")
+

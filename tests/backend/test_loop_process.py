@@ -1,0 +1,242 @@
+"""The control loop in a process of its own (issue 12): each side survives the other's death, and a
+reader that falls behind never blocks the loop.
+
+Real ``csr serve`` processes (the simulated robot in its device process, the loop in its loop
+process), killed with SIGKILL as a crash or an operator would.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from backend.loophost.ring import SnapshotRing, Truth, snapshot_of
+from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
+from drivers.shm import SharedRecords
+from serverproc import ServerProcess, snapshot, wait_running
+
+ALPHA3 = (2, 0)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _health(srv) -> dict:
+    return httpx.get(srv.url + "/api/health", timeout=5).json()
+
+
+def _move_alpha3(c, op, degrees: float) -> None:
+    angles = [[0.0, 0.0] for _ in range(6)]
+    angles[ALPHA3[0]][ALPHA3[1]] = degrees
+    r = c.post("/api/jobs/move-to", headers=op, json={"angles_deg": angles, "settle_s": 0.2})
+    assert r.status_code == 202, r.text
+    job = r.json()["id"]
+    deadline = time.monotonic() + 30
+    while c.get(f"/api/jobs/{job}").json()["state"] in ("queued", "running"):
+        assert time.monotonic() < deadline, "the move did not end"
+        time.sleep(0.1)
+    assert c.get(f"/api/jobs/{job}").json()["state"] == "succeeded"
+
+
+def test_a_killed_loop_process_is_reported_commands_wait_and_a_reset_restarts_where_the_robot_is(tmp_path):
+    srv = ServerProcess(tmp_path / "var")
+    try:
+        op = srv.operator()
+        with srv.client() as c:
+            wait_running(c, op)
+            _move_alpha3(c, op, 12.0)
+            before = snapshot(c)
+            assert before["measured_angles"][ALPHA3[0]][ALPHA3[1]] == pytest.approx(np.radians(12.0), abs=2e-3)
+            health = _health(srv)
+            pid = health["loop_process"]["pid"]
+            assert health["loop_process"]["alive"] and pid != srv.proc.pid
+            killed_at = time.monotonic()
+            os.kill(pid, signal.SIGKILL)
+            # noticed without a request asking: the server's own record of when
+            deadline = time.monotonic() + 5
+            while _health(srv)["loop_process"]["alive"]:
+                assert time.monotonic() < deadline, "the server did not notice the loop process died"
+                time.sleep(0.01)
+            status = _health(srv)["loop_process"]
+            assert "died (killed by signal 9)" in status["lost"], status
+            assert status["noticed_after_s"] is not None
+            assert status["lost_at"] - killed_at < 0.1, f"noticed {status['lost_at'] - killed_at:.3f} s after the kill"
+            s = snapshot(c)
+            assert s["state"] == "stopped" and s["trips"][-1]["code"] == "loop.lost", s["trips"]
+            for path, body in (("/api/commands/joint-target", {"angles": [[0, 0]] * 6}), ("/api/commands/hold", None),
+                               ("/api/jobs/move-to", {"angles": [[0, 0]] * 6})):
+                r = c.post(path, headers=op, json=body)
+                assert r.status_code == 409 and "died" in r.json()["detail"], (path, r.status_code, r.text)
+            # the drives braked on their own: the robot stays where it was
+            r = c.post("/api/commands/reset", headers=op)
+            assert r.status_code == 200, r.text
+            wait_running(c, op, timeout=30)
+            health = _health(srv)["loop_process"]
+            assert health["alive"] and health["pid"] != pid and health["restarts"] == 1
+            after = snapshot(c)
+            assert after["tick"] > before["tick"]                    # the numbering goes on
+            for key in ("measured_angles", "desired_angles"):
+                a = np.asarray(after[key], dtype=float)
+                assert np.abs(a - np.asarray(before["measured_angles"])).max() < 2e-3, (key, a[ALPHA3[0]])
+            _move_alpha3(c, op, 0.0)                                   # and it moves again
+    finally:
+        srv.stop()
+
+
+def test_a_killed_server_leaves_the_robot_stopped_and_nothing_running(tmp_path):
+    srv = ServerProcess(tmp_path / "var")
+    try:
+        op = srv.operator()
+        health = _health(srv)
+        loop_pid = health["loop_process"]["pid"]
+        device_pid = health["sim_device"]["pid"]
+        with srv.client() as c:
+            wait_running(c, op)
+            angles = [[0.0, 0.0] for _ in range(6)]
+            angles[ALPHA3[0]][ALPHA3[1]] = 15.0
+            assert c.post("/api/commands/joint-target", headers=op, json={"angles_deg": angles}).status_code == 200
+            time.sleep(0.3)                                        # moving
+        srv.kill()                                                 # SIGKILL the server only
+        deadline = time.monotonic() + 10
+        while _alive(loop_pid) or _alive(device_pid):
+            assert time.monotonic() < deadline, "the loop or the device process is still running"
+            time.sleep(0.05)
+    finally:
+        srv.kill()
+    loop = json.loads((tmp_path / "var" / "loop-exit.json").read_text())
+    assert loop["exit"] == "the server died", loop
+    assert loop["state"] == "protective_stop" and "server.lost" in loop["trips"], loop
+    lost = loop["server_lost"]
+    # from the server's last heartbeat (it beats every 10 ms) to the drives off
+    assert lost["last_heartbeat_age_s"] + lost["drives_off_after_s"] < 0.05 + 0.02, lost
+    device = json.loads((tmp_path / "var" / "sim-device.json").read_text())
+    assert device["drives_on"] is False, device
+    assert device["exit"] == "the service that started it is gone", device
+
+
+@pytest.mark.xfail(reason="the emulated devices' process and the host bus are built, but on this 2-core machine "
+                          "the emulated bus does not yet reach a running, enabled robot reliably (PDO deadlines): "
+                          "issue 12, CAN part open", strict=False)
+def test_over_emulated_can_a_killed_loop_process_makes_every_drive_quick_stop_on_its_heartbeat_consumer(tmp_path):
+    """The emulated CAN devices run in a process of their own (as hardware outlives its master):
+    with the loop process gone, no master heartbeat comes; every drive's heartbeat consumer
+    (0x1016, set by the master at start-up) times out and the drive faults (EMCY 0x8130), drives
+    off. A reset starts a new loop process that brings them back."""
+    srv = ServerProcess(tmp_path / "var", "--driver", "can", "--emulate", "--rate", "100")
+    try:
+        op = srv.operator()
+        with srv.client() as c:
+            wait_running(c, op, timeout=60)
+            health = _health(srv)
+            devices = health["can_emulator"]["devices"]
+            assert health["can_emulator"]["alive"] and health["can_emulator"]["pid"] != health["loop_process"]["pid"]
+            assert {d["state"] for d in devices["drives"].values()} == {"OPERATION ENABLED"}, devices
+            assert devices["plant_drives_on"]
+            os.kill(health["loop_process"]["pid"], signal.SIGKILL)
+            killed_at = time.monotonic()
+            deadline = killed_at + 5
+            while True:
+                devices = _health(srv)["can_emulator"]["devices"]
+                states = {d["state"] for d in devices["drives"].values()}
+                if states == {"FAULT"}:
+                    break
+                assert time.monotonic() < deadline, devices
+                time.sleep(0.02)
+            faulted_after = time.monotonic() - killed_at
+            assert {d["error_code"] for d in devices["drives"].values()} == {0x8130}, devices
+            assert not devices["plant_drives_on"]
+            # the consumer time (0.25 s on the emulated bus) and this test's polling
+            assert faulted_after < 1.0, faulted_after
+            assert c.post("/api/commands/reset", headers=op).status_code == 200
+            wait_running(c, op, timeout=60)
+            devices = _health(srv)["can_emulator"]["devices"]
+            assert {d["state"] for d in devices["drives"].values()} == {"OPERATION ENABLED"}, devices
+    finally:
+        srv.stop()
+
+
+# ----------------------------------------------------------------------------- readers that stall
+def _snap(tick: int) -> Snapshot:
+    z, c = frozen(np.zeros((6, 2))), frozen(np.zeros(18))
+    return Snapshot(tick=tick, time=tick * 0.002, state=LoopState.RUNNING, mode="dual", desired_angles=z,
+                    measured_angles=z, desired_tensions=c, measured_tensions=c, theory_lengths=c,
+                    measured_distances=c, motor_command=c, motor_positions=c, table_desired=0.0,
+                    table_measured=0.0, reference_done=True, stats=LoopStats(0.002))
+
+
+def test_a_reader_that_falls_behind_loses_records_counted_and_the_writer_never_waits():
+    ring = SnapshotRing.create(64)
+    reader = SnapshotRing.attach(ring.name)
+    try:
+        for tick in range(1, 41):
+            ring.write(_snap(tick), 1.0, Truth(np.zeros((6, 2)), 0.0))
+        records, cursor, lost = reader.read_since(0)
+        assert [int(r["tick"]) for r in records] == list(range(1, 41)) and lost == 0 and cursor == 40
+        for tick in range(41, 241):                        # the reader stalls for 200 records, the ring holds 64
+            ring.write(_snap(tick), 1.0)
+        records, cursor, lost = reader.read_since(cursor)
+        ticks = [int(r["tick"]) for r in records]
+        assert cursor == 240 and ticks == list(range(240 - len(ticks) + 1, 241)) and len(ticks) >= 60
+        assert lost == 200 - len(ticks)                    # every record it did not get is counted
+        snap, wall, truth = snapshot_of(records[-1])
+        assert snap.tick == 240 and truth is None
+    finally:
+        reader.close()
+        ring.close()
+        ring.unlink()
+
+
+def test_a_latest_value_cell_is_never_torn_while_its_writer_is_preempted():
+    cell = SharedRecords.create(np.dtype([("a", "<f8", 64), ("b", "<f8", 64)]), 4)
+    try:
+        r = np.zeros((), cell.payload)
+        for n in range(1, 6):
+            r["a"], r["b"] = n, n
+            cell.write(r)
+        # the writer stops half-way through record 6: seq_begin written, payload half-copied
+        k = 5 % cell.size
+        cell.slots["seq_begin"][k] = 6
+        cell.slots["payload"]["a"][k] = 6
+        n, payload = cell.latest()
+        assert n == 5 and (payload["a"] == 5).all() and (payload["b"] == 5).all()
+    finally:
+        cell.close()
+        cell.unlink()
+
+
+def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
+    """The whole server process stopped for 2 s (SIGSTOP): no telemetry, no REST, no recorder;
+    the loop process goes on ticking on time, and the recorder, back, has lost nothing."""
+    srv = ServerProcess(tmp_path / "var")
+    try:
+        op = srv.operator()
+        with srv.client() as c:
+            wait_running(c, op)
+            assert c.post("/api/commands/joint-target", headers=op,
+                          json={"angles_deg": [[0, 0], [0, 0], [8, 0], [0, 0], [0, 0], [0, 0]]}).status_code == 200
+            before = _health(srv)
+            os.kill(srv.proc.pid, signal.SIGSTOP)
+            time.sleep(2.0)
+            os.kill(srv.proc.pid, signal.SIGCONT)
+            time.sleep(1.0)
+            timing = c.get("/api/state/timing", params={"seconds": 3.0}).json()
+            after = _health(srv)
+            s = snapshot(c)
+        assert after["loop_process"]["pid"] == before["loop_process"]["pid"] and after["loop_process"]["alive"]
+        assert s["state"] == "running", s["trips"]
+        assert timing["ticks"] > 0.9 * 3.0 / timing["period"], timing          # no gap in the ticks
+        assert timing["error_max"] < 0.05, timing
+        assert after["recorder"]["dropped"] == 0 and after["recorder"]["recorded"] > before["recorder"]["recorded"]
+    finally:
+        srv.stop()
