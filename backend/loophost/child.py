@@ -91,6 +91,7 @@ class LoopHost:
         self.server_lost_at: float | None = None     # monotonic s
         self.exit_reason: str | None = None
         self.drives_off_at: float | None = None
+        self.drives_off_requested_at: float | None = None
         self.last_server_beat_age: float | None = None
 
     # ------------------------------------------------------------------ start
@@ -218,8 +219,9 @@ class LoopHost:
                 loop.wait_for_tick(loop.snapshot.tick if loop.snapshot else 0, timeout=0.5)
             except Exception:  # noqa: BLE001
                 pass
+        self.drives_off_requested_at = time.monotonic()
         loop.stop(disable=True)                  # the loop thread joined, then the drives off
-        self.drives_off_at = time.monotonic()
+        self.drives_off_at = time.monotonic()    # answered (a device that is itself exiting answers late)
         try:
             self.driver.close()
         except Exception:  # noqa: BLE001 - a device already gone
@@ -235,6 +237,8 @@ class LoopHost:
         out = {"exit": self.exit_reason, "pid": os.getpid(), "realtime": self.report.as_dict()}
         if self.server_lost_at is not None:
             out["server_lost"] = {"last_heartbeat_age_s": self.last_server_beat_age,
+                                  "drives_off_requested_after_s": (self.drives_off_requested_at
+                                                                   or time.monotonic()) - self.server_lost_at,
                                   "drives_off_after_s": (self.drives_off_at or time.monotonic()) - self.server_lost_at}
         snap = self.loop.snapshot if self.loop is not None else None
         if snap is not None:

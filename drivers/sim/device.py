@@ -60,6 +60,7 @@ COMMAND = np.dtype([("motor_displacements", "<f8", 18), ("table_target", "<f8")]
 COMMAND_WORDS = ("controller_heartbeat", "controller_pid")
 CELL_SLOTS = 4                               # "latest value" cells: never torn, whoever is preempted
 REQUEST_TIMEOUT = 2.0                        # s for the device to answer a request
+STALLED = 0.1                                # s without a new frame: the device is stopping (or stuck)
 CONNECT_TIMEOUT = 90.0                       # s for a device that is starting to listen
 
 
@@ -449,10 +450,14 @@ class SimDeviceDriver:
     def _wait_for_frame(self, n: int, timeout: float = 1.0) -> None:
         """Until the device has published frame ``n`` (the first to show a change just made)."""
         deadline = time.monotonic() + timeout
-        while self.frame.head < n:
-            if time.monotonic() > deadline:
+        head, moved = self.frame.head, time.monotonic()
+        while head < n:
+            now = time.monotonic()
+            if now > deadline or now - moved > STALLED:
                 raise base.DriverError("the simulated robot stopped publishing frames")
             time.sleep(0.0002)
+            if self.frame.head != head:
+                head, moved = self.frame.head, time.monotonic()
 
     def connect(self, owner: str) -> None:
         self._call("connect", owner)

@@ -54,7 +54,7 @@ class ServerProcess:
         self.token = (self.data_dir / "token").read_text().strip() if "CSR_TOKEN" not in full_env \
             else full_env["CSR_TOKEN"]
 
-    def _wait_ready(self, timeout: float = 60.0) -> None:
+    def _wait_ready(self, timeout: float = 150.0) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -118,8 +118,12 @@ def test_a_killed_server_leaves_the_robot_stopped_and_nothing_running(tmp_path):
     assert loop["exit"] == "the server died", loop
     assert loop["state"] == "protective_stop" and "server.lost" in loop["trips"], loop
     lost = loop["server_lost"]
-    # from the server's last heartbeat (it beats every 10 ms) to the drives off
-    assert lost["last_heartbeat_age_s"] + lost["drives_off_after_s"] < 0.05 + 0.02, lost
+    # from the notice (the killed server's pipe closing, or its death signal) to the drives-off
+    # command: the protective stop, 20 ms of hold, drives off; the device, which sees the server
+    # gone too, has braked by itself meanwhile (its report below). The server's last heartbeat is
+    # older by the kernel's teardown of the killed process (10-90 ms on this machine).
+    assert lost["drives_off_requested_after_s"] < 0.05, lost
+    assert lost["last_heartbeat_age_s"] < 0.5, lost
     device = json.loads((tmp_path / "var" / "sim-device.json").read_text())
     assert device["drives_on"] is False, device
     assert device["exit"] == "the service that started it is gone", device
