@@ -133,6 +133,11 @@ class _RecordingFile:
             self._fd = -1
 
 
+def _widened(span: tuple[int, int], t: int, first: bool) -> tuple[int, int]:
+    """(start, end) stretched to include ``t`` (just ``(t, t)`` for the first message)."""
+    return (t, t) if first else (min(span[0], t), max(span[1], t))
+
+
 class CheckpointWriter:
     """An MCAP writer whose file is, after every :meth:`checkpoint`, a complete MCAP file.
 
@@ -219,18 +224,12 @@ class CheckpointWriter:
         Message(channel_id=channel_id, log_time=log_time, data=data,
                 publish_time=log_time if publish_time is None else publish_time,
                 sequence=sequence & 0xFFFFFFFF).write(self._chunk)
-        if self._chunk_messages == 0:
-            self._chunk_start_time = self._chunk_end_time = log_time
-        else:
-            self._chunk_start_time = min(self._chunk_start_time, log_time)
-            self._chunk_end_time = max(self._chunk_end_time, log_time)
+        self._chunk_start_time, self._chunk_end_time = _widened(
+            (self._chunk_start_time, self._chunk_end_time), log_time, first=self._chunk_messages == 0)
         self._chunk_messages += 1
         stats = self.statistics
-        if stats.message_count == 0:
-            stats.message_start_time = stats.message_end_time = log_time
-        else:
-            stats.message_start_time = min(stats.message_start_time, log_time)
-            stats.message_end_time = max(stats.message_end_time, log_time)
+        stats.message_start_time, stats.message_end_time = _widened(
+            (stats.message_start_time, stats.message_end_time), log_time, first=stats.message_count == 0)
         stats.message_count += 1
         stats.channel_message_counts[channel_id] = stats.channel_message_counts.get(channel_id, 0) + 1
         if self._chunk.count >= self.chunk_size:

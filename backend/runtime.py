@@ -26,7 +26,8 @@ import time
 from backend.auth import LeaseManager, load_or_create_token
 from backend.console_state import ConsoleState
 from backend.config import Settings, realtime_cpus
-from backend.control.loop import ControlLoop, LoopConfig
+from backend.control.loop import ControlLoop, LoopCommandError, LoopConfig
+from backend.control.snapshot import LoopState
 from backend.loophost.child import LoopSpec
 from backend.loophost.client import LoopProcess
 from backend.jobs.kinds import HANDLERS
@@ -71,7 +72,7 @@ class Runtime:
         self.device = None                     # the simulated robot's process (driver = "sim")
         self.can_emulator = None               # the emulated CAN devices' process (driver = "can", emulated)
         self.telemetry = TelemetryHub(settings.loop_rate_hz, settings.telemetry_rate_hz,
-                                      wall_time=lambda: getattr(self.loop, "wall_time", None))
+                                      wall_time=lambda: None if self.loop is None else self.loop.wall_time)
         self.leases = LeaseManager(settings.lease_timeout_s, on_change=self._lease_changed)
         self.token, self.token_generated = load_or_create_token(
             settings.token.get_secret_value() if settings.token else None, settings.token_path)
@@ -141,11 +142,12 @@ class Runtime:
         s = self.settings
         device = None
         loop_cpus, device_cpus = realtime_cpus(s)
+        device_priority = max(s.loop_priority - 10, 0)      # below the loop: it must not delay a tick
         if s.driver == "sim":
             from drivers.sim.device import SimDeviceProcess
 
             self.device = device = SimDeviceProcess(s.sim_preset, s.sim_seed,
-                                                    priority=max(s.loop_priority - 10, 0), cpus=device_cpus,
+                                                    priority=device_priority, cpus=device_cpus,
                                                     sensor_rate_hz=min(s.loop_rate_hz, 1000.0),
                                                     report_path=s.data_dir / "sim-device.json").start(wait=False)
         can_config = None
@@ -157,7 +159,7 @@ class Runtime:
                 from drivers.can.device import CanEmulatorProcess
 
                 self.can_emulator = CanEmulatorProcess(can_cfg, s.sim_preset, s.sim_seed,
-                                                       priority=max(s.loop_priority - 10, 0), cpus=device_cpus,
+                                                       priority=device_priority, cpus=device_cpus,
                                                        report_path=s.data_dir / "can-emulator.json").start()
                 can_config = self.can_emulator.master_config.model_dump(mode="json")
         spec = LoopSpec(ring="", driver=s.driver, loop_config=config.model_dump(mode="json"), can_config=can_config,
@@ -268,35 +270,37 @@ class Runtime:
     # ------------------------------------------------------------------ actions
     def estop(self, reason: str) -> None:
         """Drives off now; then the running robot job fails and queued robot jobs are cancelled."""
-        self.estop_drives(reason)
+        self.estop_drives()
         self.estop_followup(reason)
 
-    def estop_drives(self, reason: str) -> None:
+    def estop_drives(self) -> None:
         """The stop itself, and nothing else: drives off, latched until reset (microseconds; the
         e-stop route calls it on the event loop, never queued behind a thread pool). The loop
         process takes it at its next tick from the ring's e-stop counter."""
-        if isinstance(self.loop, LoopProcess):
-            self.loop.request_estop()
-        else:
-            self.loop.estop(reason)
+        self.loop.request_estop()
 
-    def estop_followup(self, reason: str) -> None:
+    def estop_followup(self, reason: str, confirm_within: float = 0.5) -> bool:
         """After the stop: the reason recorded with it, teleoperation ends, robot jobs fail or are
-        cancelled, the recording notes it."""
-        if isinstance(self.loop, LoopProcess) and self.loop.alive:
+        cancelled, the recording notes it. True once the loop's published state shows the latch
+        (within ``confirm_within`` s), so that an answer "latched" is what a reader then sees."""
+        try:
             self.loop.explain_estop(reason)
+        except LoopCommandError:              # a lost loop process: the stop is the drives' own
+            pass
         if self.teleop is not None:
             self.teleop.end(f"e-stop: {reason}", hold=False)
         if self.jobs is not None:
             self.jobs.abort_robot_jobs(f"e-stop: {reason}")
         if self.recorder is not None:
             self.recorder.event("estop", reason)
-
-    def explain_estop(self, reason: str) -> None:
-        """The reason a client gave for the e-stop it sent (read after the stop)."""
-        self.loop.explain_estop(reason)
-        if self.recorder is not None:
-            self.recorder.event("estop.reason", reason)
+        deadline = time.monotonic() + confirm_within
+        while True:
+            snap = self.loop.snapshot
+            latched = snap is not None and snap.state is LoopState.ESTOP
+            if latched or time.monotonic() > deadline:
+                break
+            time.sleep(0.002)
+        return latched
 
     def _lease_changed(self, kind: str, lease, previous) -> None:
         """Every change of the control lease's holder is logged, and noted in the recording."""

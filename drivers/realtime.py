@@ -11,6 +11,7 @@ import ctypes.util
 import gc
 import os
 import signal
+import sys
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
@@ -79,6 +80,16 @@ def apply(priority: int | None, policy: str = "fifo", cpus: list[int] | None = N
             report.memory_locked = True
         except OSError as exc:
             report.refused.append(f"locking memory refused ({exc.strerror or exc}: raise RLIMIT_MEMLOCK)")
+    return report
+
+
+def apply_or_say(who: str, priority: int, cpus=()) -> RealtimeReport:
+    """:func:`apply` for a device process: its priority and CPUs, and, when it is real time, its
+    memory locked (a cache drop, which some virtual machines run now and then, would otherwise
+    cost it page faults of tens of milliseconds); what the OS refused printed once on stderr."""
+    report = apply(priority or None, cpus=list(cpus) or None, lock_memory=bool(priority))
+    if report.refused:
+        print(f"{who}: " + "; ".join(report.refused), file=sys.stderr, flush=True)
     return report
 
 

@@ -99,6 +99,7 @@ class App {
       try {
         const out = await post("/api/console/scene-session", this.sceneSession ? { session: this.sceneSession } : {});
         this.sceneSession = out.session;
+        this.sceneFailures = 0;
         path = out.path;
       } catch (e) {
         this.sceneBoundTo = undefined;
@@ -107,6 +108,11 @@ class App {
           return this.syncScene();
         }
         if (this.sceneSession) return;                          // keep the view it has; retried later
+        // no session yet: a view-only scene now would load twice (seconds of software WebGL)
+        // when the retry succeeds; only a refused token, or repeated failures, show it
+        this.sceneFailures = (this.sceneFailures || 0) + 1;
+        if (e.status !== 401 && e.status !== 403 && this.sceneFailures < 3) return;
+        if (this.sceneFailures === 3) this.log("warn", `the 3D view shows without control: ${e.message}`);
       }
     }
     const src = this.sceneOrigin + path + this.sceneQuery;

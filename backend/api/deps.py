@@ -77,9 +77,3 @@ def require_robot_free(runtime: Runtime, what: str) -> None:
     if busy is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, f"cannot {what}: job {busy} is running on the robot "
                             f"(cancel it with POST /api/jobs/{busy}/cancel)")
-
-
-def origin_allowed(origin: str | None, host_header: str | None, app) -> bool:
-    """WebSocket origins (see :class:`backend.api.guard.HostPolicy`): none (not a browser), the
-    server's own, loopback pages of a loopback server, and the configured ``allowed_origins``."""
-    return app.state.host_policy.origin_allowed(origin, host_header)

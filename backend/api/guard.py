@@ -127,7 +127,9 @@ async def _send_json(send, status: int, detail: str, headers: Iterable[tuple[byt
 
 
 class HostGuard:
-    """ASGI middleware: refuse requests and WebSockets whose ``Host`` the policy does not allow."""
+    """ASGI middleware: refuse requests and WebSockets whose ``Host`` the policy does not allow,
+    and WebSockets from a foreign ``Origin`` (every socket: telemetry, the 3D scene, Foxglove).
+    A refused WebSocket handshake is answered HTTP 403."""
 
     def __init__(self, app, policy: HostPolicy):
         self.app = app
@@ -137,14 +139,18 @@ class HostGuard:
         if scope["type"] not in ("http", "websocket") or scope.get("path") == ESTOP_PATH:
             return await self.app(scope, receive, send)
         host = _header(scope, b"host")
+        if scope["type"] == "websocket":
+            if not self.policy.host_allowed(host):
+                await send({"type": "websocket.close", "code": 1008, "reason": "host not allowed"})
+            elif not self.policy.origin_allowed(_header(scope, b"origin"), host):
+                await send({"type": "websocket.close", "code": 1008, "reason": "origin not allowed"})
+            else:
+                await self.app(scope, receive, send)
+            return
         if self.policy.host_allowed(host):
             return await self.app(scope, receive, send)
-        detail = (f"this service does not answer to the host name {host!r}: add it to allowed_hosts "
-                  f"(CSR_ALLOWED_HOSTS) if it is one of its names")
-        if scope["type"] == "websocket":
-            await send({"type": "websocket.close", "code": 1008, "reason": "host not allowed"})
-            return
-        await _send_json(send, 421, detail)
+        await _send_json(send, 421, f"this service does not answer to the host name {host!r}: add it to "
+                                    f"allowed_hosts (CSR_ALLOWED_HOSTS) if it is one of its names")
 
 
 class BodyLimit:

@@ -1,6 +1,6 @@
 """Relaying a browser's WebSocket to a server that listens on loopback only (the viser scene, the
-Foxglove live server), after the checks of this service: the Host allow-list (middleware) and the
-Origin (:func:`relay`). The loopback servers themselves check nothing of the kind."""
+Foxglove live server), after the checks of this service (the Host and Origin allow-lists of
+:class:`backend.api.guard.HostGuard`). The loopback servers themselves check nothing of the kind."""
 
 from __future__ import annotations
 
@@ -8,19 +8,14 @@ import asyncio
 
 from fastapi import WebSocket
 
-from backend.api.deps import origin_allowed
-
 MAX_MESSAGE = 50 * 1024 * 1024        # bytes of one message (viser's own server allows as much)
 
 
 async def relay(websocket: WebSocket, upstream_url: str, headers: dict[str, str] | None = None) -> None:
-    """Refuse a foreign Origin (HTTP 403), else connect to ``upstream_url`` with the browser's
-    subprotocols and ``headers`` and pump frames both ways until either side closes."""
+    """Connect to ``upstream_url`` with the browser's subprotocols and ``headers`` and pump
+    frames both ways until either side closes."""
     import websockets
 
-    if not origin_allowed(websocket.headers.get("origin"), websocket.headers.get("host"), websocket.app):
-        await websocket.close(code=1008)          # before accept: the handshake gets HTTP 403
-        return
     try:
         upstream = await websockets.connect(upstream_url,
                                             subprotocols=list(websocket.scope.get("subprotocols", ())) or None,

@@ -416,6 +416,10 @@ class ControlLoop:
         finally:
             self._post(lambda: self._latch_estop(reason))
 
+    def request_estop(self) -> None:
+        """:meth:`estop` with the default reason, to be explained after (:meth:`explain_estop`)."""
+        self.estop()
+
     def trip(self, code: str, message: str) -> None:
         """A protective stop for a reason outside the loop (its host lost the server, say): hold
         the motors where they are measured, latched until :meth:`reset`."""

@@ -29,7 +29,8 @@ POLL = 0.02   # s between looks at the snapshot while a job waits for the robot
 def _running_snapshot(ctx: JobContext):
     snap = ctx.runtime.loop.snapshot
     if snap is None or snap.state is not LoopState.RUNNING:
-        state = "not started" if snap is None else snap.state.value
+        state = ("not started" if snap is None else
+                 "stopped by an e-stop" if snap.state is LoopState.ESTOP else snap.state.value)
         why = "" if snap is None or not snap.trips else ": " + "; ".join(t.message for t in snap.trips)
         raise JobFailed(f"the control loop is {state}{why}")
     return snap

@@ -50,12 +50,11 @@ class LoopProcess:
 
     def __init__(self, spec: LoopSpec, params: RobotParams, config: LoopConfig, *, ring_slots: int = 16384,
                  follow_hz: float = 100.0, on_lost: Callable[[str], None] | None = None):
-        self.spec = spec
         self.params = params
         self.config = config
         self.period = 1.0 / config.rate_hz
         self.ring = SnapshotRing.create(ring_slots)
-        self.spec = _with(spec, ring=self.ring.name)
+        self.spec = replace(spec, ring=self.ring.name)
         self.follow_period = 1.0 / follow_hz
         self.on_lost = on_lost
         self._ctx = mp.get_context("spawn")
@@ -89,7 +88,7 @@ class LoopProcess:
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
         last = self.snapshot
-        spec = _with(self.spec, first_tick=1 if last is None else last.tick + 1)
+        spec = replace(self.spec, first_tick=1 if last is None else last.tick + 1)
         process = self._ctx.Process(target=child_main, args=(spec, child), name="csr-loop", daemon=True)
         process.start()
         child.close()
@@ -152,7 +151,7 @@ class LoopProcess:
             if latest is None or (latest[0], self.lost) == last_dispatched:
                 continue
             last_dispatched = (latest[0], self.lost)
-            snap = self.snapshot
+            snap = self._view(latest)
             with self._tick_cond:
                 self._tick_cond.notify_all()
             for fn in list(self._listeners):
@@ -180,12 +179,12 @@ class LoopProcess:
         head = self.ring.head
         cache = self._cache
         if cache is not None and cache[0] == head:
-            return cache[0], cache[1], cache[2], cache[3]
+            return cache
         latest = self.ring.latest()
         if latest is None:
             return None
         if cache is not None and latest[0] <= cache[0]:     # the newest was being written: never go back
-            return cache[0], cache[1], cache[2], cache[3]
+            return cache
         snap, wall, truth = snapshot_of(latest[1])
         with self._cache_lock:
             if self._cache is None or self._cache[0] < latest[0]:
@@ -197,8 +196,10 @@ class LoopProcess:
         """The newest snapshot (None before the first tick). While the loop process is lost, the
         last one it published, ``stopped``, with the reason as a trip (``loop.lost``)."""
         latest = self._latest()
-        if latest is None:
-            return None
+        return None if latest is None else self._view(latest)
+
+    def _view(self, latest: tuple[int, Snapshot, float, Truth | None]) -> Snapshot:
+        """The snapshot of a record as readers see it: itself, or while lost the stopped view."""
         lost = self.lost
         if lost is None or self.lost_at is None:
             return latest[1]
@@ -211,9 +212,14 @@ class LoopProcess:
 
     @property
     def wall_time(self) -> float | None:
-        """When the newest snapshot was published (s since the epoch)."""
-        latest = self._latest()
-        return None if latest is None else latest[2]
+        """When the snapshot last read (by :attr:`snapshot` or the follower) was published (s
+        since the epoch): the publication time of the snapshot the caller has just been given,
+        not of a newer record written meanwhile."""
+        cache = self._cache
+        if cache is None:
+            latest = self._latest()
+            return None if latest is None else latest[2]
+        return cache[2]
 
     def truth(self) -> Truth | None:
         """The simulator's true pose at the newest tick (None for hardware)."""
@@ -361,7 +367,4 @@ class LoopProcess:
         return {"alive": self.alive, "pid": self.pid, "lost": self.lost, "restarts": self.restarts,
                 "lost_at": self.lost_at, "noticed_after_s": self.noticed_after, "realtime": self.realtime}
 
-
-def _with(spec: LoopSpec, **changes) -> LoopSpec:
-    return replace(spec, **changes)
 

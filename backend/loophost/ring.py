@@ -45,6 +45,12 @@ PAYLOAD = np.dtype([
     ("extra_len", "<u4"), ("extra", "u1", EXTRA_BYTES),
 ])
 CONTROL_WORDS = ("server_heartbeat", "estop_requests", "loop_pid")
+#: Snapshot fields a record holds as they are: numbers, flags, and (read back frozen) arrays
+NUMBERS = ("tick", "time", "reference_time", "table_desired", "table_measured", "reference_id")
+FLAGS = ("reference_done", "tensioning")
+ARRAYS = ("desired_angles", "measured_angles", "desired_tensions", "measured_tensions", "theory_lengths",
+          "measured_distances", "motor_command", "motor_positions")
+COPIED = NUMBERS + FLAGS + ARRAYS
 
 
 @dataclass(frozen=True)
@@ -139,25 +145,11 @@ class SnapshotRing:
         t["tick"], t["wall_time"], t["compute"] = snap.tick, wall_time if started is None else started, compute
         self.ticks.write(t)
         r = self._record
-        r["tick"] = snap.tick
-        r["time"] = snap.time
+        for name in COPIED:
+            r[name] = getattr(snap, name)
         r["wall_time"] = wall_time
-        r["reference_time"] = snap.reference_time
-        r["table_desired"] = snap.table_desired
-        r["table_measured"] = snap.table_measured
-        r["reference_id"] = snap.reference_id
         r["state"] = STATES.index(snap.state)
         r["mode"] = MODES.index(snap.mode)
-        r["reference_done"] = snap.reference_done
-        r["tensioning"] = snap.tensioning
-        r["desired_angles"] = snap.desired_angles
-        r["measured_angles"] = snap.measured_angles
-        r["desired_tensions"] = snap.desired_tensions
-        r["measured_tensions"] = snap.measured_tensions
-        r["theory_lengths"] = snap.theory_lengths
-        r["measured_distances"] = snap.measured_distances
-        r["motor_command"] = snap.motor_command
-        r["motor_positions"] = snap.motor_positions
         st = snap.stats
         r["stats"] = (st.period, st.period_p50, st.period_p99, st.period_max, st.jitter_p99,
                       st.compute_p50, st.compute_p99, st.overruns, st.ticks, st.reference_delay)
@@ -216,16 +208,11 @@ def snapshot_of(payload: np.ndarray) -> tuple[Snapshot, float, Truth | None]:
     trips, faults, problems = json.loads(bytes(p["extra"][:int(p["extra_len"])]).decode())
     stats = LoopStats(**{name: (int(v) if name in ("overruns", "ticks") else float(v))
                          for name, v in zip(STAT_FIELDS, p["stats"].tolist())})
-    snap = Snapshot(
-        tick=int(p["tick"]), time=float(p["time"]), state=STATES[int(p["state"])], mode=MODES[int(p["mode"])],
-        desired_angles=frozen(p["desired_angles"]), measured_angles=frozen(p["measured_angles"]),
-        desired_tensions=frozen(p["desired_tensions"]), measured_tensions=frozen(p["measured_tensions"]),
-        theory_lengths=frozen(p["theory_lengths"]), measured_distances=frozen(p["measured_distances"]),
-        motor_command=frozen(p["motor_command"]), motor_positions=frozen(p["motor_positions"]),
-        table_desired=float(p["table_desired"]), table_measured=float(p["table_measured"]),
-        reference_done=bool(p["reference_done"]), reference_id=int(p["reference_id"]),
-        trips=tuple(RingTrip(*t) for t in trips), faults=tuple(RingTrip(*t) for t in faults), stats=stats,
-        tension_problems=tuple(problems), reference_time=float(p["reference_time"]),
-        tensioning=bool(p["tensioning"]))
+    fields = {name: p[name].item() for name in NUMBERS}                # int or float, as stored
+    fields.update({name: bool(p[name]) for name in FLAGS})
+    fields.update({name: frozen(p[name]) for name in ARRAYS})
+    snap = Snapshot(state=STATES[int(p["state"])], mode=MODES[int(p["mode"])], stats=stats,
+                    trips=tuple(RingTrip(*t) for t in trips), faults=tuple(RingTrip(*t) for t in faults),
+                    tension_problems=tuple(problems), **fields)
     truth = Truth(frozen(p["truth_angles"]), float(p["truth_table"])) if p["has_truth"] else None
     return snap, float(p["wall_time"]), truth

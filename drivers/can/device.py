@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -84,19 +82,7 @@ def run_emulator(spec: EmulatorSpec, conn) -> None:
     report = realtime.RealtimeReport()
     realtime.die_with_parent(report)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if spec.cpus:
-        try:
-            os.sched_setaffinity(0, spec.cpus)
-        except OSError as exc:
-            print(f"csr can emulator: any CPU ({exc})", file=sys.stderr, flush=True)
-    if spec.priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(spec.priority))
-        except (PermissionError, OSError) as exc:
-            print(f"csr can emulator: normal priority ({exc})", file=sys.stderr, flush=True)
-        locked = realtime.apply(None, lock_memory=True)     # no page faults after a cache drop
-        if locked.refused:
-            print("csr can emulator: " + "; ".join(locked.refused), file=sys.stderr, flush=True)
+    realtime.apply_or_say("csr can emulator", spec.priority, spec.cpus)
     config = CanConfig.model_validate(spec.config)
     parent = spec.parent_pid or os.getppid()
     stop = threading.Event()
@@ -185,7 +171,6 @@ class CanEmulatorProcess:
         self._process = None
         self._conn = None
         self._lock = threading.Lock()
-        self.token = secrets.token_hex(4)
 
     def start(self, timeout: float = 120.0) -> "CanEmulatorProcess":
         parent, child = self._ctx.Pipe()

@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import sys
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -39,6 +38,7 @@ import numpy as np
 
 from drivers import base
 from drivers.base import DriverState, DriverStateError, Fault, MotorCommand, SensorFrame, validate_command
+from drivers import realtime
 from drivers.shm import SharedRecords
 
 CONTROLLER_LOST = "CONTROLLER_LOST"          # the controller fell silent or its connection closed
@@ -55,6 +55,9 @@ FRAME = np.dtype([
     ("truth_stretch", "<f8", 18), ("truth_motor_positions", "<f8", 18), ("truth_table_position", "<f8"),
     ("faults_len", "<u4"), ("faults", "u1", FAULT_BYTES),
 ])
+SENSOR_FIELDS = tuple(f"{group}{suffix}" for group in ("joint_angles", "cable_forces", "motor_positions",
+                                                       "table_position") for suffix in ("", "_valid", "_age"))
+TRUTH_FIELDS = ("angles", "joint_rates", "tensions", "stretch", "motor_positions", "table_position")
 FRAME_WORDS = ("device_pid", "overruns")
 COMMAND = np.dtype([("motor_displacements", "<f8", 18), ("table_target", "<f8")])
 COMMAND_WORDS = ("controller_heartbeat", "controller_pid")
@@ -121,7 +124,6 @@ class _Device:
         self._record = np.zeros((), FRAME)
         self._faults_key = None
         self._command_seen = self.command.head
-        self._connected = threading.Event()       # a controller holds the connection
         self._connection_lost = False
         self.stop_reason: str | None = None
         self.overruns = 0
@@ -199,18 +201,12 @@ class _Device:
         if state in (DriverState.INACTIVE, DriverState.ACTIVE):
             f = self.sim.read()
             r["time"] = f.time
-            for name in ("joint_angles", "joint_angles_valid", "joint_angles_age", "cable_forces",
-                         "cable_forces_valid", "cable_forces_age", "motor_positions", "motor_positions_valid",
-                         "motor_positions_age", "table_position", "table_position_valid", "table_position_age"):
+            for name in SENSOR_FIELDS:
                 r[name] = getattr(f, name)
             r["drives_on"], r["faulted"] = f.drives_on, f.faulted
         t = self.sim.truth()
-        r["truth_angles"] = t.angles
-        r["truth_joint_rates"] = t.joint_rates
-        r["truth_tensions"] = t.tensions
-        r["truth_stretch"] = t.stretch
-        r["truth_motor_positions"] = t.motor_positions
-        r["truth_table_position"] = t.table_position
+        for name in TRUTH_FIELDS:
+            r["truth_" + name] = getattr(t, name)
         r["wall_time"] = time.time()
         faults = self.sim.faults()
         key = tuple(faults)
@@ -284,17 +280,7 @@ def run_device(spec: DeviceSpec) -> None:
     ``SIGTERM``, then brake, report and exit."""
     import signal
 
-    if spec.cpus:
-        try:
-            os.sched_setaffinity(0, spec.cpus)
-        except OSError as exc:
-            print(f"csr sim device: any CPU ({exc})", file=sys.stderr, flush=True)
-    if spec.priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(spec.priority))
-        except (PermissionError, OSError) as exc:
-            print(f"csr sim device: normal priority ({exc})", file=sys.stderr, flush=True)
-        _lock_memory("csr sim device")
+    realtime.apply_or_say("csr sim device", spec.priority, spec.cpus)
     device = _Device(spec)
     import traceback
 
@@ -325,16 +311,6 @@ def run_device(spec: DeviceSpec) -> None:
                 pass
         device.frame.close()
         device.command.close()
-
-
-def _lock_memory(who: str) -> None:
-    """Keep the process's pages in memory once touched: a cache drop (which some virtual machines
-    run now and then) would otherwise cost the real-time loop page faults of tens of milliseconds."""
-    from drivers import realtime
-
-    report = realtime.apply(None, lock_memory=True)
-    if report.refused:
-        print(f"{who}: " + "; ".join(report.refused), file=sys.stderr, flush=True)
 
 
 class SimDeviceProcess:

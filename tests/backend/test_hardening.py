@@ -56,6 +56,17 @@ def _start_a_move(c: httpx.Client, op: dict) -> None:
     raise AssertionError(f"the move did not start: {snapshot(c)}")
 
 
+def _come_to_rest(c: httpx.Client, op: dict) -> None:
+    """Hold whatever move an earlier test left under way and wait until the reference stands."""
+    wait_running(c, op)
+    assert c.post("/api/commands/hold", headers=op).status_code == 200
+    deadline = time.monotonic() + 10.0
+    while not snapshot(c)["reference_done"]:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the reference did not come to rest: {snapshot(c)}")
+        time.sleep(0.05)
+
+
 ESTOP_BODIES = {
     "no body": (None, {}),
     "a reason over 200 characters": (json.dumps({"reason": "x" * 201}), {"content-type": "application/json"}),
@@ -242,7 +253,7 @@ def test_a_foreign_host_name_is_refused_on_rest_and_websockets(srv):
 ], ids=["numeric string", "string table", "boolean"])
 def test_command_bodies_are_strictly_typed(srv, op, body):
     with srv.client() as c:
-        wait_running(c, op)
+        _come_to_rest(c, op)
         before = snapshot(c)["desired_angles"]
         r = c.post("/api/commands/joint-target", headers=op, json=body)
         assert r.status_code == 422, r.text

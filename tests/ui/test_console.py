@@ -181,7 +181,9 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     from PIL import Image
 
     page = console
-    assert page.locator("#loop-state").inner_text().lower() == "running"
+    ensure_running_at_home(console_server)             # (the scene's start loads both cores: a trip is reset)
+    wait_for(lambda: page.locator("#loop-state").inner_text().lower() == "running", 10,
+             "the header to show the loop running")
     assert page.locator("#tension-bars .tbar[data-cable]").count() == 18
     iframe_src = page.get_attribute("#scene", "src")
     assert f"localhost:{console_server.port}/scene/s/" in iframe_src, iframe_src   # this console's scene session

@@ -139,8 +139,20 @@ def test_the_streamed_reference_is_smooth(runtime):
     grid = np.arange(t[0], t[-1], 0.01)
     r = np.diff(np.stack([np.interp(grid, t, a[:, k]) for k in range(12)], axis=1), axis=0) / 0.01
     assert np.abs(r).max() < rt.loop.config.max_joint_rate * 1.1, "a joint went faster than the limit"
-    sweep = (grid[1:] > grid[0] + 0.3) & (grid[1:] < grid[0] + 1.9)
-    assert (np.abs(r[sweep]).max(axis=1) > 1e-3).mean() > 0.9, "the reference stopped and started instead of following"
+    # where a new target takes over a moving reference, the motion goes on at about its speed
+    # (a trajectory restarted from rest at each new target would crawl off from zero)
+    ids = np.array([int(r["reference_id"]) for r in records])[keep]
+    speed = lambda t0, t1: np.abs(np.stack([np.interp(t1, t, a[:, k]) - np.interp(t0, t, a[:, k])
+                                            for k in range(12)])).max() / (t1 - t0)   # rad/s
+    # (while the target sweeps: once it stands, the reference rightly slows down to it)
+    ratios = {}
+    for h in t[1:][np.diff(ids) != 0]:
+        if t[0] + 0.3 < h < t[0] + 1.9 and speed(h - 0.01, h) > 1e-3:
+            ratios[round(h - t[0], 3)] = speed(h, h + 0.01) / speed(h - 0.01, h)
+    assert len(ratios) >= 10, f"only {len(ratios)} handovers of a moving reference: the targets did not stream"
+    slowest = min(ratios, key=ratios.get)
+    assert ratios[slowest] > 0.5, (f"the reference slowed to {ratios[slowest]:.2f} of its speed at a new target "
+                                   f"{slowest:.3f} s into the sweep: {ratios}")
     # where one trajectory takes over from the next, the position may be off by the rate times a
     # step or two of the simulated clock (1-5 ms, more under load): never a real step
     dt = np.diff(t)

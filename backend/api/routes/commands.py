@@ -16,9 +16,8 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
-from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Operator, RuntimeDep, get_runtime, require_robot_free, require_running
-from backend.api.guard import brief_errors, parse_json_strict
+from backend.api.guard import StrictJsonRoute, brief_errors, parse_json_strict
 from backend.auth import bearer_token, token_matches
 from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, GainsResponse, JointTargetRequest,
                                  ModeRequest, TipTargetRequest)
@@ -93,12 +92,13 @@ async def estop(request: Request) -> CommandResponse:
     if not token_matches(runtime.token, bearer_token(request.headers.get("authorization"))):
         raise HTTPException(401, "the e-stop needs the operator token: send 'Authorization: Bearer <token>' "
                                  "(or press the hardware e-stop)", headers={"WWW-Authenticate": "Bearer"})
-    runtime.estop_drives(DEFAULT_ESTOP_REASON)         # first, on the event loop: nothing queues it
+    runtime.estop_drives()                             # first, on the event loop: nothing queues it
     reason, problem = await _estop_reason(request)
-    await run_in_threadpool(runtime.estop_followup, reason or DEFAULT_ESTOP_REASON)
-    if reason is not None and reason != DEFAULT_ESTOP_REASON:
-        runtime.explain_estop(reason)
-    message = "e-stop latched" + (f"; the request body was ignored: {problem}" if problem else "")
+    latched = await run_in_threadpool(runtime.estop_followup, reason or DEFAULT_ESTOP_REASON, ESTOP_CONFIRM_WAIT)
+    message = ("e-stop latched" if latched else
+               f"e-stop sent; the control loop has not shown it latched within {ESTOP_CONFIRM_WAIT:g} s "
+               "(check /api/state and the hardware e-stop)")
+    message += f"; the request body was ignored: {problem}" if problem else ""
     snap = runtime.loop.snapshot if runtime.loop is not None else None
     return CommandResponse(accepted=True, message=message, tick=None if snap is None else snap.tick)
 
@@ -106,6 +106,7 @@ async def estop(request: Request) -> CommandResponse:
 DEFAULT_ESTOP_REASON = "e-stop pressed"
 ESTOP_BODY_LIMIT = 4096          # bytes of an e-stop body read (after the stop); the rest is discarded
 ESTOP_BODY_WAIT = 0.5            # s to wait for a body that trickles in
+ESTOP_CONFIRM_WAIT = 1.0         # s to wait for the loop's published state to show the latch
 
 
 async def _estop_reason(request: Request) -> tuple[str | None, str | None]:

@@ -104,7 +104,8 @@ async def session_socket(websocket: WebSocket, session: str):
 
 
 async def _proxy(websocket: WebSocket, session_id: str | None) -> None:
-    """Check the Origin and the session, then relay frames between the browser and viser."""
+    """Check the session (the Origin was checked by the middleware), then relay frames between
+    the browser and viser."""
     runtime = getattr(websocket.app.state, "runtime", None)
     if runtime is None or runtime.scene is None:
         await websocket.close(code=1013)

@@ -10,7 +10,7 @@ import numpy as np
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 
 from backend.api.guard import StrictJsonRoute
-from backend.api.deps import RuntimeDep, origin_allowed
+from backend.api.deps import RuntimeDep
 from backend.api.wsproxy import relay
 from backend.api.schemas import LeaseInfo, LoopTiming, RobotInfo, StateResponse
 from backend.telemetry import snapshot_message
@@ -99,9 +99,6 @@ async def telemetry(websocket: WebSocket, rate: float | None = None):
     runtime = getattr(websocket.app.state, "runtime", None)
     if runtime is None or not runtime.telemetry.attached:
         await websocket.close(code=1013)
-        return
-    if not origin_allowed(websocket.headers.get("origin"), websocket.headers.get("host"), websocket.app):
-        await websocket.close(code=1008)          # before accept: the handshake gets HTTP 403
         return
     if rate is not None and not (0.0 < rate <= 1000.0):
         await websocket.close(code=1008)
