@@ -315,7 +315,7 @@ class Runtime:
             self.recorder.event("lease", text)
 
     def _job_started(self, ctx: JobContext) -> None:
-        if self.scene is not None and hasattr(self.scene, "job_started"):
+        if self.scene is not None:
             self.scene.job_started(ctx.job)          # the 3D scene traces an executed path
         lane = self.jobs.lane_of(ctx.job.kind, ctx.job.params)
         if lane == "robot" and self.recorder is not None:
@@ -323,7 +323,7 @@ class Runtime:
             self.store.update(ctx.job.id, recording=ctx.recording)
 
     def _job_ended(self, ctx: JobContext, state: JobState, message: str) -> None:
-        if self.scene is not None and hasattr(self.scene, "job_ended"):
+        if self.scene is not None:
             self.scene.job_ended(ctx.job, state)     # the 3D scene draws a planned path
         if ctx.recording and self.recorder is not None:
             self.recorder.end(ctx.job.id, f"job {ctx.job.id} {state.value}: {message}")

@@ -140,7 +140,7 @@ class Teleop:
         snap = loop.snapshot
         if snap.state is not LoopState.RUNNING:
             raise TeleopRefused(f"cannot teleoperate: the control loop is {snap.state.value}; reset it first")
-        if getattr(loop, "tensioning", False):
+        if loop.tensioning:
             raise TeleopRefused("cannot teleoperate yet: the cables are tensioning up")
         busy = self.runtime.jobs.robot_busy() if self.runtime.jobs is not None else None
         if busy is not None:
@@ -242,7 +242,7 @@ class Teleop:
                 pass
             except Exception:  # noqa: BLE001 - the loop is stopping: nothing to hold
                 pass
-        recorder = getattr(self.runtime, "recorder", None)
+        recorder = self.runtime.recorder
         if recorder is not None:
             try:
                 recorder.event("teleop", f"teleoperation ended: {reason}")
@@ -321,10 +321,8 @@ class Teleop:
         if busy is not None:
             return f"job {busy} started on the robot", False
         seg = session.segment
-        current_id = getattr(snap, "reference_id", None)
-        if current_id is not None and session.reference_id is not None:
-            issued = getattr(loop, "last_reference_id", current_id)       # applied or still queued
-            if issued > session.reference_id:
+        if session.reference_id is not None:
+            if loop.last_reference_id > session.reference_id:             # applied or still queued
                 return TAKEN_OVER, False
         elif seg is not None and snap.reference_time > seg.t0 + 4 * loop.period:
             expected, _, _ = seg.state(snap.reference_time)
@@ -351,7 +349,7 @@ class Teleop:
         if np.abs(goal - p0).max() < 1e-6 and np.abs(v0).max() < 1e-6:
             return
         duration = max(synchronised_duration(p0, goal, cfg.max_joint_rate, cfg.max_joint_accel), 0.12)
-        cable_limit = getattr(cfg, "max_cable_speed", None)
+        cable_limit = cfg.max_cable_speed
         dt = max(loop.period, 0.004)
         lim = self.runtime.params.joint_limit_array()
         for _ in range(10):
@@ -360,9 +358,9 @@ class Teleop:
             ratio = max(peak_v / cfg.max_joint_rate, math.sqrt(peak_a / cfg.max_joint_accel))
             times, angles = new.sample(dt)
             angles = np.clip(angles, lim[..., 0], lim[..., 1])
-            if cable_limit is not None:            # the loop refuses cables faster than this
-                speeds = np.abs(np.diff(cable_lengths(angles, self.runtime.params), axis=0)) / np.diff(times)[:, None]
-                ratio = max(ratio, float(speeds.max()) / (0.9 * cable_limit))
+            # the loop refuses cables faster than this
+            speeds = np.abs(np.diff(cable_lengths(angles, self.runtime.params), axis=0)) / np.diff(times)[:, None]
+            ratio = max(ratio, float(speeds.max()) / (0.9 * cable_limit))
             if ratio <= 1.0:
                 break
             duration *= 1.05 * ratio

@@ -1,4 +1,4 @@
-"""Fixtures of the backend tests: one shared ``csr serve`` (see serverproc.py)."""
+"""Fixtures of the backend tests: a shared ``csr serve`` per module (see serverproc.py)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,11 @@ import pytest
 from serverproc import ServerProcess
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    """One server for the tests that share it; each test leaves the robot running (reset if it stops it)."""
+    """One server for a module's tests; each test leaves the robot running (reset if it stops it).
+    Per module, not per session: a server left running would load the machine's two cores (its loop
+    and simulated robot take most of one) under every later test, the browser tests among them."""
     srv = ServerProcess(tmp_path_factory.mktemp("csr") / "var")
     yield srv
     code = srv.stop()

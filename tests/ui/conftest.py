@@ -11,6 +11,7 @@ Screenshots go to ``artifacts/ui/`` (gitignored): look at them.
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import time
@@ -39,10 +40,28 @@ def artifacts() -> Path:
     return ARTIFACTS
 
 
+def _other_servers() -> list[str]:
+    """The ``csr serve`` processes this test session started and has not stopped (pid and args)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if not proc.name.isdigit() or int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1]) != os.getpid():
+                continue
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if b"serve" in args and any(b"backend.cli" in a for a in args):
+            found.append(f"{proc.name}: {b' '.join(args).decode(errors='replace')[:200]}")
+    return found
+
+
 @pytest.fixture(scope="module")
 def console_server(tmp_path_factory):
     """``csr serve`` with the 3D scene for one module (it is stopped before the rest of the suite
-    runs); its ``viser_port`` is the loopback port viser took (browsers use /scene/ on ``url``)."""
+    runs); its ``viser_port`` is the loopback port viser took (browsers use /scene/ on ``url``).
+    No other server of the session may still run: its loop would take a core from the browser."""
+    others = _other_servers()
+    assert not others, f"servers of earlier tests still run under the browser tests: {others}"
     srv = ServerProcess(tmp_path_factory.mktemp("ui") / "var", "--viser-port", str(free_port()), env=SERVER_ENV)
     import httpx
 
