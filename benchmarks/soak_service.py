@@ -72,9 +72,11 @@ class Cycle:
         s = self.server
         robot = s.get("/api/robot")
         reach = sum(robot["link_lengths"])
+        home_table = s.get("/api/state")["snapshot"]["table_desired"]
         while not self._stop.is_set():
+            # straight, and the table back where it started: each tip path feeds it forward
             self._step("joint move", lambda: self._job("/api/jobs/move-to", {"angles": np.zeros((6, 2)).tolist(),
-                                                                             "settle_s": 0.3}))
+                                                                             "table": home_table, "settle_s": 0.3}))
             tip = reach + s.get("/api/state")["snapshot"]["table_desired"]
             path = {"action": "execute", "waypoints": [[tip + 0.01, 0.0, 0.0], [tip + 0.03, 0.01, 0.0]]}
             self._step("tip path", lambda: self._job("/api/jobs/tip-path", path))
@@ -86,7 +88,7 @@ class Cycle:
         if r.status_code != 202:
             return f"{r.status_code} {r.text[:300]}"
         job = _wait_job(self.server, r.json()["id"])
-        return None if job["state"] == "succeeded" else f"{job['state']}: {job.get('message') or job.get('error')}"
+        return None if job["state"] == "succeeded" else f"{job['state']}: {job.get('error') or job.get('message')}"
 
     def _teleop(self) -> str | None:
         s = self.server
