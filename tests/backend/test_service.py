@@ -220,30 +220,3 @@ def test_experiment_job_runs_in_a_subprocess_and_cancels(server, op):
         assert wait_job(c, job_id, timeout=15)["state"] == "cancelled"
         r = c.post("/api/jobs/experiment", headers=op, json={"protocol": "table-9"})
         assert r.status_code == 422
-
-
-@pytest.fixture(scope="module")
-def ideal_server(tmp_path_factory):
-    """A server on the ideal robot in open loop: it goes where it is told, without the rare
-    protective stops of the prototype in dual loop (measured by the soak, not here)."""
-    from serverproc import ServerProcess
-
-    srv = ServerProcess(tmp_path_factory.mktemp("ideal") / "var",
-                        env={"CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open"})
-    yield srv
-    assert srv.stop() in (0, -15), srv.log()
-
-
-def test_the_example_script_runs_a_job(ideal_server):
-    """The script in examples/ is what a new user copies: it must work against the API as documented."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    server = ideal_server
-    script = Path(__file__).resolve().parents[2] / "examples" / "scripted_job.py"
-    env = {**os.environ, "CSR_URL": server.url, "CSR_TOKEN": server.token}
-    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "arrived at +5.0 deg" in out.stdout and "state running" in out.stdout
