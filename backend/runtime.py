@@ -41,6 +41,7 @@ from model.params import RobotParams
 from model.warmup import compile_kernels
 
 log = logging.getLogger("csr")
+ESTOP_CONFIRM_WAIT = 1.0         # s to wait for the loop's published state to show an e-stop latched
 
 
 def make_driver(settings: Settings):
@@ -279,7 +280,7 @@ class Runtime:
         process takes it at its next tick from the ring's e-stop counter."""
         self.loop.request_estop()
 
-    def estop_followup(self, reason: str, confirm_within: float = 0.5) -> bool:
+    def estop_followup(self, reason: str, confirm_within: float = ESTOP_CONFIRM_WAIT) -> bool:
         """After the stop: the reason recorded with it, teleoperation ends, robot jobs fail or are
         cancelled, the recording notes it. True once the loop's published state shows the latch
         (within ``confirm_within`` s), so that an answer "latched" is what a reader then sees."""
@@ -294,13 +295,13 @@ class Runtime:
         if self.recorder is not None:
             self.recorder.event("estop", reason)
         deadline = time.monotonic() + confirm_within
-        while True:
-            snap = self.loop.snapshot
-            latched = snap is not None and snap.state is LoopState.ESTOP
-            if latched or time.monotonic() > deadline:
-                break
-            time.sleep(0.002)
-        return latched
+        snap = self.loop.snapshot
+        while snap is None or snap.state is not LoopState.ESTOP:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            snap = self.loop.wait_for_tick(-1 if snap is None else snap.tick, timeout=left)
+        return True
 
     def _lease_changed(self, kind: str, lease, previous) -> None:
         """Every change of the control lease's holder is logged, and noted in the recording."""

@@ -4,9 +4,10 @@ It watches each cable's measured tension against [T_min, T_max] (slack and overl
 measured joint angles against the joint limits, the age of every sensor reading, the loop's
 overruns and the driver's faults. A trip asks the loop for a protective stop (hold the
 current pose, motors held where they are); an e-stop is latched until an explicit reset.
-Brief excursions are tolerated only for as many consecutive ticks as ``debounce_ticks``
-says, so one noisy sample does not stop the robot but a real fault does within a few
-periods.
+Brief excursions (of a tension, a joint angle, a sensor's age) are tolerated only for as many
+consecutive ticks as ``debounce_ticks`` says, so one noisy sample or one late frame does not stop
+the robot but a real fault does within a few periods. A reading its sensor marks invalid trips at
+once.
 """
 
 from __future__ import annotations
@@ -29,10 +30,12 @@ class SupervisorLimits(BaseModel):
                              "simulated robot, where a slack cable harms nothing)")
     max_tension: float | None = Field(None, gt=0.0, description="N; defaults to the robot's T_max")
     joint_limit_margin: float = Field(0.02, ge=0.0, description="rad beyond the joint limits that trips")
-    max_sensor_age: float = Field(0.02, gt=0.0, description="s; an older or invalid reading trips "
-                                  "(never less than 3 loop periods)")
+    max_sensor_age: float = Field(0.02, gt=0.0, description="s; a reading older than this on "
+                                  "debounce_ticks ticks in a row trips, an invalid one at once (never "
+                                  "less than 3 loop periods)")
     max_consecutive_overruns: int = Field(10, ge=1, description="loop periods in a row that ran late")
-    debounce_ticks: int = Field(3, ge=1, description="consecutive ticks a tension/limit excursion may last")
+    debounce_ticks: int = Field(3, ge=1, description="consecutive ticks a tension, "
+                                "joint-limit or sensor-age excursion may last")
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,12 @@ class Supervisor:
         for name, valid, age in groups:
             valid = np.asarray(valid)
             age = np.asarray(age, dtype=float)
-            if valid.all() and age.max() <= max_age:      # the common case: one look per group
+            old = age.max() > max_age
+            # an invalid reading trips at once (the sensor says so); an old one only when it is
+            # old on debounce_ticks ticks in a row: one old frame may only mean that the loop woke
+            # before the device after a stall of both, and the next frame is fresh
+            aged_out = self._debounced(f"age.{name}", bool(old))
+            if valid.all() and not aged_out:              # the common case: one look per group
                 continue
             stale = (~valid) | (age > max_age)
             k = int(np.flatnonzero(stale.ravel())[0])

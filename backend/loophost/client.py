@@ -334,12 +334,6 @@ class LoopProcess:
         """Drives off at the loop's next tick: a counter in shared memory, no message, no lock."""
         self.ring.request_estop()
 
-    def estop(self, reason: str = "e-stop pressed") -> None:
-        """Drives off at the loop's next tick (the ring's e-stop counter), then the reason."""
-        self.ring.request_estop()
-        if self.lost is None:
-            self._call("explain_estop", reason, timeout=2.0)
-
     def explain_estop(self, reason: str) -> None:
         self._call("explain_estop", reason)
 

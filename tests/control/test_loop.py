@@ -267,3 +267,29 @@ def test_a_continuation_is_refused_once_another_command_issued_a_reference(robot
         loop.run_trajectory(times, angles, table, supersedes=again)
     loop.run_for(0.1)
     assert loop.snapshot.reference_id == move == loop.last_reference_id  # the move is what runs
+
+
+def test_an_old_frame_trips_only_when_it_stays_old():
+    """One old frame (the loop woke before the device after a stall of both) does not stop the
+    robot; a frame that stays old for debounce_ticks ticks does, and names the channel."""
+    from types import SimpleNamespace
+
+    from backend.control.supervisor import Supervisor, SupervisorLimits
+    from model.params import RobotParams
+
+    sup = Supervisor(RobotParams(), SupervisorLimits(slack_trip=False), period=0.002)
+
+    def frame(age):
+        return SimpleNamespace(joint_angles=np.zeros((6, 2)), joint_angles_valid=np.ones((6, 2), bool),
+                               joint_angles_age=np.full((6, 2), age), cable_forces=np.full(18, 10.0),
+                               cable_forces_valid=np.ones(18, bool), cable_forces_age=np.full(18, 0.001),
+                               motor_positions=np.zeros(18), motor_positions_valid=np.ones(18, bool),
+                               motor_positions_age=np.full(18, 0.001))
+
+    assert sup.check(frame(0.025), 0.0, 0, []) == []                  # one late frame
+    assert sup.check(frame(0.002), 0.002, 0, []) == []                # then fresh again
+    assert sup.check(frame(0.025), 0.004, 0, []) == []
+    assert sup.check(frame(0.027), 0.006, 0, []) == []
+    trips = sup.check(frame(0.029), 0.008, 0, [])                     # the third old one in a row
+    assert [t.code for t in trips] == ["sensor.angle.stale"]
+    assert "alpha_1 is 29.0 ms old (limit 20 ms)" in trips[0].message

@@ -189,7 +189,10 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     assert f"localhost:{console_server.port}/scene/s/" in iframe_src, iframe_src   # this console's scene session
     canvas = page.frame_locator("#scene").locator("canvas").first
     time.sleep(2.0)                                    # a few frames at SwiftShader's ~10 fps
-    image = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(int)
+    # (the scene's frame renders WebGL in software at a low priority: on two loaded cores it can
+    # answer nothing for tens of seconds, hence the long timeout)
+    assert page.get_attribute("#scene", "src") == iframe_src, "the 3D view was reloaded"
+    image = np.asarray(Image.open(io.BytesIO(canvas.screenshot(timeout=90_000))).convert("RGB")).astype(int)
     Image.fromarray(image.astype(np.uint8)).save(artifacts / "scene-canvas.png")
     shot(page, artifacts, "console-1280x800")
     assert image.std() > 8.0, "the 3D canvas is blank"
@@ -358,7 +361,10 @@ def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, 
         page.keyboard.down("ArrowUp")                     # arm is at full reach: only inward is open)
         statuses = []
         try:
-            for _ in range(12):
+            # held for 1.2 s of an active session (its start may take seconds while the browser
+            # renders the scene in software on this machine's two cores)
+            deadline = time.monotonic() + 8.0
+            while time.monotonic() < deadline and sum(st["active"] for st in statuses) < 12:
                 time.sleep(0.1)
                 statuses.append(httpx.get(console_server.url + "/api/console/teleop", timeout=5).json())
         finally:

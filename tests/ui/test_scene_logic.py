@@ -144,12 +144,15 @@ def test_the_streamed_reference_is_smooth(runtime):
     ids = np.array([int(r["reference_id"]) for r in records])[keep]
     speed = lambda t0, t1: np.abs(np.stack([np.interp(t1, t, a[:, k]) - np.interp(t0, t, a[:, k])
                                             for k in range(12)])).max() / (t1 - t0)   # rad/s
-    # (while the target sweeps: once it stands, the reference rightly slows down to it)
+    # (while the target sweeps: once it stands, the reference rightly slows down to it; and so it
+    # does when a new target comes late, this test's 50 ms sleep stretched by the machine's load:
+    # only the handovers that came on time, within 80 ms of the one before, are judged)
     ratios = {}
-    for h in t[1:][np.diff(ids) != 0]:
-        if t[0] + 0.3 < h < t[0] + 1.9 and speed(h - 0.01, h) > 1e-3:
+    handovers = t[1:][np.diff(ids) != 0]
+    for before, h in zip(handovers[:-1], handovers[1:]):
+        if t[0] + 0.3 < h < t[0] + 1.9 and h - before < 0.08 and speed(h - 0.01, h) > 1e-3:
             ratios[round(h - t[0], 3)] = speed(h, h + 0.01) / speed(h - 0.01, h)
-    assert len(ratios) >= 10, f"only {len(ratios)} handovers of a moving reference: the targets did not stream"
+    assert len(ratios) >= 10, f"only {len(ratios)} handovers of a moving reference on time: the targets did not stream"
     slowest = min(ratios, key=ratios.get)
     assert ratios[slowest] > 0.5, (f"the reference slowed to {ratios[slowest]:.2f} of its speed at a new target "
                                    f"{slowest:.3f} s into the sweep: {ratios}")

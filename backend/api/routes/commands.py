@@ -22,6 +22,7 @@ from backend.auth import bearer_token, token_matches
 from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, GainsResponse, JointTargetRequest,
                                  ModeRequest, TipTargetRequest)
 from backend.control.loop import LoopCommandError
+from backend.runtime import ESTOP_CONFIRM_WAIT
 from model.control import GAIN_PRESETS, ControlGains, gain_bounds_json, gain_warnings
 from model.tip_ik import solve_tip_ik
 
@@ -94,7 +95,7 @@ async def estop(request: Request) -> CommandResponse:
                                  "(or press the hardware e-stop)", headers={"WWW-Authenticate": "Bearer"})
     runtime.estop_drives()                             # first, on the event loop: nothing queues it
     reason, problem = await _estop_reason(request)
-    latched = await run_in_threadpool(runtime.estop_followup, reason or DEFAULT_ESTOP_REASON, ESTOP_CONFIRM_WAIT)
+    latched = await run_in_threadpool(runtime.estop_followup, reason or DEFAULT_ESTOP_REASON)
     message = ("e-stop latched" if latched else
                f"e-stop sent; the control loop has not shown it latched within {ESTOP_CONFIRM_WAIT:g} s "
                "(check /api/state and the hardware e-stop)")
@@ -106,7 +107,6 @@ async def estop(request: Request) -> CommandResponse:
 DEFAULT_ESTOP_REASON = "e-stop pressed"
 ESTOP_BODY_LIMIT = 4096          # bytes of an e-stop body read (after the stop); the rest is discarded
 ESTOP_BODY_WAIT = 0.5            # s to wait for a body that trickles in
-ESTOP_CONFIRM_WAIT = 1.0         # s to wait for the loop's published state to show the latch
 
 
 async def _estop_reason(request: Request) -> tuple[str | None, str | None]:
