@@ -31,6 +31,7 @@ class RealtimeReport:
     memory_locked: bool = False
     gc: str = "automatic"
     parent_death_signal: bool = False
+    kernel: str = ""                 # the kernel's preemption model, and what it means here
     refused: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -81,6 +82,53 @@ def apply(priority: int | None, policy: str = "fifo", cpus: list[int] | None = N
         except OSError as exc:
             report.refused.append(f"locking memory refused ({exc.strerror or exc}: raise RLIMIT_MEMLOCK)")
     return report
+
+
+def _read_text(path: str) -> str | None:
+    """A small system file's text (gzip-decompressed for ``.gz``), or None if it cannot be read."""
+    try:
+        if path.endswith(".gz"):
+            import gzip
+            with gzip.open(path, "rt") as f:
+                return f.read()
+        with open(path) as f:
+            return f.read().strip()
+    except (OSError, EOFError):
+        return None
+
+
+def kernel_preemption(read=_read_text) -> tuple[str, str]:
+    """(model, sentence): the running kernel's preemption model ('rt', 'full', 'lazy', 'voluntary',
+    'none' or 'unknown') and what it means for a real-time thread. Read from /sys/kernel/realtime
+    (PREEMPT_RT), the dynamic model in debugfs (shown as ``none voluntary (full) lazy``) where it
+    can be read, else the ``preempt=`` boot option or the build's default (/proc/config.gz).
+    ``read(path)`` gives a file's text or None (the tests give other machines')."""
+    model = "unknown"
+    dynamic = read("/sys/kernel/debug/sched/preempt") or ""
+    chosen = [w.strip("()") for w in dynamic.split() if w.startswith("(")]
+    boot = [w.split("=", 1)[1] for w in (read("/proc/cmdline") or "").split() if w.startswith("preempt=")]
+    config = read("/proc/config.gz") or ""
+    if read("/sys/kernel/realtime") == "1":
+        model = "rt"
+    elif chosen:
+        model = chosen[0]
+    elif boot:
+        model = boot[-1]
+    else:
+        for name in ("rt", "lazy", "none", "voluntary"):
+            if f"CONFIG_PREEMPT_{name.upper()}=y" in config:
+                model = name
+                break
+        else:
+            if "CONFIG_PREEMPT=y" in config:
+                model = "full"
+    if model in ("rt", "full", "lazy"):
+        return model, f"kernel preemption {model}: kernel code yields to a real-time thread"
+    if model in ("none", "voluntary"):
+        return model, (f"kernel preemption {model}: a real-time thread may wait for kernel code (process start "
+                       f"and exit, memory reclaim) for milliseconds; a PREEMPT_RT kernel, or booting with "
+                       f"preempt=full, removes most of that")
+    return model, "kernel preemption model unknown"
 
 
 def apply_or_say(who: str, priority: int, cpus=()) -> RealtimeReport:

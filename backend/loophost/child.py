@@ -130,6 +130,7 @@ class LoopHost:
         got = realtime.apply(self.spec.priority, cpus=list(self.spec.cpus) or None, lock_memory=False)
         self.report.policy, self.report.priority, self.report.cpus = got.policy, got.priority, got.cpus
         self.report.refused += got.refused
+        self.report.kernel = realtime.kernel_preemption()[1]
         if got.refused:
             print("csr loop: " + "; ".join(got.refused), file=sys.stderr, flush=True)
 

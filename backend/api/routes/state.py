@@ -70,7 +70,8 @@ def get_timing(runtime: RuntimeDep,
 @router.get("/api/health", summary="liveness")
 def health(runtime: RuntimeDep) -> dict:
     """The service answers; the loop's state; whether the loop process lives (and why not), with
-    its real-time settings (and what the OS refused); the recorder's lost records; the ports."""
+    its real-time settings (what the OS refused, the kernel's preemption model); the recorder's
+    lost records; the ports; the warnings of the service's start."""
     snap = runtime.loop.snapshot
     status = getattr(runtime.loop, "status", None)
     recorder = runtime.recorder
@@ -86,7 +87,8 @@ def health(runtime: RuntimeDep) -> dict:
             "tensioning": bool(getattr(runtime.loop, "tensioning", False)), "telemetry_clients": runtime.telemetry.client_count,
             "scene_path": None if runtime.scene is None else "/scene/",
             "viser_port": None if runtime.scene is None else runtime.scene.port,   # loopback, behind /scene/
-            "foxglove_port": None if runtime.foxglove is None else runtime.foxglove.port}
+            "foxglove_port": None if runtime.foxglove is None else runtime.foxglove.port,
+            "warnings": list(runtime.warnings)}     # what the service started without, in plain words
 
 
 @router.websocket("/api/telemetry")
