@@ -47,6 +47,15 @@ def snapshot_message(snap: Snapshot, wall_time: float | None = None) -> dict:
     return out
 
 
+def _frame_text(latest: tuple[Snapshot, float]) -> str:
+    """A telemetry frame: the snapshot's JSON with ``sent_time``, when the service encoded it (s
+    since the epoch): a client splits its latency into the service's part (``sent_time -
+    wall_time``) and the way to it."""
+    msg = snapshot_message(*latest)
+    msg["sent_time"] = time.time()
+    return json.dumps(msg, separators=(",", ":"))
+
+
 def jsonable(value):
     """Any result (numpy arrays, dataclasses of them) as JSON-safe Python values."""
     if hasattr(value, "__dataclass_fields__"):
@@ -121,7 +130,7 @@ class TelemetryHub:
         latest = self._latest
         if latest is None or not self._clients:
             return
-        text = json.dumps(snapshot_message(*latest), separators=(",", ":"))
+        text = _frame_text(latest)
         self.frames += 1
         frame = self.frames
         now = time.monotonic()
@@ -143,7 +152,7 @@ class TelemetryHub:
         client = _Client(min_interval=1.0 / rate)
         latest = self._latest
         if latest is not None:                    # the first frame at once
-            client.slot = (self.frames, json.dumps(snapshot_message(*latest), separators=(",", ":")))
+            client.slot = (self.frames, _frame_text(latest))
             client.event.set()
         self._clients.add(client)
         return client

@@ -165,7 +165,8 @@ class Load:
     """WebSocket telemetry clients and a REST client, in an asyncio loop of their own thread.
 
     ``Load(server, clients=20, rest_rate=30)``; :meth:`start`, then :meth:`reset` at the start of a
-    phase, :meth:`stop` at the end. ``latencies`` (s, tick publication to a client's receipt),
+    phase, :meth:`stop` at the end. ``latencies`` (s, tick publication to a client's receipt) and
+    ``service_latencies`` (its part up to the service encoding the frame, ``sent_time``),
     ``frames`` and ``requests`` count what happened since the last reset; ``errors`` what failed."""
 
     def __init__(self, server: Server, clients: int = 20, rest_rate: float = 30.0, moves: bool = True):
@@ -174,6 +175,7 @@ class Load:
         self.rest_rate = rest_rate
         self.moves = moves
         self.latencies: list[float] = []
+        self.service_latencies: list[float] = []   # s, tick publication to the service encoding its frame
         self.frames = 0
         self.requests = 0
         self.errors: list[str] = []
@@ -189,6 +191,7 @@ class Load:
 
     def reset(self) -> None:
         self.latencies = []
+        self.service_latencies = []
         self.frames = 0
         self.requests = 0
 
@@ -216,8 +219,9 @@ class Load:
                 except asyncio.TimeoutError:
                     continue
                 received = time.time()
-                start = text.find('"wall_time":') + 12
-                self.latencies.append(received - float(text[start:text.find(",", start)]))
+                published, sent = (_number_after(text, key) for key in ('"wall_time":', '"sent_time":'))
+                self.latencies.append(received - published)
+                self.service_latencies.append(sent - published)
                 self.frames += 1
 
     async def _rest(self) -> None:
@@ -260,7 +264,12 @@ class Counters:
         return cls(st["snapshot"]["stats"]["overruns"], rec["dropped"], rec["recorded"])
 
 
-def phase_figures(server: Server, seconds: float, before: Counters, latencies=None) -> dict:
+def _number_after(text: str, key: str) -> float:
+    start = text.find(key) + len(key)
+    return float(text[start:text.find(",", start)])
+
+
+def phase_figures(server: Server, seconds: float, before: Counters, latencies=None, service_latencies=None) -> dict:
     """The loop's timing over the last ``seconds`` and the counters' change since ``before``."""
     t = server.get("/api/state/timing", seconds=min(seconds, 60.0))
     after = Counters.read(server)
@@ -271,6 +280,8 @@ def phase_figures(server: Server, seconds: float, before: Counters, latencies=No
         lat = np.asarray(latencies)
         out.update(latency_p50=float(np.median(lat)), latency_p99=float(np.percentile(lat, 99)),
                    latency_max=float(lat.max()), frames=len(lat))
+    if service_latencies is not None and len(service_latencies):
+        out.update(service_latency_p99=float(np.percentile(np.asarray(service_latencies), 99)))
     return out
 
 

@@ -19,7 +19,8 @@ Prints, side by side on this machine:
 
 For each: period error p50/p99/max (between consecutive ticks' publications), tick compute p99,
 late ticks (more than a period late) and overruns in the phase, recorder drops, tick → client
-latency p99, and the ratio p99(service) / p99(bare with hogs). Targets: p99 ≤ 0.5 ms and ≤ 3×
+latency p99 and its part in the service (tick → the frame encoded, ``sent_time``; the rest is the
+way through the socket and the clients' own process), and the ratio p99(service) / p99(bare with hogs). Targets: p99 ≤ 0.5 ms and ≤ 3×
 the bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
 """
 
@@ -73,6 +74,7 @@ def row(name: str, f: dict, bare_p99: float | None) -> str:
             f"{_ms(f.get('compute_p99', float('nan')))} {f.get('late', 0):6d} {f.get('overruns_in_phase', 0):6d} "
             f"{f.get('recorder_dropped', 0):6d}")
     text += f" {_ms(f['latency_p99'])}" if "latency_p99" in f else f" {'-':>7}"
+    text += f" {_ms(f['service_latency_p99'])}" if "service_latency_p99" in f else f" {'-':>7}"
     text += f" {f['error_p99'] / bare_p99:6.1f}x" if bare_p99 else f" {'-':>7}"
     return text
 
@@ -108,9 +110,9 @@ def main() -> None:
     bare = bare_loop(rate, args.seconds, args.priority)
     bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
     print(f"{'':30} {'period error, ms':^23} {'compute':>7} {'late':>6} {'overr.':>6} {'drops':>6} "
-          f"{'latency':>7} {'ratio':>7}")
+          f"{'latency':>7} {'service':>7} {'ratio':>7}")
     print(f"{'':30} {'p50':>7} {'p99':>7} {'max':>7} {'p99 ms':>7} {'':6} {'':6} {'':6} {'p99 ms':>7} "
-          f"{'to bare':>7}")
+          f"{'p99 ms':>7} {'to bare':>7}")
     print(row(f"bare loop ({bare['policy']})", bare, None))
     print(row("bare loop + 2 CPU hogs", bare_hogs, None))
     reference = bare_hogs["error_p99"]
@@ -137,7 +139,7 @@ def main() -> None:
             before = Counters.read(server)
             time.sleep(args.seconds)
             name = f"+ {args.clients} WS + {args.rest_rate:g} REST/s"
-            phases[name] = phase_figures(server, args.seconds, before, load.latencies)
+            phases[name] = phase_figures(server, args.seconds, before, load.latencies, load.service_latencies)
             print(row(name, phases[name], reference))
             frames_per_client = load.frames / args.clients / args.seconds
 
@@ -146,7 +148,7 @@ def main() -> None:
             load.reset()
             before = Counters.read(server)
             time.sleep(args.seconds)
-            phases["+ experiment job"] = phase_figures(server, args.seconds, before, load.latencies)
+            phases["+ experiment job"] = phase_figures(server, args.seconds, before, load.latencies, load.service_latencies)
             print(row("+ experiment job", phases["+ experiment job"], reference))
 
             if not args.no_browser:
@@ -159,7 +161,7 @@ def main() -> None:
                         before = Counters.read(server)
                         time.sleep(args.seconds)
                         phases["+ console in Chromium"] = phase_figures(server, args.seconds, before,
-                                                                        load.latencies)
+                                                                        load.latencies, load.service_latencies)
                         print(row("+ console in Chromium", phases["+ console in Chromium"], reference))
         finally:
             load.stop()

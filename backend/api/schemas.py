@@ -56,6 +56,8 @@ class Snapshot(BaseModel):
     tick: int
     time: float = Field(description="driver time of the tick, s")
     wall_time: float | None = Field(None, description="wall clock when the tick was published, s since the epoch")
+    sent_time: float | None = Field(None, description="telemetry frames only: wall clock when the service "
+                                    "encoded the frame, s since the epoch")
     state: str = Field(description="idle, running, protective_stop, estop, stopped")
     mode: str = Field(description="control mode: open, single, dual")
     desired_angles: list[list[float | None]] = Field(description="reference angles, 6 x [alpha, beta], rad")

@@ -34,6 +34,7 @@ def test_stream_at_the_telemetry_rate_and_a_slower_one(server):
     f = frames[-1]
     assert len(f["measured_angles"]) == 6 and len(f["motor_positions"]) == 18 and "stats" in f
     assert time.time() - f["wall_time"] < 1.0
+    assert all(g["wall_time"] <= g["sent_time"] <= g["wall_time"] + 1.0 for g in frames)   # encoded after the tick
     with _ws(server, "?rate=10") as ws:
         slow = _receive_for(ws, 2.0)
     assert 15 <= len(slow) <= 25, len(slow)
