@@ -70,6 +70,9 @@ class Settings(BaseSettings):
                                        "others. None: any CPU (pinning both real-time processes to CPUs of their "
                                        "own leaves a software-rendering browser on the same machine no CPU free "
                                        "of them, and it crawls)")
+    loop_spin_s: float = Field(0.0, ge=0.0, le=2e-3, description="s before each tick the loop stops sleeping "
+                               "and waits on the clock (0: sleep only). Waking a halted CPU costs ~0.1 ms on a "
+                               "virtual machine; spinning buys that back for this fraction of a CPU's time")
     control_mode: ControlMode = Field(ControlMode.DUAL, description="control mode at start: open, single, dual")
     gains: str = Field("tuned", description="gain preset at start: " + ", ".join(GAIN_PRESETS))
     switch_interval_s: float | None = Field(0.0005, gt=0.0, le=0.1, description="Python's thread switch "

@@ -106,7 +106,7 @@ class Runtime:
             except Exception as exc:  # noqa: BLE001 - the kernels then compile on first use
                 self.warnings.append(f"kernel warm-up failed: {exc!r}")
             self._freeze_garbage(full=True)    # the big collection, before any real-time thread runs
-            config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, gains=s.gains)
+            config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, gains=s.gains, spin_s=s.loop_spin_s)
             self.loop = self._start_loop(config) if s.loop_process else self._in_process_loop(config)
             self.loop.add_listener(self.telemetry.on_tick)
             if s.foxglove_port is not None:

@@ -5,10 +5,11 @@ telemetry clients and 30 REST reads/s, while joint moves, tip paths, a teleopera
 joint targets follow each other. Nothing may stop the robot, no tick may overrun into a trip and
 the recorder may not lose a record.
 
-On this shared 2-core machine a minute sometimes sees one stall of the real-time processes
-(~20 ms: an overrun trip or a stale sensor, seen in CI only, not yet explained). A minute with
-stops is reported as a warning and a second minute is run, which must be clean: two stopped
-minutes in a row fail. The 10-minute soak in the README counts every stop.
+This virtual machine stops both its CPUs for up to ~30 ms every two minutes, whatever runs
+(``benchmarks/bare_stalls.py``: a bare thread at the highest priority sees it too). The loop
+rides such a stall out (an old sensor frame must stay old for 3 ticks to trip); should a minute
+still see a stop, it is reported as a warning and a second minute is run, which must be clean:
+two stopped minutes in a row fail. The 10-minute soak in the README counts every stop.
 """
 
 from __future__ import annotations
