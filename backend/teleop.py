@@ -35,6 +35,7 @@ from backend.control.loop import ReferenceSuperseded
 from backend.control.reference import synchronised_duration
 from backend.control.snapshot import LoopState
 from model.kinematics import cable_lengths, pose_from_angles
+from model.profiles import quintic_to_rest
 
 DEADMAN_TIMEOUT = 0.3     # s without an update before the robot holds
 STREAM_RATE_HZ = 25.0     # how often a moving goal is re-sent to the loop
@@ -62,12 +63,7 @@ class _Segment:
 
     @classmethod
     def make(cls, t0: float, p0, v0, a0, p1, duration: float) -> "_Segment":
-        T = duration
-        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-        V0, A0, h = np.asarray(v0, float) * T, np.asarray(a0, float) * T * T, p1 - p0
-        c = np.stack([p0, V0, A0 / 2, 10 * h - 6 * V0 - 1.5 * A0, -15 * h + 8 * V0 + 1.5 * A0,
-                      6 * h - 3 * V0 - 0.5 * A0])
-        return cls(t0, T, c)
+        return cls(t0, duration, quintic_to_rest(p0, v0, a0, p1, duration))
 
     def state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, rate, acceleration (6, 2) at loop time ``t`` (held at the end)."""
@@ -357,6 +353,8 @@ class Teleop:
             peak_v, peak_a = new.peaks()
             ratio = max(peak_v / cfg.max_joint_rate, math.sqrt(peak_a / cfg.max_joint_accel))
             times, angles = new.sample(dt)
+            # the goal is within the limits (the tip IK keeps it so); a quintic from a moving state
+            # can overshoot it on the way, and the overshoot stops at the limit instead
             angles = np.clip(angles, lim[..., 0], lim[..., 1])
             # the loop refuses cables faster than this
             speeds = np.abs(np.diff(cable_lengths(angles, self.runtime.params), axis=0)) / np.diff(times)[:, None]

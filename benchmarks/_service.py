@@ -130,7 +130,7 @@ def start_server(env: dict | None = None, *args: str, timeout: float = 180.0):
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = Path(tmp) / "var"
         port = free_port()
-        cmd = [sys.executable, "-c", "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))",
+        cmd = [sys.executable, "-m", "backend.cli",
                "serve", "--port", str(port), "--data-dir", str(data_dir), "--no-foxglove", *args]
         log = open(Path(tmp) / "server.log", "w")
         proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, **(env or {})}, stdout=log, stderr=subprocess.STDOUT)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
-from model._fast import _T, features_with_derivatives
+from model._cable_kernels import _T, features_with_derivatives, hole_distance_and_gradient
 from model.params import HOLE_ANGLES, N_CABLES, N_JOINTS
 
 _COS = np.cos(HOLE_ANGLES)
@@ -161,17 +161,8 @@ def solve(q, qd, qdd, lengths, link_mass, link_com, link_inertia, ring_mass, rin
         cacb, sb, sacb = f[0], f[3], f[5]
         casb = f[1]
         for j in range(N_CABLES):
-            acc = k0
-            da = 0.0
-            db = 0.0
-            for m in range(8):
-                acc += g[j, m] * f[m]
-                da += g[j, m] * fa[m]
-                db += g[j, m] * fb[m]
-            sl = math.sqrt(acc)
+            sl, ds[i, j, 0], ds[i, j, 1] = hole_distance_and_gradient(k0, g, j, f, fa, fb)
             s[i, j] = sl
-            ds[i, j, 0] = 0.5 * da / sl
-            ds[i, j, 1] = 0.5 * db / sl
             c, sn = _COS[j], _SIN[j]
             wx = d * (cacb + 1.0) + r * (sn * sa - c * casb)
             wq = d + d * cacb - r * c * sb + r * sn * sacb

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model import _dynamics_kernel, _fast
+from model import _cable_kernels, _dynamics_kernel
 from model.kinematics import KinematicsError, check_angles
 from model.params import GRAVITY, N_CABLES, N_JOINTS, RobotParams
 
@@ -95,7 +95,7 @@ def _param_arrays(params: RobotParams) -> dict:
 
 def _build_param_arrays(params: RobotParams) -> dict:
     links, rings = params.links[1:], params.rings
-    k0, g = _fast.hole_coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, g = _cable_kernels.hole_coefficients(params.disc_offset, params.hole_circle_radius)
     return dict(
         lengths=params.link_length_array(),
         link_mass=np.array([b.mass for b in links]),

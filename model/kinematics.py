@@ -23,7 +23,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from model import _fast
+from model import _cable_kernels
 from model.params import (
     ANGLE_NAMES,
     CABLE_JOINT,
@@ -114,6 +114,20 @@ def check_within_limits(angles, params: RobotParams, *, name: str = "angles",
     return a
 
 
+def check_table_within_travel(table, params: RobotParams, *, name: str = "table target",
+                              tolerance: float = 0.0) -> np.ndarray:
+    """Check table position(s) ``table`` (m, a number or an array) against ``params.table_travel``;
+    raise naming the first value outside it (or not finite). The one table check of the controller
+    side: the loop, the API and the planner use it."""
+    t = np.asarray(table, dtype=float)
+    lo, hi = params.table_travel
+    bad = ~np.isfinite(t) | (t < lo - tolerance) | (t > hi + tolerance)
+    if np.any(bad):
+        value = t.flat[int(np.flatnonzero(bad.ravel())[0])]
+        raise KinematicsError(f"{name} {float(value)!r} m is outside the table travel [{lo:g}, {hi:g}] m")
+    return t
+
+
 # ---------------------------------------------------------------------------- rotations
 def local_rotations(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ring and link rotations of each joint relative to the parent link.
@@ -199,7 +213,7 @@ def angles_from_pose(pose: Pose) -> np.ndarray:
 
 @lru_cache(maxsize=64)
 def _coefficients(d: float, r: float) -> tuple[float, np.ndarray]:
-    return _fast.hole_coefficients(d, r)
+    return _cable_kernels.hole_coefficients(d, r)
 
 
 def _as_batch(a: np.ndarray) -> np.ndarray:
@@ -216,7 +230,7 @@ def segment_lengths(angles, params: RobotParams) -> np.ndarray:
     k0, g = _coefficients(params.disc_offset, params.hole_circle_radius)
     flat = _as_batch(a)
     out = np.empty((flat.shape[0], N_JOINTS, N_CABLES))
-    _fast.segment_lengths_batch(flat, k0, g, out)
+    _cable_kernels.segment_lengths_batch(flat, k0, g, out)
     return out.reshape(a.shape[:-2] + (N_JOINTS, N_CABLES))
 
 
@@ -226,7 +240,7 @@ def cable_lengths(angles, params: RobotParams) -> np.ndarray:
     k0, g = _coefficients(params.disc_offset, params.hole_circle_radius)
     flat = _as_batch(a)
     out = np.empty((flat.shape[0], N_CABLES))
-    _fast.cable_lengths_batch(flat, k0, g, out)
+    _cable_kernels.cable_lengths_batch(flat, k0, g, out)
     return out.reshape(a.shape[:-2] + (N_CABLES,))
 
 
@@ -242,7 +256,7 @@ def segment_derivatives(angles, params: RobotParams) -> tuple[np.ndarray, np.nda
     flat = _as_batch(a)
     s = np.empty((flat.shape[0], N_JOINTS, N_CABLES))
     ds = np.empty((flat.shape[0], N_JOINTS, N_CABLES, 2))
-    _fast.segment_derivatives_batch(flat, k0, g, s, ds)
+    _cable_kernels.segment_derivatives_batch(flat, k0, g, s, ds)
     batch = a.shape[:-2]
     return s.reshape(batch + (N_JOINTS, N_CABLES)), ds.reshape(batch + (N_JOINTS, N_CABLES, 2))
 
@@ -273,14 +287,14 @@ class CableSolution:
 
 def _joint_newton(target, cables, x0, k0, g, tol, max_iter):
     x = np.empty(2)
-    res, it = _fast.solve_joint(np.ascontiguousarray(target, dtype=float), np.asarray(cables, dtype=np.int64),
+    res, it = _cable_kernels.solve_joint(np.ascontiguousarray(target, dtype=float), np.asarray(cables, dtype=np.int64),
                                 np.asarray(x0, dtype=float), k0, g, tol, max_iter, x)
     return x, float(res), int(it)
 
 
 def _joint_segment_lengths(x, k0, g) -> np.ndarray:
     out = np.empty(N_CABLES)
-    _fast.joint_segment_lengths(np.asarray(x, dtype=float), k0, g, out)
+    _cable_kernels.joint_segment_lengths(np.asarray(x, dtype=float), k0, g, out)
     return out
 
 
@@ -319,7 +333,7 @@ def solve_cable_lengths(lengths, params: RobotParams, guess=None, slack=None, *,
     iterations = np.empty(N_JOINTS, dtype=np.int64)
     if not slack_set:
         # Regular case, all compiled: every cable tensioned.
-        _fast.solve_all_joints(c_s, x0, k0, gc, angle_tol, max_iter, angles, residuals, iterations)
+        _cable_kernels.solve_all_joints(c_s, x0, k0, gc, angle_tol, max_iter, angles, residuals, iterations)
         if residuals.max() <= consistency_tol:
             return CableSolution(angles, (), residuals, iterations)
     found_slack: list[int] = []

@@ -48,9 +48,11 @@ import numpy as np
 from scipy.interpolate import BSpline
 
 from model._path_kernels import _arcs_from_params, _follow_batch, _params_from_arcs, _piece_arcs, _project_batch
-from model.kinematics import check_angles, link_rotations, pose_from_angles
+from model.kinematics import (KinematicsError, check_angles, check_table_within_travel, check_within_limits,
+                              link_rotations, pose_from_angles)
 from model.obstacles import backbone_clearance, check_obstacles
 from model.params import ANGLE_NAMES, N_CABLES, N_JOINTS, N_LINKS, RobotParams
+from model.profiles import min_jerk, min_jerk_duration
 
 try:  # the inverse dynamics is a separate module; the tension check runs whenever it is there
     from model.dynamics import inverse_dynamics as _inverse_dynamics
@@ -617,17 +619,14 @@ def plan_tip_path(waypoints, current_angles, table_position: float, params: Robo
     if not (math.isfinite(dt) and dt > 0.0):
         raise PlanningError(f"dt must be positive; got {dt!r}", reason="bad dt")
     a0 = check_angles(current_angles, name="current_angles")
-    lim = params.joint_limit_array()
-    over = (a0 < lim[..., 0] - 1e-12) | (a0 > lim[..., 1] + 1e-12)
-    if np.any(over):
-        i, k = np.argwhere(over)[0]
-        raise PlanningError(f"the current pose is outside the joint limits at {ANGLE_NAMES[2 * i + k]} "
-                            f"({math.degrees(a0[i, k]):.2f} deg)", reason="start outside limits", time=0.0)
-    tau0 = float(table_position)
-    lo_t, hi_t = params.table_travel
-    if not lo_t - 1e-12 <= tau0 <= hi_t + 1e-12:
-        raise PlanningError(f"table position {tau0:.4f} m is outside the table travel [{lo_t:g}, {hi_t:g}] m",
-                            reason="start outside table travel", time=0.0)
+    try:
+        check_within_limits(a0, params, name="the current pose")
+    except KinematicsError as exc:
+        raise PlanningError(str(exc), reason="start outside limits", time=0.0) from None
+    try:
+        tau0 = float(check_table_within_travel(table_position, params, name="table position", tolerance=1e-12))
+    except KinematicsError as exc:
+        raise PlanningError(str(exc), reason="start outside table travel", time=0.0) from None
     _check_waypoints_reachable(waypoints, a0, tau0, params)
     path = tip_path(waypoints, a0, tau0, params, directions)
     start = follow_the_leader(path, [tau0], params)
@@ -942,11 +941,6 @@ def _world_centres(angles, table, params: RobotParams) -> np.ndarray:
 
 
 # ============================================================================ joint-space moves
-#: Peak of the normalised quintic's velocity and acceleration: s(x) = 10x^3 - 15x^4 + 6x^5.
-_QUINTIC_PEAK_V = 1.875
-_QUINTIC_PEAK_A = 10.0 / math.sqrt(3.0)
-
-
 def plan_joint_move(start, goal, params: RobotParams, limits: PlanLimits | None = None, *,
                     table_position: float = 0.0, obstacles=(), dt: float = 0.001, duration: float | None = None,
                     check: bool = True) -> JointTrajectory:
@@ -963,28 +957,21 @@ def plan_joint_move(start, goal, params: RobotParams, limits: PlanLimits | None 
     b = check_angles(goal, name="goal")
     if a.shape != (N_JOINTS, 2) or b.shape != (N_JOINTS, 2):
         raise PlanningError(f"start and goal must have shape (6, 2); got {a.shape} and {b.shape}", reason="bad input")
-    lim = params.joint_limit_array()
     for name, q in (("start", a), ("goal", b)):
-        over = (q < lim[..., 0] - 1e-12) | (q > lim[..., 1] + 1e-12)
-        if np.any(over):
-            i, k = np.argwhere(over)[0]
-            raise PlanningError(f"{name}: {ANGLE_NAMES[2 * i + k]} = {math.degrees(q[i, k]):.2f} deg is outside its "
-                                f"limits [{math.degrees(lim[i, k, 0]):.1f}, {math.degrees(lim[i, k, 1]):.1f}] deg",
-                                reason="joint_limit", time=0.0 if name == "start" else None)
+        try:
+            check_within_limits(q, params, name=name)
+        except KinematicsError as exc:
+            raise PlanningError(str(exc), reason="joint_limit", time=0.0 if name == "start" else None) from None
     delta = b - a
-    t_needed = max(float(np.max(_QUINTIC_PEAK_V * np.abs(delta) / limits.joint_rate_array())),
-                   float(np.max(np.sqrt(_QUINTIC_PEAK_A * np.abs(delta) / limits.joint_accel_array()))),
+    t_needed = max(min_jerk_duration(delta, limits.joint_rate_array(), limits.joint_accel_array()),
                    float(duration or 0.0))
     n = max(1, int(math.ceil(t_needed / dt - 1e-9))) if t_needed > 0.0 else 0
     times = np.arange(n + 1) * dt
     total = max(n * dt, dt)
-    x = (times / total)[:, None, None]
-    s = x ** 3 * (10.0 - 15.0 * x + 6.0 * x ** 2)
-    ds = 30.0 * x ** 2 * (1.0 - x) ** 2 / total
-    dds = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / total ** 2
+    s, ds, dds = min_jerk((times / total)[:, None, None])
     angles = a + delta * s
-    rates = delta * ds
-    accels = delta * dds
+    rates = delta * ds / total
+    accels = delta * dds / total ** 2
     table = np.full(len(times), float(table_position))
     report = _assess(times, angles, table, params, limits, obstacles, rates=rates, accels=accels)
     traj = JointTrajectory(times, angles, rates, accels, table, report, dt)

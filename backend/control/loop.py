@@ -23,7 +23,8 @@ from typing import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.control.reference import PEAK_RATE, HoldReference, SetpointMove, TrajectoryReference
+from backend.control.reference import HoldReference, SetpointMove, TrajectoryReference
+from model.profiles import PEAK_RATE, min_jerk
 from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
 from backend.control.supervisor import Supervisor, SupervisorLimits, Trip
 from model import dynamics, kinematics
@@ -213,7 +214,7 @@ class ControlLoop:
         duration = self.config.tension_up_time
         tau = 1.0 if duration <= 0 else (self._time - start) / duration
         if tau < 1.0:
-            s = tau**3 * (10 - 15 * tau + 6 * tau**2) if tau > 0 else 0.0
+            s = min_jerk(tau)[0]
             self.controller.hold_correction(e0 * (1.0 - s))
             return
         self.controller.hold_correction(np.zeros(N_CABLES))
@@ -380,8 +381,7 @@ class ControlLoop:
             kinematics.check_within_limits(angles, self.params, name="trajectory")
         except kinematics.KinematicsError as exc:
             raise LoopCommandError(str(exc)) from None
-        for value in np.asarray(table, dtype=float)[[0, -1]]:
-            self._check_table(float(value))
+        self._check_table(table, name="trajectory table")
         try:
             probe = TrajectoryReference(times, angles, table, 0.0)
         except ValueError as exc:
@@ -433,10 +433,11 @@ class ControlLoop:
         """Clear a protective stop or an e-stop once its cause is gone; resume from the measured state."""
         self._post(self._apply_reset)
 
-    def _check_table(self, table: float) -> None:
-        lo, hi = self.params.table_travel
-        if not np.isfinite(table) or not lo <= table <= hi:
-            raise LoopCommandError(f"table target {table!r} m is outside the table travel [{lo:g}, {hi:g}] m")
+    def _check_table(self, table, name: str = "table target") -> None:
+        try:
+            kinematics.check_table_within_travel(table, self.params, name=name)
+        except kinematics.KinematicsError as exc:
+            raise LoopCommandError(str(exc)) from None
 
     # ------------------------------------------------------------------ command handlers (loop thread)
     def _apply_mode(self, mode: ControlMode) -> None:

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.profiles import min_jerk, min_jerk_duration
+
 
 @dataclass(frozen=True)
 class ReferenceSample:
@@ -31,29 +33,13 @@ class ReferenceSample:
     done: bool = False
 
 
-def _min_jerk(tau: float) -> tuple[float, float, float]:
-    """Minimum-jerk blend s(tau), s', s'' for tau in [0, 1]."""
-    tau = min(max(tau, 0.0), 1.0)
-    s = tau**3 * (10 - 15 * tau + 6 * tau**2)
-    ds = 30 * tau**2 * (1 - tau) ** 2
-    dds = 60 * tau * (1 - tau) * (1 - 2 * tau)
-    return s, ds, dds
-
-
-# Peak |s'| and |s''| of the minimum-jerk blend: 15/8 and 10/sqrt(3).
-PEAK_RATE = _PEAK_RATE = 15.0 / 8.0
-_PEAK_ACCEL = 10.0 / np.sqrt(3.0)
-
-
 def synchronised_duration(start: np.ndarray, goal: np.ndarray, max_rate: float, max_accel: float,
                           start_table: float = 0.0, goal_table: float = 0.0, table_rate: float = 0.05,
                           table_accel: float = 0.2) -> float:
     """Shortest duration (s) of a minimum-jerk move within the rate and acceleration limits."""
     dist = float(np.abs(np.asarray(goal) - np.asarray(start)).max(initial=0.0))
     table = abs(goal_table - start_table)
-    t = max(_PEAK_RATE * dist / max_rate, np.sqrt(_PEAK_ACCEL * dist / max_accel),
-            _PEAK_RATE * table / table_rate, np.sqrt(_PEAK_ACCEL * table / table_accel))
-    return float(t)
+    return max(min_jerk_duration(dist, max_rate, max_accel), min_jerk_duration(table, table_rate, table_accel))
 
 
 class SetpointMove:
@@ -79,7 +65,7 @@ class SetpointMove:
         if self.duration <= 0.0:
             z = np.zeros_like(self.goal)
             return ReferenceSample(self.goal.copy(), z, z.copy(), self.goal_table, 0.0, True)
-        s, ds, dds = _min_jerk((t - self.t0) / self.duration)
+        s, ds, dds = min_jerk((t - self.t0) / self.duration)
         delta = self.goal - self.start
         dt = self.goal_table - self.start_table
         return ReferenceSample(self.start + s * delta, delta * ds / self.duration,

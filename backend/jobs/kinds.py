@@ -222,8 +222,7 @@ def experiment(ctx: JobContext):
     out_dir = Path(rt.settings.data_dir) / "experiments"
     out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / f"{ctx.job.id}.json"
-    # not ``-m backend.cli``: run as __main__ the module would not see the registered subcommands
-    cmd = [sys.executable, "-c", "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))", "experiment", p["protocol"], "--mode", p.get("mode", "all"),
+    cmd = [sys.executable, "-m", "backend.cli", "experiment", p["protocol"], "--mode", p.get("mode", "all"),
            "--seed", str(p.get("seed", 0)), "--preset", p.get("preset", "prototype"),
            "--gains", p.get("gains", "tuned"), "--json", str(out)]
     total = max(1, _experiment_steps(p["protocol"], p.get("mode", "all")))

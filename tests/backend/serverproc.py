@@ -43,7 +43,7 @@ class ServerProcess:
         self.log_path = self.data_dir.parent / f"server-{self.port}.log"
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "w")
-        cmd = [sys.executable, "-c", "import sys; from backend.cli import main; sys.exit(main(sys.argv[1:]))", "serve", "--port", str(self.port), "--data-dir",
+        cmd = [sys.executable, "-m", "backend.cli", "serve", "--port", str(self.port), "--data-dir",
                str(self.data_dir), "--log-level", "warning", *args]
         if "--foxglove-port" not in args:
             cmd.append("--no-foxglove")

@@ -86,6 +86,12 @@ def test_invalid_target_is_refused_naming_the_joint_and_nothing_moves(robot):
         loop.set_joint_target(target_deg(), table=5.0)
     with pytest.raises(LoopCommandError, match="unknown control mode"):
         loop.set_mode("triple")
+    # a trajectory whose table leaves the travel anywhere, not only at its ends, is refused
+    times = np.linspace(0.0, 1.0, 11)
+    table = np.zeros(11)
+    table[5] = 0.9
+    with pytest.raises(LoopCommandError, match=r"trajectory table 0.9 m is outside the table travel"):
+        loop.run_trajectory(times, np.zeros((11, 6, 2)), table)
     loop.run_for(0.2)
     np.testing.assert_allclose(loop.snapshot.desired_angles, before)
 

@@ -24,6 +24,7 @@ from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, Ga
 from backend.control.loop import LoopCommandError
 from backend.runtime import ESTOP_CONFIRM_WAIT
 from model.control import GAIN_PRESETS, ControlGains, gain_bounds_json, gain_warnings
+from model.kinematics import KinematicsError, check_table_within_travel
 from model.tip_ik import solve_tip_ik
 
 router = APIRouter(prefix="/api", tags=["commands"], route_class=StrictJsonRoute)
@@ -59,9 +60,10 @@ def tip_target(body: TipTargetRequest, runtime: RuntimeDep, lease: Operator) -> 
     require_robot_free(runtime, "move")
     snap = runtime.loop.snapshot
     table = snap.table_desired if body.table is None else body.table
-    lo, hi = runtime.params.table_travel
-    if not lo <= table <= hi:
-        raise LoopCommandError(f"table target {table!r} m is outside the table travel [{lo:g}, {hi:g}] m")
+    try:
+        check_table_within_travel(table, runtime.params)
+    except KinematicsError as exc:
+        raise LoopCommandError(str(exc)) from None
     target = np.asarray(body.position, dtype=float) - np.array([table, 0.0, 0.0])
     try:
         angles = solve_tip_ik(target, np.asarray(snap.desired_angles), runtime.params, direction=body.direction)

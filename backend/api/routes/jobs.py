@@ -34,12 +34,10 @@ def move_to(body: MoveToRequest, runtime: RuntimeDep, lease: Operator) -> Job:
     angles = np.asarray(body.radians(), dtype=float)
     try:
         kinematics.check_within_limits(angles, runtime.params, name="joint target")
+        if body.table is not None:
+            kinematics.check_table_within_travel(body.table, runtime.params)
     except kinematics.KinematicsError as exc:
         raise LoopCommandError(str(exc)) from None
-    if body.table is not None:
-        lo, hi = runtime.params.table_travel
-        if not lo <= body.table <= hi:
-            raise LoopCommandError(f"table target {body.table!r} m is outside the table travel [{lo:g}, {hi:g}] m")
     require_running(runtime, "queue a move")
     params = {"angles": angles.tolist(), "table": body.table, "settle_s": body.settle_s, "timeout_s": body.timeout_s}
     return _submit(runtime, "move_to", params, lease.operator)

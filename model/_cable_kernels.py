@@ -1,4 +1,5 @@
-"""Compiled kernels for the per-tick hot paths (numba, ``nopython``).
+"""Compiled kernels of the cable geometry (numba, ``nopython``): hole distances, segment and cable
+lengths and their derivatives for joint angles, and the joint angles for measured cable lengths.
 
 The public, validated functions live in :mod:`model.kinematics` and :mod:`model.dynamics`;
 these kernels take plain arrays and trust their shapes.
@@ -95,6 +96,22 @@ def cable_lengths_batch(angles: np.ndarray, k0: float, g: np.ndarray, out: np.nd
 
 
 @njit(cache=True, nogil=True)
+def hole_distance_and_gradient(k0: float, g, j: int, f, fa, fb) -> tuple:
+    """(s, ds/dalpha, ds/dbeta) of hole ``j`` for the features ``f`` of a joint's rotation and their
+    derivatives ``fa``, ``fb`` (:func:`features_with_derivatives`): s = sqrt(k0 + g[j] . f). The
+    inner step of the segment derivatives, the joint solve and the inverse dynamics."""
+    acc = k0
+    da = 0.0
+    db = 0.0
+    for m in range(8):
+        acc += g[j, m] * f[m]
+        da += g[j, m] * fa[m]
+        db += g[j, m] * fb[m]
+    s = math.sqrt(acc)
+    return s, 0.5 * da / s, 0.5 * db / s
+
+
+@njit(cache=True, nogil=True)
 def segment_derivatives_batch(angles, k0, g, s_out, ds_out) -> None:
     """angles (n, 6, 2) -> s (n, 6, 18) and ds/d(alpha_i, beta_i) (n, 6, 18, 2)."""
     f = np.empty(8)
@@ -104,17 +121,7 @@ def segment_derivatives_batch(angles, k0, g, s_out, ds_out) -> None:
         for i in range(N_JOINTS):
             features_with_derivatives(angles[b, i, 0], angles[b, i, 1], f, fa, fb)
             for j in range(N_CABLES):
-                acc = k0
-                da = 0.0
-                db = 0.0
-                for m in range(8):
-                    acc += g[j, m] * f[m]
-                    da += g[j, m] * fa[m]
-                    db += g[j, m] * fb[m]
-                s = math.sqrt(acc)
-                s_out[b, i, j] = s
-                ds_out[b, i, j, 0] = 0.5 * da / s
-                ds_out[b, i, j, 1] = 0.5 * db / s
+                s_out[b, i, j], ds_out[b, i, j, 0], ds_out[b, i, j, 1] = hole_distance_and_gradient(k0, g, j, f, fa, fb)
 
 
 @njit(cache=True, nogil=True)
@@ -139,17 +146,7 @@ def solve_joint(target: np.ndarray, cables: np.ndarray, x0: np.ndarray, k0: floa
         r0 = 0.0
         r1 = 0.0
         for c in range(n):
-            j = cables[c]
-            acc = k0
-            da = 0.0
-            db = 0.0
-            for m in range(8):
-                acc += g[j, m] * f[m]
-                da += g[j, m] * fa[m]
-                db += g[j, m] * fb[m]
-            s = math.sqrt(acc)
-            ja = 0.5 * da / s
-            jb = 0.5 * db / s
+            s, ja, jb = hole_distance_and_gradient(k0, g, cables[c], f, fa, fb)
             res = target[c] - s
             h00 += ja * ja
             h01 += ja * jb

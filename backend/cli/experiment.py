@@ -8,10 +8,11 @@ import sys
 import time
 from pathlib import Path
 
-from backend.cli import command
+
+NAME = "experiment"
+HELP = "run the paper's experiments (Tables 2-5, the continuous motion) on the simulated robot"
 
 
-@command("experiment", "run the paper's experiments (Tables 2-5, the continuous motion) on the simulated robot")
 def configure(parser: argparse.ArgumentParser):
     from backend.experiments.protocols import PROTOCOLS
 

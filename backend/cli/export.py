@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from backend.cli import command
+
+NAME = "export"
+HELP = "print the robot description as URDF or MJCF"
 
 
-@command("export", "print the robot description as URDF or MJCF")
 def configure(parser: argparse.ArgumentParser):
     parser.add_argument("format", choices=["urdf", "mjcf"])
     parser.add_argument("--params", metavar="FILE", help="robot parameters (TOML); defaults otherwise")

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from backend.cli import command
 
 
-@command("serve", "run the operator console: the control loop, the HTTP API and the 3D scene")
+NAME = "serve"
+HELP = "run the operator console: the control loop, the HTTP API and the 3D scene"
+
+
 def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--config", metavar="FILE", help="TOML settings file (else $CSR_CONFIG)")
     parser.add_argument("--host", help="address to bind (default 127.0.0.1; others need a configured token)")
