@@ -161,6 +161,37 @@ def start_server(env: dict | None = None, *args: str, timeout: float = 180.0):
 
 
 # =============================================================================== the web side's load
+# One process of telemetry clients: argv url, count; prints "latency service_latency" (s) per frame.
+CLIENT_PROCESS = r"""
+import asyncio, sys, time
+import websockets
+
+def after(text, key):
+    start = text.find(key) + len(key)
+    end = start
+    while text[end] not in ",}":
+        end += 1
+    return float(text[start:end])
+
+async def client(url):
+    async with websockets.connect(url, max_size=2**22) as ws:
+        while True:
+            text = await ws.recv()
+            received = time.time()
+            published = after(text, '"wall_time":')
+            sent = after(text, '"sent_time":')
+            sys.stdout.write("%.6f %.6f\n" % (received - published, sent - published))
+
+async def main():
+    await asyncio.gather(*(client(sys.argv[1]) for _ in range(int(sys.argv[2]))))
+
+try:
+    asyncio.run(main())
+except (KeyboardInterrupt, BrokenPipeError):
+    pass
+"""
+
+
 class Load:
     """WebSocket telemetry clients and a REST client, in an asyncio loop of their own thread.
 
@@ -169,9 +200,14 @@ class Load:
     ``service_latencies`` (its part up to the service encoding the frame, ``sent_time``),
     ``frames`` and ``requests`` count what happened since the last reset; ``errors`` what failed."""
 
-    def __init__(self, server: Server, clients: int = 20, rest_rate: float = 30.0, moves: bool = True):
+    def __init__(self, server: Server, clients: int = 20, rest_rate: float = 30.0, moves: bool = True,
+                 client_processes: int = 0):
+        """``client_processes``: run the telemetry clients in that many processes of their own (as
+        browsers are), spread evenly; 0: in this process's asyncio loop with the REST client."""
         self.server = server
         self.clients = clients
+        self.client_processes = client_processes
+        self._procs: list[subprocess.Popen] = []
         self.rest_rate = rest_rate
         self.moves = moves
         self.latencies: list[float] = []
@@ -197,11 +233,38 @@ class Load:
 
     def stop(self) -> None:
         self._stop.set()
+        for proc in self._procs:
+            proc.terminate()
+        for proc in self._procs:
+            proc.wait(10)
         if self._thread is not None:
             self._thread.join(30)
 
+    def _start_client_processes(self) -> None:
+        url = self.server.url.replace("http", "ws") + "/api/telemetry"
+        k = self.client_processes
+        counts = [self.clients // k + (1 if i < self.clients % k else 0) for i in range(k)]
+        for n in counts:
+            if not n:
+                continue
+            proc = subprocess.Popen([sys.executable, "-c", CLIENT_PROCESS, url, str(n)], stdout=subprocess.PIPE,
+                                    text=True, bufsize=1)
+            self._procs.append(proc)
+            threading.Thread(target=self._read_client_process, args=(proc,), daemon=True).start()
+
+    def _read_client_process(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            total, service = line.split()
+            self.latencies.append(float(total))
+            self.service_latencies.append(float(service))
+            self.frames += 1
+
     async def _main(self) -> None:
-        tasks = [asyncio.create_task(self._client()) for _ in range(self.clients)]
+        if self.client_processes > 0:
+            self._start_client_processes()
+            tasks = []
+        else:
+            tasks = [asyncio.create_task(self._client()) for _ in range(self.clients)]
         if self.rest_rate > 0:
             tasks.append(asyncio.create_task(self._rest()))
         await asyncio.sleep(1.0)
@@ -265,8 +328,12 @@ class Counters:
 
 
 def _number_after(text: str, key: str) -> float:
+    """The number after ``key`` in a JSON text (up to the next ``,`` or ``}``)."""
     start = text.find(key) + len(key)
-    return float(text[start:text.find(",", start)])
+    end = start
+    while text[end] not in ",}":
+        end += 1
+    return float(text[start:end])
 
 
 def phase_figures(server: Server, seconds: float, before: Counters, latencies=None, service_latencies=None) -> dict:

@@ -103,10 +103,15 @@ def main() -> None:
     ap.add_argument("--loop-rate", type=float, default=500.0, help="control loop rate, Hz")
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority of the loops")
     ap.add_argument("--no-browser", action="store_true", help="skip the Chromium phase")
+    ap.add_argument("--client-processes", type=int, default=0, help="run the WebSocket clients in this many "
+                    "processes of their own, as browsers are (0: in the benchmark's process)")
     args = ap.parse_args()
     rate = args.loop_rate
 
-    print(f"service benchmark: loop at {rate:g} Hz, {args.seconds:g} s per phase, {os.cpu_count()} CPUs")
+    where = (f"in {args.client_processes} processes of their own" if args.client_processes > 0
+             else "in the benchmark's process")
+    print(f"service benchmark: loop at {rate:g} Hz, {args.seconds:g} s per phase, {os.cpu_count()} CPUs, "
+          f"{args.clients} WebSocket clients {where}")
     bare = bare_loop(rate, args.seconds, args.priority)
     bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
     print(f"{'':30} {'period error, ms':^23} {'compute':>7} {'late':>6} {'overr.':>6} {'drops':>6} "
@@ -132,7 +137,7 @@ def main() -> None:
         phases["idle"] = phase_figures(server, args.seconds, before)
         print(row("service: idle", phases["idle"], reference))
 
-        load = Load(server, args.clients, args.rest_rate).start()
+        load = Load(server, args.clients, args.rest_rate, client_processes=args.client_processes).start()
         try:
             time.sleep(1.0)
             load.reset()

@@ -230,6 +230,14 @@ def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
             assert c.post("/api/commands/joint-target", headers=op,
                           json={"angles_deg": [[0, 0], [0, 0], [8, 0], [0, 0], [0, 0], [0, 0]]}).status_code == 200
             before = _health(srv)
+            # the real-time report names the kernel's preemption model; a non-preemptible kernel
+            # under a real-time loop is a start warning
+            from drivers.realtime import kernel_preemption
+            model, sentence = kernel_preemption()
+            realtime = before["loop_process"]["realtime"]
+            assert realtime["kernel"] == sentence
+            if realtime["policy"] != "other" and model in ("none", "voluntary"):
+                assert any(sentence in w for w in before["warnings"]), before["warnings"]
             os.kill(srv.proc.pid, signal.SIGSTOP)
             time.sleep(2.0)
             os.kill(srv.proc.pid, signal.SIGCONT)
