@@ -74,7 +74,8 @@ class Runtime:
         self.device = None                     # the simulated robot's process (driver = "sim")
         self.can_emulator = None               # the emulated CAN devices' process (driver = "can", emulated)
         self.telemetry = TelemetryHub(settings.loop_rate_hz, settings.telemetry_rate_hz,
-                                      wall_time=lambda: None if self.loop is None else self.loop.wall_time)
+                                      wall_time=lambda: None if self.loop is None else self.loop.wall_time,
+                                      params=self.params)
         self.leases = LeaseManager(settings.lease_timeout_s, on_change=self._lease_changed)
         self.token, self.token_generated = load_or_create_token(
             settings.token.get_secret_value() if settings.token else None, settings.token_path)

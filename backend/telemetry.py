@@ -20,6 +20,8 @@ from typing import Callable
 import numpy as np
 
 from backend.control.snapshot import Snapshot
+from model.kinematics import world_joint_centres
+from model.params import RobotParams
 
 
 def _clean(value):
@@ -39,19 +41,25 @@ def _clean(value):
     return value
 
 
-def snapshot_message(snap: Snapshot, wall_time: float | None = None) -> dict:
-    """The snapshot as the JSON object of :class:`backend.api.schemas.Snapshot`."""
+def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None) -> dict:
+    """The snapshot as the JSON object of :class:`backend.api.schemas.Snapshot`. With the robot's
+    ``params``, also the joint centres of the commanded and the measured pose in the world frame
+    (computed here, once per message, so that no client needs kinematics of its own)."""
     out = _clean(snap.to_dict())
     out["tension_problems"] = [str(p) for p in snap.tension_problems]
     out["wall_time"] = wall_time
+    if params is not None:
+        out["joint_centres_desired"] = _clean(world_joint_centres(snap.desired_angles, snap.table_desired, params))
+        out["joint_centres_measured"] = _clean(world_joint_centres(snap.measured_angles, snap.table_measured,
+                                                                   params))
     return out
 
 
-def _frame_text(latest: tuple[Snapshot, float]) -> str:
+def _frame_text(latest: tuple[Snapshot, float], params: RobotParams | None) -> str:
     """A telemetry frame: the snapshot's JSON with ``sent_time``, when the service encoded it (s
     since the epoch): a client splits its latency into the service's part (``sent_time -
     wall_time``) and the way to it."""
-    msg = snapshot_message(*latest)
+    msg = snapshot_message(*latest, params=params)
     msg["sent_time"] = time.time()
     return json.dumps(msg, separators=(",", ":"))
 
@@ -82,9 +90,11 @@ class TelemetryHub:
     """Fan-out of snapshots to WebSocket clients; see the module docstring."""
 
     def __init__(self, loop_rate_hz: float, telemetry_rate_hz: float,
-                 wall_time: Callable[[], float | None] | None = None):
+                 wall_time: Callable[[], float | None] | None = None, params: RobotParams | None = None):
         """``wall_time()``: when the snapshot given to :meth:`on_tick` was published (the loop
-        process's clock, s since the epoch); by default, when ``on_tick`` is called."""
+        process's clock, s since the epoch); by default, when ``on_tick`` is called. ``params``:
+        the robot's, for the joint centres in every frame."""
+        self.params = params
         self.rate_hz = telemetry_rate_hz
         self._every = max(1, int(round(loop_rate_hz / telemetry_rate_hz)))
         self._wall_time = wall_time
@@ -130,7 +140,7 @@ class TelemetryHub:
         latest = self._latest
         if latest is None or not self._clients:
             return
-        text = _frame_text(latest)
+        text = _frame_text(latest, self.params)
         self.frames += 1
         frame = self.frames
         now = time.monotonic()
@@ -152,7 +162,7 @@ class TelemetryHub:
         client = _Client(min_interval=1.0 / rate)
         latest = self._latest
         if latest is not None:                    # the first frame at once
-            client.slot = (self.frames, _frame_text(latest))
+            client.slot = (self.frames, _frame_text(latest, self.params))
             client.event.set()
         self._clients.add(client)
         return client

@@ -122,6 +122,13 @@ class App {
   }
 
   // ---------------------------------------------------------------- telemetry
+  /** The commanded tip, world frame [x, y, z] m (the service sends the joint centres with every
+   *  frame); the straight arm's at the table's start before the first frame. */
+  commandedTip() {
+    const centres = this.snap && this.snap.joint_centres_desired;
+    return centres ? centres[centres.length - 1] : [0.7, 0, 0];
+  }
+
   onFrame(s) {
     this.prev = this.snap;
     this.snap = s;

@@ -1,7 +1,6 @@
 // Tip path planning: the waypoint and obstacle draft (shared with the 3D scene), plan (a preview
 // job the scene draws), animate it, execute it, cancel. Millimetres here, metres on the wire.
 import { get } from "./api.js";
-import { tipOf } from "./kinematics.js";
 import { $, $$, fmt, h, mm, num } from "./util.js";
 
 const ADD_STEP = 0.04;        // m beyond the last waypoint (or the tip) a new one is put
@@ -41,21 +40,15 @@ export class PathPanel {
   }
 
   /** The tip the draft continues from: the commanded tip, in the world frame (m). */
-  commandedTip() {
-    const s = this.app.snap;
-    if (!s) return [0.7, 0, 0];
-    return tipOf(s.desired_angles, this.app.config.link_lengths, s.table_desired);
-  }
-
   addWaypoint() {
     const pts = this.app.scene.waypoints;
-    const last = pts.length ? pts[pts.length - 1] : this.commandedTip();
+    const last = pts.length ? pts[pts.length - 1] : this.app.commandedTip();
     const p = [last[0] + ADD_STEP, last[1], last[2]];
     return this.send("POST", "/api/console/waypoints", { position: p }, "add waypoint");
   }
 
   addObstacle() {
-    const tip = this.commandedTip();
+    const tip = this.app.commandedTip();
     const obstacles = [...this.app.scene.obstacles,
       { center: [tip[0] + 0.06, tip[1] + 0.06, tip[2]], radius: 0.02, name: `sphere ${this.app.scene.obstacles.length + 1}` }];
     return this.send("PUT", "/api/console/obstacles", { obstacles }, "add obstacle");

@@ -1,7 +1,6 @@
 // Tip teleoperation: arm the 3D gizmo, or drive with held keys. The deadman is the server's: every
 // step refreshes it, and the robot holds when the steps stop (key up, lost focus, lost connection).
 import { get } from "./api.js";
-import { tipOf } from "./kinematics.js";
 import { $, fmt, h, mm, num } from "./util.js";
 
 const KEYS = {
@@ -50,13 +49,8 @@ export class TeleopPanel {
     }
   }
 
-  commandedTip() {
-    const s = this.app.snap;
-    return s ? tipOf(s.desired_angles, this.app.config.link_lengths, s.table_desired) : null;
-  }
-
   fillHere() {
-    const tip = this.commandedTip();
+    const tip = this.app.commandedTip();
     if (!tip) return;
     ["#tip-x", "#tip-y", "#tip-z"].forEach((sel, k) => { $(sel).value = mm(tip[k]).toFixed(0); });
   }

@@ -158,6 +158,15 @@ def link_rotations(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return links, rings
 
 
+def world_joint_centres(angles, table, params: RobotParams) -> np.ndarray:
+    """O_m1..O_m7 (..., 7, 3) m in the world frame, the tip last: ``pose_from_angles(angles)
+    .joint_centers`` moved by the sliding table's position ``table`` (m, per batch entry) along X."""
+    links, _ = link_rotations(np.asarray(angles, dtype=float))
+    centres = np.cumsum(params.link_length_array()[:, None] * links[..., :, :, 0], axis=-2)
+    centres[..., 0] += np.asarray(table, dtype=float)[..., None]
+    return centres
+
+
 def frames_from_link_directions(u_x) -> np.ndarray:
     """Link frames from the link eigenvectors u_1x..u_6x alone (eq 2).
 

@@ -49,7 +49,7 @@ from scipy.interpolate import BSpline
 
 from model._path_kernels import _arcs_from_params, _follow_batch, _params_from_arcs, _piece_arcs, _project_batch
 from model.kinematics import (KinematicsError, check_angles, check_table_within_travel, check_within_limits,
-                              link_rotations, pose_from_angles)
+                              pose_from_angles, world_joint_centres)
 from model.obstacles import backbone_clearance, check_obstacles
 from model.params import ANGLE_NAMES, N_CABLES, N_JOINTS, N_LINKS, RobotParams
 from model.profiles import min_jerk, min_jerk_duration
@@ -820,7 +820,7 @@ def _check_path(sm: _Samples, params: RobotParams, limits: PlanLimits):
                                     f"(limit {limits.path_accel:g} m/s^2), first at t = {times[k]:.3f} s",
                                     float(times[k]), sm.near(k, tip), value=float(a_s.max()),
                                     limit=limits.path_accel))
-    flat = np.ascontiguousarray(_world_centres(sm.angles, sm.table, params).reshape(-1, 3))
+    flat = np.ascontiguousarray(world_joint_centres(sm.angles, sm.table, params).reshape(-1, 3))
     u = np.empty(len(flat))
     dist = np.empty(len(flat))
     _project_batch(sm.path.breaks, sm.path.coeffs, flat, np.ascontiguousarray(sm.run.centre_params.ravel()), u, dist)
@@ -849,7 +849,7 @@ def _check_obstacles(sm: _Samples, params: RobotParams, limits: PlanLimits, obst
     if not obstacles:
         return problems, math.inf
     idx = _subsample(len(sm.times), limits.clearance_dt, sm.dt)
-    centres = _world_centres(sm.angles[idx], sm.table[idx], params)
+    centres = world_joint_centres(sm.angles[idx], sm.table[idx], params)
     base = np.zeros((len(idx), 3))
     base[:, 0] = sm.table[idx]
     move = 0.0
@@ -930,14 +930,6 @@ def _assess(times, angles, table, params: RobotParams, limits: PlanLimits, obsta
     problems.sort(key=lambda p: p.time if p.time is not None else -1.0)
     return FeasibilityReport(tuple(problems), max_dev, min_clear, t_min, t_max, peak_rate, peak_table, peak_path,
                              tuple(notes))
-
-
-def _world_centres(angles, table, params: RobotParams) -> np.ndarray:
-    """O_m1..O_m7 (N, 7, 3) in the world frame: ``pose_from_angles(...).joint_centers + table X``."""
-    links, _ = link_rotations(angles)
-    centres = np.cumsum(params.link_length_array()[:, None] * links[..., :, :, 0], axis=-2)
-    centres[..., 0] += np.asarray(table)[..., None]
-    return centres
 
 
 # ============================================================================ joint-space moves

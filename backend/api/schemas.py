@@ -58,6 +58,11 @@ class Snapshot(BaseModel):
     wall_time: float | None = Field(None, description="wall clock when the tick was published, s since the epoch")
     sent_time: float | None = Field(None, description="telemetry frames only: wall clock when the service "
                                     "encoded the frame, s since the epoch")
+    joint_centres_desired: list[list[float | None]] | None = Field(
+        None, description="O_m1..O_m7 of the commanded pose (the tip last), 7 x [x, y, z] m, world frame "
+                          "(the sliding table included)")
+    joint_centres_measured: list[list[float | None]] | None = Field(
+        None, description="O_m1..O_m7 of the measured pose, 7 x [x, y, z] m, world frame")
     state: str = Field(description="idle, running, protective_stop, estop, stopped")
     mode: str = Field(description="control mode: open, single, dual")
     desired_angles: list[list[float | None]] = Field(description="reference angles, 6 x [alpha, beta], rad")

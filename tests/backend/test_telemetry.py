@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
 import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
@@ -35,6 +36,13 @@ def test_stream_at_the_telemetry_rate_and_a_slower_one(server):
     assert len(f["measured_angles"]) == 6 and len(f["motor_positions"]) == 18 and "stats" in f
     assert time.time() - f["wall_time"] < 1.0
     assert all(g["wall_time"] <= g["sent_time"] <= g["wall_time"] + 1.0 for g in frames)   # encoded after the tick
+    # the joint centres come with the frame (the console has no kinematics of its own)
+    from model.kinematics import pose_from_angles
+    from model.params import RobotParams
+    for pose, table, key in (("desired_angles", "table_desired", "joint_centres_desired"),
+                             ("measured_angles", "table_measured", "joint_centres_measured")):
+        expected = pose_from_angles(np.array(f[pose]), RobotParams()).joint_centers + [f[table], 0.0, 0.0]
+        assert np.allclose(f[key], expected, atol=1e-12), key
     with _ws(server, "?rate=10") as ws:
         slow = _receive_for(ws, 2.0)
     assert 15 <= len(slow) <= 25, len(slow)
