@@ -31,9 +31,9 @@ from backend.control.snapshot import LoopState
 from backend.loophost.child import LoopSpec
 from backend.loophost.client import LoopProcess
 from backend.jobs.kinds import HANDLERS
+from backend.jobs.model import JobState
 from backend.jobs.runner import JobContext, JobRunner
 from backend.jobs.store import JobStore
-from backend.api.schemas import JobState
 from backend.recording import FoxgloveLive, Recorder
 from backend.scene_sessions import SceneSessions
 from backend.telemetry import TelemetryHub

@@ -7,10 +7,11 @@ vectors have 18 entries, C1 first.
 
 from __future__ import annotations
 
-from enum import Enum
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from backend.jobs.model import Job, JobState  # noqa: F401 - the API's job models are the domain's
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Row = Annotated[list[Finite], Field(min_length=2, max_length=2)]
@@ -260,30 +261,6 @@ class WhoAmI(BaseModel):
 
 
 # ============================================================================ jobs
-class JobState(str, Enum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-
-
-class Job(BaseModel):
-    id: str
-    kind: str = Field(description="move_to, tip_path, experiment")
-    params: dict[str, Any]
-    state: JobState
-    progress: float = Field(description="0..1")
-    message: str = Field("", description="what it is doing now")
-    result: Any = None
-    error: str | None = None
-    operator: str | None = None
-    recording: str | None = Field(None, description="name of its recording")
-    created: float = Field(description="s since the epoch")
-    started: float | None = None
-    finished: float | None = None
-
-
 class JobList(BaseModel):
     jobs: list[Job]
 

@@ -18,7 +18,7 @@ import time
 import traceback
 from typing import Callable
 
-from backend.api.schemas import Job, JobState
+from backend.jobs.model import Job, JobState
 from backend.jobs.store import TERMINAL, JobStore
 
 

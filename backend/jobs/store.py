@@ -15,7 +15,7 @@ import time
 import uuid
 from pathlib import Path
 
-from backend.api.schemas import Job, JobState
+from backend.jobs.model import Job, JobState
 from backend.auth import make_private
 
 _SCHEMA = """

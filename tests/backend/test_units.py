@@ -12,7 +12,7 @@ import pytest
 
 from backend.auth import LeaseError, LeaseManager, bearer_token, load_or_create_token
 from backend.config import Settings
-from backend.api.schemas import JobState
+from backend.jobs.model import JobState
 from backend.jobs.store import JobStore
 from backend.recording import McapFile, is_complete, read_messages, repair
 
@@ -115,7 +115,7 @@ class _Snap:
 def test_slow_clients_drop_frames_and_never_block(monkeypatch):
     import backend.telemetry as telemetry
 
-    monkeypatch.setattr(telemetry, "snapshot_message", lambda snap, wall: {"tick": snap.tick})
+    monkeypatch.setattr(telemetry, "snapshot_message", lambda snap, wall, params=None: {"tick": snap.tick})
 
     async def scenario():
         hub = telemetry.TelemetryHub(loop_rate_hz=500.0, telemetry_rate_hz=500.0)
@@ -125,8 +125,8 @@ def test_slow_clients_drop_frames_and_never_block(monkeypatch):
         for tick in range(1, 51):
             hub.on_tick(_Snap(tick))                          # what the loop thread does
             await asyncio.sleep(0)                            # let _publish run
-            got.append(json.loads(await hub.next_frame(fast))["tick"])
-        last = json.loads(await hub.next_frame(slow))["tick"]  # the slow one reads once, at the end
+            got.append(json.loads(await asyncio.wait_for(hub.next_frame(fast), 5.0))["tick"])
+        last = json.loads(await asyncio.wait_for(hub.next_frame(slow), 5.0))["tick"]  # the slow one reads once, at the end
         return got, last, slow
 
     got, last, slow = asyncio.run(scenario())
