@@ -39,6 +39,7 @@ import time
 import numpy as np
 
 from backend.console_state import console_of, current_lease_id
+from backend.telemetry import HIGH_TENSION_FRACTION
 from backend.teleop import TeleopRefused, teleop_of
 from model.kinematics import pose_from_angles
 from model.params import CABLE_JOINT, N_CABLES
@@ -101,21 +102,12 @@ def cylinder_mesh(segments: int = 20, centred: bool = False) -> tuple[np.ndarray
 def tension_colours(tensions: np.ndarray, t_min: float, t_max: float) -> np.ndarray:
     """RGB (18, 3) uint8 for measured tensions (N): slack, nominal (green..yellow), high, overload."""
     t = np.nan_to_num(np.asarray(tensions, dtype=float), nan=0.0)
-    frac = np.clip(t / (0.8 * t_max), 0.0, 1.0)[:, None]
+    frac = np.clip(t / (HIGH_TENSION_FRACTION * t_max), 0.0, 1.0)[:, None]
     out = NOMINAL_LOW + frac * (NOMINAL_HIGH - NOMINAL_LOW)
-    out = np.where((t >= 0.8 * t_max)[:, None], HIGH_COLOUR, out)
+    out = np.where((t >= HIGH_TENSION_FRACTION * t_max)[:, None], HIGH_COLOUR, out)
     out = np.where((t >= t_max)[:, None], OVERLOAD_COLOUR, out)
     out = np.where((t < t_min)[:, None], SLACK_COLOUR, out)
     return out.astype(np.uint8)
-
-
-def tension_class(tension: float, t_min: float, t_max: float) -> str:
-    """'slack', 'nominal', 'high' or 'overload' (the colour classes of the cables and the bars)."""
-    if not np.isfinite(tension) or tension < t_min:
-        return "slack"
-    if tension >= t_max:
-        return "overload"
-    return "high" if tension >= 0.8 * t_max else "nominal"
 
 
 # cable j runs through holes P_0j, D_1j, P_1j, ..., D_tj, P_tj: the segments it has
@@ -386,13 +378,16 @@ class ConsoleScene:
                 traceback.print_exc()
                 time.sleep(0.5)
 
+    def _tension_window(self) -> tuple[float, float]:
+        """(T_min, T_max) N of the cable colours: the supervisor's (the console's bars use the same)."""
+        return self.runtime.tension_window() or (0.5, self.params.max_tension)
+
     def _needs_redraw(self, snap) -> bool:
         """Whether the robot moved visibly since the last drawing (sensor noise at rest does not
         count): a still robot costs no messages, so the browser and the loop stay unloaded."""
-        t_min = self.runtime.loop.limits.min_tension if self.runtime.loop is not None else 0.5
         key = (np.asarray(snap.measured_angles), np.asarray(snap.desired_angles),
                np.array([snap.table_measured, snap.table_desired]),
-               tension_colours(snap.measured_tensions, t_min, self.params.max_tension),
+               tension_colours(snap.measured_tensions, *self._tension_window()),
                self.state.version, self._mode, self.teleop.active_target is not None, self._trace_job)
         last = self._last_drawn
         self._last_drawn = key
@@ -420,8 +415,7 @@ class ConsoleScene:
             self._ghost.update(desired, float(snap.table_desired))
         self._cables.visible = view["cables"]
         if view["cables"]:
-            t_min = self.runtime.loop.limits.min_tension if self.runtime.loop is not None else 0.5
-            colours = tension_colours(snap.measured_tensions, t_min, p.max_tension)[_CABLE_OF_SEGMENT]
+            colours = tension_colours(snap.measured_tensions, *self._tension_window())[_CABLE_OF_SEGMENT]
             self._cables.points = cable_segments(measured, table).astype(np.float32)
             self._cables.colors = np.repeat(colours[:, None, :], 2, axis=1)
         self._frames.visible = view["frames"]

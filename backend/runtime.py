@@ -75,7 +75,7 @@ class Runtime:
         self.can_emulator = None               # the emulated CAN devices' process (driver = "can", emulated)
         self.telemetry = TelemetryHub(settings.loop_rate_hz, settings.telemetry_rate_hz,
                                       wall_time=lambda: None if self.loop is None else self.loop.wall_time,
-                                      params=self.params)
+                                      params=self.params, tension_window=self.tension_window)
         self.leases = LeaseManager(settings.lease_timeout_s, on_change=self._lease_changed)
         self.token, self.token_generated = load_or_create_token(
             settings.token.get_secret_value() if settings.token else None, settings.token_path)
@@ -284,6 +284,14 @@ class Runtime:
         e-stop route calls it on the event loop, never queued behind a thread pool). The loop
         process takes it at its next tick from the ring's e-stop counter."""
         self.loop.request_estop()
+
+    def tension_window(self) -> tuple[float, float] | None:
+        """(T_min, T_max) N of the supervisor: a cable below T_min is slack, at T_max overloaded
+        (the console's bars, the scene's colours and the telemetry's tension classes)."""
+        if self.loop is None:
+            return None
+        limits = self.loop.limits
+        return limits.min_tension, limits.max_tension or self.params.max_tension
 
     def estop_followup(self, reason: str, confirm_within: float = ESTOP_CONFIRM_WAIT) -> bool:
         """After the stop: the reason recorded with it, teleoperation ends, robot jobs fail or are

@@ -41,13 +41,32 @@ def _clean(value):
     return value
 
 
-def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None) -> dict:
+HIGH_TENSION_FRACTION = 0.8        # of T_max: from here on a cable's tension counts as high
+
+
+def tension_classes(tensions, t_min: float, t_max: float) -> list[str]:
+    """'slack' (below ``t_min``, or no reading), 'nominal', 'high' (from 0.8 T_max) or 'overload'
+    (``t_max`` and above) for each tension (N): the one rule behind the scene's cable colours, the
+    console's tension bars and its alarms."""
+    t = np.asarray(tensions, dtype=float)
+    out = np.full(t.shape, "nominal", dtype=object)
+    out[t >= HIGH_TENSION_FRACTION * t_max] = "high"
+    out[t >= t_max] = "overload"
+    out[~np.isfinite(t) | (t < t_min)] = "slack"
+    return out.tolist()
+
+
+def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None,
+                     tension_window: tuple[float, float] | None = None) -> dict:
     """The snapshot as the JSON object of :class:`backend.api.schemas.Snapshot`. With the robot's
-    ``params``, also the joint centres of the commanded and the measured pose in the world frame
-    (computed here, once per message, so that no client needs kinematics of its own)."""
+    ``params``, also the joint centres of the commanded and the measured pose in the world frame;
+    with the ``tension_window`` (T_min, T_max) N, each cable's :func:`tension_classes` (computed
+    here, once per message, so that no client needs kinematics or the rule of its own)."""
     out = _clean(snap.to_dict())
     out["tension_problems"] = [str(p) for p in snap.tension_problems]
     out["wall_time"] = wall_time
+    if tension_window is not None:
+        out["tension_classes"] = tension_classes(snap.measured_tensions, *tension_window)
     if params is not None:
         out["joint_centres_desired"] = _clean(world_joint_centres(snap.desired_angles, snap.table_desired, params))
         out["joint_centres_measured"] = _clean(world_joint_centres(snap.measured_angles, snap.table_measured,
@@ -55,11 +74,12 @@ def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: Rob
     return out
 
 
-def _frame_text(latest: tuple[Snapshot, float], params: RobotParams | None) -> str:
+def _frame_text(latest: tuple[Snapshot, float], params: RobotParams | None,
+                tension_window: tuple[float, float] | None) -> str:
     """A telemetry frame: the snapshot's JSON with ``sent_time``, when the service encoded it (s
     since the epoch): a client splits its latency into the service's part (``sent_time -
     wall_time``) and the way to it."""
-    msg = snapshot_message(*latest, params=params)
+    msg = snapshot_message(*latest, params=params, tension_window=tension_window)
     msg["sent_time"] = time.time()
     return json.dumps(msg, separators=(",", ":"))
 
@@ -90,11 +110,14 @@ class TelemetryHub:
     """Fan-out of snapshots to WebSocket clients; see the module docstring."""
 
     def __init__(self, loop_rate_hz: float, telemetry_rate_hz: float,
-                 wall_time: Callable[[], float | None] | None = None, params: RobotParams | None = None):
+                 wall_time: Callable[[], float | None] | None = None, params: RobotParams | None = None,
+                 tension_window: Callable[[], tuple[float, float] | None] | None = None):
         """``wall_time()``: when the snapshot given to :meth:`on_tick` was published (the loop
         process's clock, s since the epoch); by default, when ``on_tick`` is called. ``params``:
-        the robot's, for the joint centres in every frame."""
+        the robot's, for the joint centres in every frame; ``tension_window()``: (T_min, T_max) N
+        for the tension classes in every frame (None: none)."""
         self.params = params
+        self._tension_window = tension_window or (lambda: None)
         self.rate_hz = telemetry_rate_hz
         self._every = max(1, int(round(loop_rate_hz / telemetry_rate_hz)))
         self._wall_time = wall_time
@@ -140,7 +163,7 @@ class TelemetryHub:
         latest = self._latest
         if latest is None or not self._clients:
             return
-        text = _frame_text(latest, self.params)
+        text = _frame_text(latest, self.params, self._tension_window())
         self.frames += 1
         frame = self.frames
         now = time.monotonic()
@@ -162,7 +185,7 @@ class TelemetryHub:
         client = _Client(min_interval=1.0 / rate)
         latest = self._latest
         if latest is not None:                    # the first frame at once
-            client.slot = (self.frames, _frame_text(latest, self.params))
+            client.slot = (self.frames, _frame_text(latest, self.params, self._tension_window()))
             client.event.set()
         self._clients.add(client)
         return client

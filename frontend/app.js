@@ -1,7 +1,7 @@
 // The operator console: header (e-stop, state, lease, connection, sign-in), the embedded viser
 // 3D scene, the live dashboard and the side panels. Plain ES modules, no build step.
 import { ApiError, Telemetry, get, post, del, request, session } from "./api.js";
-import { Dashboard, tensionClass } from "./dashboard.js";
+import { Dashboard } from "./dashboard.js";
 import { JointsPanel } from "./joints.js";
 import { PathPanel } from "./path.js";
 import { TeleopPanel } from "./teleop.js";
@@ -201,11 +201,9 @@ class App {
     }
     const pp = (prev.tension_problems || []).join("|"), sp = (s.tension_problems || []).join("|");
     if (sp && sp !== pp) this.log("warn", `tensions: ${s.tension_problems.join("; ")}`);
-    if (s.state === "running") {
-      const c = this.config;
+    if (s.state === "running" && prev.tension_classes && s.tension_classes) {
       for (let j = 0; j < 18; j++) {
-        const a = tensionClass(prev.measured_tensions[j], c.min_tension, c.max_tension);
-        const b = tensionClass(s.measured_tensions[j], c.min_tension, c.max_tension);
+        const a = prev.tension_classes[j], b = s.tension_classes[j];
         if (a !== b && (b === "slack" || b === "overload")) {
           this.log(b === "overload" ? "bad" : "warn", `C${j + 1} ${b} (${(s.measured_tensions[j] ?? 0).toFixed(1)} N)`);
         }

@@ -5,12 +5,6 @@ import { $, deg, fmt, h, mm } from "./util.js";
 const HISTORY_S = 30;                 // s of angle history kept
 const JOINT_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"];
 
-export function tensionClass(t, tMin, tMax) {
-  if (t === null || !Number.isFinite(t) || t < tMin) return "slack";
-  if (t >= tMax) return "overload";
-  return t >= 0.8 * tMax ? "high" : "nominal";
-}
-
 export class TensionBars {
   constructor(root, { pretension, maxTension, minTension }) {
     this.root = root;
@@ -48,11 +42,12 @@ export class TensionBars {
     return Math.min(100, 100 * Math.sqrt(Math.max(t, 0) / (1.08 * this.tMax)));
   }
 
-  update(measured, desired) {
+  /** Measured and desired tensions (18) N, and the service's tension class of each cable. */
+  update(measured, desired, classes) {
     for (let j = 0; j < 18; j++) {
       const t = measured[j];
       const r = this.rows[j];
-      const cls = tensionClass(t, this.tMin, this.tMax);
+      const cls = classes ? classes[j] : "nominal";
       r.row.className = `tbar ${cls}${j % 6 === 0 && j > 0 ? " group-start" : ""}`;
       r.row.dataset.value = t === null ? "" : t.toFixed(3);
       r.fill.style.width = `${this.x(t ?? 0)}%`;
@@ -150,7 +145,7 @@ export class Dashboard {
     this.beta.push(t, s.measured_angles, s.desired_angles);
     if (now - this.lastDraw < 100) return;           // draw at 10 Hz at most
     this.lastDraw = now;
-    this.bars.update(s.measured_tensions, s.desired_tensions);
+    this.bars.update(s.measured_tensions, s.desired_tensions, s.tension_classes);
     const stamp = $("#tension-stamp");
     stamp.textContent = `t = ${s.time.toFixed(2)} s`;
     stamp.dataset.tick = String(s.tick);

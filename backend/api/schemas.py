@@ -59,6 +59,8 @@ class Snapshot(BaseModel):
     wall_time: float | None = Field(None, description="wall clock when the tick was published, s since the epoch")
     sent_time: float | None = Field(None, description="telemetry frames only: wall clock when the service "
                                     "encoded the frame, s since the epoch")
+    tension_classes: list[str] | None = Field(None, description="per cable: slack, nominal, high (from 0.8 "
+                                              "T_max) or overload (the console's colours)")
     joint_centres_desired: list[list[float | None]] | None = Field(
         None, description="O_m1..O_m7 of the commanded pose (the tip last), 7 x [x, y, z] m, world frame "
                           "(the sliding table included)")

@@ -43,6 +43,11 @@ def test_stream_at_the_telemetry_rate_and_a_slower_one(server):
                              ("measured_angles", "table_measured", "joint_centres_measured")):
         expected = pose_from_angles(np.array(f[pose]), RobotParams()).joint_centers + [f[table], 0.0, 0.0]
         assert np.allclose(f[key], expected, atol=1e-12), key
+    # and each cable's tension class, by the rule the scene's colours use
+    from backend.telemetry import tension_classes
+    config = server.client().get("/api/console/config").json()
+    assert f["tension_classes"] == tension_classes(f["measured_tensions"], config["min_tension"], config["max_tension"])
+    assert set(f["tension_classes"]) <= {"slack", "nominal", "high", "overload"}
     with _ws(server, "?rate=10") as ws:
         slow = _receive_for(ws, 2.0)
     assert 15 <= len(slow) <= 25, len(slow)

@@ -293,7 +293,8 @@ def test_drawing_helpers():
     from scipy.spatial.transform import Rotation
 
     from backend.console_scene import (_CABLE_SEGMENTS, OVERLOAD_COLOUR, SLACK_COLOUR, cable_segments,
-                                       tension_class, tension_colours, wxyz_from_matrices)
+                                       tension_colours, wxyz_from_matrices)
+    from backend.telemetry import tension_classes
     from model.kinematics import pose_from_angles
     from model.params import CABLE_JOINT, RobotParams
 
@@ -313,7 +314,8 @@ def test_drawing_helpers():
             assert np.allclose(segs[n, 0], segs[n - 1, 1])
     c = tension_colours(np.array([0.1, 10.0, 170.0, 250.0] + [10.0] * 14), 0.5, 200.0)
     assert (c[0] == SLACK_COLOUR).all() and (c[3] == OVERLOAD_COLOUR).all()
-    assert [tension_class(t, 0.5, 200.0) for t in (0.1, 10.0, 170.0, 250.0)] == ["slack", "nominal", "high", "overload"]
+    assert tension_classes([0.1, 10.0, 170.0, 250.0, float("nan")], 0.5, 200.0) == \
+        ["slack", "nominal", "high", "overload", "slack"]
 
 
 def test_an_idle_session_ending_never_stops_another_commands_move(runtime):

@@ -145,8 +145,8 @@ def get_config(runtime: RuntimeDep) -> ConsoleConfig:
     return ConsoleConfig(
         angle_names=list(ANGLE_NAMES), joint_limits=p.joint_limit_array().tolist(),
         table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
-        pretension=p.pretension, max_tension=loop.limits.max_tension or p.max_tension,
-        min_tension=loop.limits.min_tension, loop_rate_hz=loop.config.rate_hz,
+        pretension=p.pretension, max_tension=runtime.tension_window()[1],
+        min_tension=runtime.tension_window()[0], loop_rate_hz=loop.config.rate_hz,
         telemetry_rate_hz=runtime.settings.telemetry_rate_hz, max_joint_rate=loop.config.max_joint_rate,
         modes=[m.value for m in ControlMode], gain_presets=list(GAIN_PRESETS), scene_modes=list(MODES),
         scene_path=None if runtime.scene is None else "/scene/",

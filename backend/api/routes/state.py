@@ -32,7 +32,7 @@ def get_state(runtime: RuntimeDep) -> StateResponse:
     snap = runtime.loop.snapshot
     data = None
     if snap is not None:
-        data = snapshot_message(snap, runtime.loop.wall_time, runtime.params)
+        data = snapshot_message(snap, runtime.loop.wall_time, runtime.params, runtime.tension_window())
     recorder = runtime.recorder
     status = getattr(runtime.loop, "status", None)
     return StateResponse(snapshot=data, lease=lease_info(runtime),
