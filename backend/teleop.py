@@ -119,6 +119,9 @@ class Teleop:
         self.timeout = float(timeout)
         self.period = 1.0 / rate_hz
         self._lock = threading.RLock()
+        # held while a segment is computed and posted: an end waits for the one in flight, so that
+        # its hold supersedes the session's last reference, never one posted just after it
+        self._post_lock = threading.Lock()
         self._session: _Session | None = None
         self._thread: threading.Thread | None = None
         self._closed = False
@@ -231,9 +234,11 @@ class Teleop:
             self.last_end = {"reason": reason, "time": time.time(), "held": hold, "owner": session.owner}
         # hold what this session set moving, and only that: a session that never moved the robot,
         # or whose last segment another command has replaced since, leaves the robot as it is
-        if hold and self.loop is not None and session.reference_id is not None:
+        with self._post_lock:                  # a segment in flight lands first (and is the one held)
+            reference_id = session.reference_id
+        if hold and self.loop is not None and reference_id is not None:
             try:
-                self.loop.hold(supersedes=session.reference_id)
+                self.loop.hold(supersedes=reference_id)
             except ReferenceSuperseded:
                 pass
             except Exception:  # noqa: BLE001 - the loop is stopping: nothing to hold
@@ -327,6 +332,12 @@ class Teleop:
         return None, False
 
     def _post(self, session: _Session) -> None:
+        with self._post_lock:
+            if self._session is not session:      # ended meanwhile: it posts nothing more
+                return
+            self._post_segment(session)
+
+    def _post_segment(self, session: _Session) -> None:
         loop = self.loop
         cfg = loop.config
         with self._lock:

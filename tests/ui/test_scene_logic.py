@@ -165,6 +165,40 @@ def test_the_streamed_reference_is_smooth(runtime):
     assert jumps.max() < allowed, f"the reference steps by {jumps.max():.2e} rad (allowed {allowed:.2e})"
 
 
+def test_a_segment_in_flight_when_the_session_ends_is_held(runtime):
+    """The keys let go while the teleoperation thread is posting a segment: the end waits for it,
+    and its hold stops that segment (it used to hold the one before, or nothing, and the robot
+    ran the in-flight segment to its target after the deadman had ended the session)."""
+    rt = runtime
+    settle(rt)
+    owner = "http:tester"
+    start = commanded_tip(rt)
+    real = rt.loop.run_trajectory
+    posting, release = threading.Event(), threading.Event()
+
+    def slow_post(*args, **kwargs):
+        posting.set()
+        release.wait(2.0)
+        return real(*args, **kwargs)
+
+    rt.loop.run_trajectory = slow_post
+    try:
+        rt.teleop.update(start + np.array([-0.005, 0.0, 0.02]), owner=owner, source="keyboard")
+        assert posting.wait(2.0), "the teleoperation thread posted no segment"
+        ender = threading.Thread(target=rt.teleop.end, args=("keys released",), kwargs={"owner": owner})
+        ender.start()
+        time.sleep(0.1)                               # the end is waiting for the segment in flight
+        release.set()
+        ender.join(5.0)
+    finally:
+        del rt.loop.run_trajectory
+    assert not rt.teleop.status()["active"]
+    time.sleep(0.1)
+    a = rt.loop.snapshot.desired_angles
+    time.sleep(0.4)
+    assert np.array_equal(a, rt.loop.snapshot.desired_angles), "the robot ran on after the session ended"
+
+
 def test_the_deadman_holds_when_updates_stop(runtime):
     rt = runtime
     settle(rt)
