@@ -6,11 +6,10 @@ const HISTORY_S = 30;                 // s of angle history kept
 const JOINT_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"];
 
 export class TensionBars {
-  constructor(root, { pretension, maxTension, minTension }) {
+  constructor(root, { pretension, maxTension }) {
     this.root = root;
     this.tPre = pretension;
     this.tMax = maxTension;
-    this.tMin = minTension;
     this.rows = [];
     root.replaceChildren();
     for (let j = 0; j < 18; j++) {
@@ -118,7 +117,7 @@ export class Dashboard {
   constructor(config) {
     this.config = config;
     this.bars = new TensionBars($("#tension-bars"), {
-      pretension: config.pretension, maxTension: config.max_tension, minTension: config.min_tension });
+      pretension: config.pretension, maxTension: config.max_tension });
     this.alpha = new AngleChart($("#chart-alpha"), 0);
     this.beta = new AngleChart($("#chart-beta"), 1);
     $("#angle-legend").replaceChildren(...JOINT_COLOURS.map((c, i) => h("span", { style: `color:${c}`, text: `J${i + 1}` })));

@@ -142,11 +142,11 @@ def get_config(runtime: RuntimeDep) -> ConsoleConfig:
     from model.params import ANGLE_NAMES
 
     p, loop = runtime.params, runtime.loop
+    t_min, t_max = runtime.tension_window()
     return ConsoleConfig(
         angle_names=list(ANGLE_NAMES), joint_limits=p.joint_limit_array().tolist(),
         table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
-        pretension=p.pretension, max_tension=runtime.tension_window()[1],
-        min_tension=runtime.tension_window()[0], loop_rate_hz=loop.config.rate_hz,
+        pretension=p.pretension, max_tension=t_max, min_tension=t_min, loop_rate_hz=loop.config.rate_hz,
         telemetry_rate_hz=runtime.settings.telemetry_rate_hz, max_joint_rate=loop.config.max_joint_rate,
         modes=[m.value for m in ControlMode], gain_presets=list(GAIN_PRESETS), scene_modes=list(MODES),
         scene_path=None if runtime.scene is None else "/scene/",
