@@ -26,6 +26,7 @@ from backend.config import REPO_ROOT, Settings
 from backend.control.loop import LoopCommandError
 from backend.loophost.client import LoopUnavailable
 from backend.runtime import Runtime
+from backend.wire import add_to_openapi
 
 
 class Message(BaseModel):
@@ -91,8 +92,22 @@ def create_app(settings: Settings | None = None, on_started: Callable[[Runtime],
         return JSONResponse(status_code=422, content={"detail": [{"loc": ["body"], "msg": str(exc),
                                                                   "type": "value_error"}]})
 
+    _add_wire_schemas(app)
     _mount_console(app)
     return app
+
+
+def _add_wire_schemas(app: FastAPI) -> None:
+    """The OpenAPI document also defines the streamed messages (:mod:`backend.wire`): the telemetry
+    frames, the telemetry client's message and the recordings' channels."""
+    build = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            app.openapi_schema = add_to_openapi(build())
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 def _mount_console(app: FastAPI) -> None:

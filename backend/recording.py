@@ -68,24 +68,19 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from backend.auth import make_private
-from backend.api.schemas import Snapshot as SnapshotSchema
 from backend.telemetry import snapshot_message
+from backend.wire import Event, Snapshot as SnapshotMessage, json_schema
 
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK_SIZE = 256 * 1024        # uncompressed bytes; 0.5 s of snapshots at 100 Hz are ~180 kB
 SNAPSHOT_TOPIC = "/csr/snapshot"
 EVENT_TOPIC = "/csr/events"
-EVENT_SCHEMA = {
-    "type": "object", "title": "csr.Event",
-    "properties": {"kind": {"type": "string"}, "message": {"type": "string"},
-                   "job": {"type": ["string", "null"]}, "wall_time": {"type": "number"}},
-}
 
 
 def channel_schemas() -> dict[str, tuple[str, dict]]:
     """topic -> (schema name, JSON schema) of every channel."""
-    return {SNAPSHOT_TOPIC: ("csr.Snapshot", SnapshotSchema.model_json_schema()),
-            EVENT_TOPIC: ("csr.Event", EVENT_SCHEMA)}
+    return {SNAPSHOT_TOPIC: ("csr.Snapshot", json_schema(SnapshotMessage)),
+            EVENT_TOPIC: ("csr.Event", json_schema(Event))}
 
 
 def _record(record: McapRecord) -> bytes:
@@ -662,7 +657,7 @@ class Recorder:
                 self._job = None
 
     def _event(self, kind: str, message: str, job: str | None) -> None:
-        data = json.dumps({"kind": kind, "message": message, "job": job, "wall_time": time.time()}).encode()
+        data = Event(kind=kind, message=message, job=job, wall_time=time.time()).model_dump_json().encode()
         now = time.time_ns()
         if self._file is not None:
             self._file.write(EVENT_TOPIC, now, data)

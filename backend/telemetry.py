@@ -58,7 +58,7 @@ def tension_classes(tensions, t_min: float, t_max: float) -> list[str]:
 
 def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None,
                      tension_window: tuple[float, float] | None = None) -> dict:
-    """The snapshot as the JSON object of :class:`backend.api.schemas.Snapshot`. With the robot's
+    """The snapshot as the JSON object of :class:`backend.wire.Snapshot`. With the robot's
     ``params``, also the joint centres of the commanded and the measured pose in the world frame;
     with the ``tension_window`` (T_min, T_max) N, each cable's :func:`tension_classes` (computed
     here, once per message, so that no client needs kinematics or the rule of its own)."""

@@ -1,6 +1,8 @@
 // The console's link to the service: REST calls with the operator token and the control lease,
 // and the telemetry WebSocket. SI units on the wire (rad, m, N, s).
 
+import { frameMismatch, watched } from "./wirecheck.js";
+
 const TOKEN_KEY = "csr.token";
 const LEASE_KEY = "csr.lease";
 const OPERATOR_KEY = "csr.operator";
@@ -67,7 +69,8 @@ export const del = (path) => request("DELETE", path);
 
 /**
  * Telemetry: snapshots at `rate` Hz. Reconnects with backoff; calls onFrame(snapshot) and
- * onStatus({connected, error}).
+ * onStatus({connected, mismatch}); `mismatch` (after a connection's first frame) lists how the
+ * frames differ from the schema this page was built with ([] when they agree).
  */
 export class Telemetry {
   constructor({ rate = 20, onFrame, onStatus }) {
@@ -94,6 +97,7 @@ export class Telemetry {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
     const ws = new WebSocket(`${scheme}://${location.host}/api/telemetry?rate=${this.rate}`);
     this.ws = ws;
+    let first = true;
     ws.onopen = () => {
       this.backoff = 250;
       this.onStatus({ connected: true });
@@ -101,7 +105,12 @@ export class Telemetry {
     ws.onmessage = (ev) => {
       this.frames += 1;
       try {
-        this.onFrame(JSON.parse(ev.data));
+        const frame = JSON.parse(ev.data);
+        if (first) {
+          first = false;
+          this.onStatus({ connected: true, mismatch: frameMismatch(frame) });
+        }
+        this.onFrame(watched(frame));
       } catch (e) {
         console.error("telemetry frame", e);
       }

@@ -41,7 +41,13 @@ class App {
     this.telemetry = new Telemetry({
       rate: 20,
       onFrame: (s) => this.onFrame(s),
-      onStatus: (st) => this.onConnection(st.connected),
+      onStatus: (st) => {
+        this.onConnection(st.connected);
+        if (st.mismatch && st.mismatch.length) {
+          this.log("warn", `the service speaks another version of the telemetry (${st.mismatch.slice(0, 3).join(", ")}`
+            + `${st.mismatch.length > 3 ? ", ..." : ""}): reload the page`);
+        }
+      },
     });
     this.telemetry.start();
     this.refreshAuth();

@@ -1,4 +1,4 @@
-"""Request and response models of the HTTP API and the telemetry stream: one schema for the wire.
+"""Request and response models of the HTTP API (the streamed messages are :mod:`backend.wire`'s).
 
 The API is SI: angles in rad, lengths in m, tensions in N, times in s. A field in degrees says
 so in its name (``_deg``). Joint angles are 6 rows ``[alpha_i, beta_i]``, joint 1 first; cable
@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from backend.jobs.model import Job, JobState  # noqa: F401 - the API's job models are the domain's
+from backend.wire import Snapshot  # the streamed messages are one schema for the wire
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Row = Annotated[list[Finite], Field(min_length=2, max_length=2)]
@@ -31,64 +32,6 @@ class Request(BaseModel):
 
 
 # ============================================================================ state
-class Trip(BaseModel):
-    code: str = Field(description="machine-readable reason, e.g. 'estop', 'cable.slack'")
-    message: str = Field(description="for operators")
-    time: float | None = Field(None, description="loop time of the trip, s")
-
-
-class LoopStats(BaseModel):
-    period: float = Field(description="nominal period, s")
-    period_p50: float = Field(description="median measured period, s")
-    period_p99: float
-    period_max: float
-    jitter_p99: float = Field(description="p99 of |period - nominal|, s")
-    compute_p50: float = Field(description="median time spent in a tick, s")
-    compute_p99: float
-    overruns: int = Field(description="ticks that started more than a period late")
-    ticks: int
-    reference_delay: float = Field(0.0, description="s the moves and trajectories lag the loop clock by: "
-                                   "stalls of the loop delay them instead of stepping them")
-
-
-class Snapshot(BaseModel):
-    """The control loop's state after one tick (SI units)."""
-
-    tick: int
-    time: float = Field(description="driver time of the tick, s")
-    wall_time: float | None = Field(None, description="wall clock when the tick was published, s since the epoch")
-    sent_time: float | None = Field(None, description="telemetry frames only: wall clock when the service "
-                                    "encoded the frame, s since the epoch")
-    tension_classes: list[str] | None = Field(None, description="per cable: slack, nominal, high (from 0.8 "
-                                              "T_max) or overload (the console's colours)")
-    joint_centres_desired: list[list[float | None]] | None = Field(
-        None, description="O_m1..O_m7 of the commanded pose (the tip last), 7 x [x, y, z] m, world frame "
-                          "(the sliding table included)")
-    joint_centres_measured: list[list[float | None]] | None = Field(
-        None, description="O_m1..O_m7 of the measured pose, 7 x [x, y, z] m, world frame")
-    state: str = Field(description="idle, running, protective_stop, estop, stopped")
-    mode: str = Field(description="control mode: open, single, dual")
-    desired_angles: list[list[float | None]] = Field(description="reference angles, 6 x [alpha, beta], rad")
-    measured_angles: list[list[float | None]] = Field(description="sensor angles, 6 x [alpha, beta], rad")
-    desired_tensions: CableVector = Field(description="driving tensions T_T from the inverse dynamics, N")
-    measured_tensions: CableVector = Field(description="force transducer readings T_F, N")
-    theory_lengths: CableVector = Field(description="cable theory lengths L_T, m")
-    measured_distances: CableVector = Field(description="cable lengths from the measured angles D_F, m")
-    motor_command: CableVector = Field(description="motor displacements L_s commanded, m")
-    motor_positions: CableVector = Field(description="motor displacements measured by the encoders, m")
-    table_desired: float | None = Field(description="sliding-table reference, m")
-    table_measured: float | None = Field(description="sliding-table position, m")
-    reference_done: bool = Field(description="the current move or trajectory has ended")
-    trips: list[Trip] = Field(description="why the loop stopped (empty while running)")
-    faults: list[Trip] = Field(description="active driver faults")
-    stats: LoopStats
-    tension_problems: list[str] = Field(description="tensions the inverse dynamics could not meet")
-    reference_time: float = Field(0.0, description="the clock the moves and trajectories run on, s: the loop "
-                                                   "time less the stalls of the loop")
-    tensioning: bool = Field(False, description="the cables are being tensioned up (start-up, after a reset): "
-                                                "moves wait, teleoperation is refused")
-
-
 class LeaseInfo(BaseModel):
     operator: str = Field(description="who holds the control lease")
     since: float = Field(description="when it was taken, s since the epoch")

@@ -2,7 +2,7 @@
 
 Handlers run in a lane thread of the :class:`~backend.jobs.runner.JobRunner`. They talk to the
 control loop only through its public command methods and its ``snapshot``. Parameters come
-validated by the API's request models (``backend.api.schemas``) and are stored as JSON.
+validated by the caller (the HTTP routes' request models) and are stored as JSON.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ HTTP (httpx) and WebSocket (websockets), like the console and scripts do.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 import httpx
+from websockets.sync.client import connect
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -105,6 +107,23 @@ class ServerProcess:
             self.proc.kill()
             self.proc.wait()
         self._log.close()
+
+
+def telemetry(server, query: str = "", **kwargs):
+    """A WebSocket on the server's ``/api/telemetry`` (``query``: e.g. ``"?rate=10"``)."""
+    return connect(server.url.replace("http", "ws") + "/api/telemetry" + query, open_timeout=5, **kwargs)
+
+
+def receive_for(ws, seconds: float) -> list[dict]:
+    """The telemetry frames ``ws`` receives within ``seconds``, decoded."""
+    frames = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            frames.append(json.loads(ws.recv(timeout=max(0.01, end - time.monotonic()))))
+        except TimeoutError:
+            break
+    return frames
 
 
 def wait_job(client: httpx.Client, job_id: str, timeout: float = 60.0) -> dict:

@@ -13,6 +13,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import jsonschema_rs
 import pytest
 from mcap.reader import SeekingReader, make_reader
 
@@ -46,6 +47,11 @@ def test_a_job_recording_is_listed_downloadable_and_readable(server, op):
     assert snaps[-1]["state"] == "running" and len(snaps[-1]["desired_angles"]) == 6
     events = [json.loads(m.data)["kind"] for _, ch, m in reader.iter_messages(topics=["/csr/events"])]
     assert events[0] == "job.start" and events[-1] == "job.end"
+    # every message fits the JSON Schema its channel declares in the file (backend/wire.py's)
+    validators = {s.id: jsonschema_rs.validator_for(json.loads(s.data)) for s in summary.schemas.values()}
+    for schema, channel, message in reader.iter_messages():
+        errors = [e.message for e in validators[schema.id].iter_errors(json.loads(message.data))]
+        assert not errors, (channel.topic, errors[:3])
     assert any(md.name == "csr" for md in reader.iter_metadata())
 
 

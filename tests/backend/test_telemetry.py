@@ -8,27 +8,13 @@ import time
 import numpy as np
 import pytest
 from websockets.exceptions import InvalidStatus
-from websockets.sync.client import connect
 
-
-def _ws(server, query: str = "", **kwargs):
-    return connect(server.url.replace("http", "ws") + "/api/telemetry" + query, open_timeout=5, **kwargs)
-
-
-def _receive_for(ws, seconds: float) -> list[dict]:
-    frames = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        try:
-            frames.append(json.loads(ws.recv(timeout=max(0.01, end - time.monotonic()))))
-        except TimeoutError:
-            break
-    return frames
+from serverproc import receive_for, telemetry
 
 
 def test_stream_at_the_telemetry_rate_and_a_slower_one(server):
-    with _ws(server) as ws:
-        frames = _receive_for(ws, 2.0)
+    with telemetry(server) as ws:
+        frames = receive_for(ws, 2.0)
     assert 80 <= len(frames) <= 110, len(frames)                  # 50 Hz default
     ticks = [f["tick"] for f in frames]
     assert ticks == sorted(ticks) and len(set(ticks)) == len(ticks)
@@ -48,17 +34,17 @@ def test_stream_at_the_telemetry_rate_and_a_slower_one(server):
     config = server.client().get("/api/console/config").json()
     assert f["tension_classes"] == tension_classes(f["measured_tensions"], config["min_tension"], config["max_tension"])
     assert set(f["tension_classes"]) <= {"slack", "nominal", "high", "overload"}
-    with _ws(server, "?rate=10") as ws:
-        slow = _receive_for(ws, 2.0)
+    with telemetry(server, "?rate=10") as ws:
+        slow = receive_for(ws, 2.0)
     assert 15 <= len(slow) <= 25, len(slow)
 
 
 def test_a_stalled_client_does_not_slow_the_others(server):
-    stalled = _ws(server, close_timeout=0.2)          # never reads: its socket buffers fill, then it only skips frames
+    stalled = telemetry(server, close_timeout=0.2)          # never reads: its socket buffers fill, then it only skips frames
     try:
         time.sleep(1.0)
-        with _ws(server) as ws:
-            frames = _receive_for(ws, 2.0)
+        with telemetry(server) as ws:
+            frames = receive_for(ws, 2.0)
         assert len(frames) >= 80, len(frames)
         timing = server.client().get("/api/state/timing", params={"seconds": 2}).json()
         assert timing["error_p50"] < 0.5e-3, timing
@@ -68,11 +54,11 @@ def test_a_stalled_client_does_not_slow_the_others(server):
 
 def test_foreign_origins_are_refused(server):
     with pytest.raises(InvalidStatus) as info:
-        with _ws(server, origin="http://evil.example.com"):
+        with telemetry(server, origin="http://evil.example.com"):
             pass
     assert info.value.response.status_code == 403
-    with _ws(server, origin=server.url) as ws:                  # the console's own origin
+    with telemetry(server, origin=server.url) as ws:                  # the console's own origin
         assert json.loads(ws.recv(timeout=2))["tick"] > 0
     with pytest.raises(InvalidStatus):
-        with _ws(server, "?rate=-1"):
+        with telemetry(server, "?rate=-1"):
             pass

@@ -105,8 +105,12 @@ def console_page(browser, console_server):
 
 @pytest.fixture
 def console(console_page):
-    """The module's console page; an error in the page during the test fails it."""
+    """The module's console page; an error in the page during the test fails it, and so does a
+    panel reading a telemetry field the wire schema does not define (the page runs with
+    ``?wirecheck=1``: frontend/wirecheck.js)."""
     before = len(console_page.errors)
     yield console_page
     errors = console_page.errors[before:]
     assert not errors, f"errors in the page: {errors}"
+    unknown = console_page.evaluate("window.csrUnknownFields || []")
+    assert not unknown, f"the console reads telemetry fields the schema (backend/wire.py) does not define: {unknown}"

@@ -44,7 +44,7 @@ def open_console(browser, server, *, width: int = 1280, height: int = 800, signe
     page.errors = errors
     # the 3D view from another site (localhost; the console is on 127.0.0.1): Chromium renders it in
     # a process of its own, where its software WebGL does not stall the console's panels
-    page.goto(server.url + "/?sceneHost=localhost" + (f"&sceneDpr={SCENE_DPR}" if SCENE_DPR else ""))
+    page.goto(server.url + "/?sceneHost=localhost&wirecheck=1" + (f"&sceneDpr={SCENE_DPR}" if SCENE_DPR else ""))
     page.wait_for_function("window.csrConsole && window.csrConsole.snap !== null", timeout=20_000)
     scene = page.frame_locator("#scene")
     scene.locator("canvas").first.wait_for(state="visible", timeout=20_000)

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import asyncio
-import json
 from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
 
 from backend.api.guard import StrictJsonRoute
 from backend.api.deps import RuntimeDep
 from backend.api.wsproxy import relay
 from backend.api.schemas import LeaseInfo, LoopTiming, RobotInfo, StateResponse
 from backend.telemetry import snapshot_message
+from backend.wire import TelemetryRate
 from model.control import GAIN_PRESETS, ControlMode
 from model.params import ANGLE_NAMES
 
@@ -124,11 +125,10 @@ async def telemetry(websocket: WebSocket, rate: float | None = None):
             text = message.get("text")
             if text:
                 try:
-                    new_rate = float(json.loads(text).get("rate"))
-                    if 0.0 < new_rate <= 1000.0:
-                        client.min_interval = 1.0 / min(new_rate, hub.rate_hz)
-                except (ValueError, TypeError, AttributeError):
-                    pass
+                    new_rate = TelemetryRate.model_validate_json(text).rate
+                except ValidationError:
+                    continue                # not a rate message (backend.wire): ignored, the stream goes on
+                client.min_interval = 1.0 / min(new_rate, hub.rate_hz)
 
     tasks = [asyncio.create_task(send()), asyncio.create_task(receive())]
     try:
