@@ -19,8 +19,10 @@ import numpy as np
 
 from benchmarks._timing import per_call, row
 from model import planning as pl
+from model._path_kernels import _follow_batch
 from model.kinematics import pose_from_angles
 from model.params import RobotParams
+from model.planning import feasibility
 from model.tip_ik import solve_tip_ik
 
 
@@ -52,8 +54,8 @@ def main() -> None:
     def hundred_steps():
         k = batch[0] % 200
         batch[0] += 1
-        pl._follow_batch(path.breaks, path.coeffs, path.line_start, path.straight_length,
-                         taus[k * n:(k + 1) * n] + lengths[0], lengths, u, pts, ang, dev, st)
+        _follow_batch(path.breaks, path.coeffs, path.line_start, path.straight_length,
+                      taus[k * n:(k + 1) * n] + lengths[0], lengths, u, pts, ang, dev, st)
 
     per_step = per_call(hundred_steps, repeat=2000) / n
     print(row("follow-the-leader step (compiled, per step)", per_step, target_us=100))
@@ -72,15 +74,15 @@ def main() -> None:
         t0 = time.perf_counter()
         plan = pl.plan_tip_path(waypoints, straight, 0.0, params)
         full.append(time.perf_counter() - t0)
-    no_dyn = pl._inverse_dynamics
+    no_dyn = feasibility._inverse_dynamics
     try:
-        pl._inverse_dynamics = None
+        feasibility._inverse_dynamics = None
         for _ in range(7):
             t0 = time.perf_counter()
             pl.plan_tip_path(waypoints, straight, 0.0, params)
             quick.append(time.perf_counter() - t0)
     finally:
-        pl._inverse_dynamics = no_dyn
+        feasibility._inverse_dynamics = no_dyn
     print(f"plan 0.5 m path at 1 ms ({len(plan.times)} samples, {plan.duration:.2f} s of motion, "
           f"feasible: {plan.report.ok})")
     print(f"  {'end to end':<40} median {np.median(full) * 1e3:8.1f} ms   max {np.max(full) * 1e3:8.1f} ms")
