@@ -268,7 +268,7 @@ def test_a_recording_is_current_before_its_file_exists(tmp_path, monkeypatch):
             seen.append((recorder.current, path.exists()))
             super().__init__(path, *args, **kwargs)
 
-    monkeypatch.setattr(recording, "McapFile", Spy)
+    monkeypatch.setattr(recording.recorder, "McapFile", Spy)
     recorder = recording.Recorder(None, tmp_path)          # begin and end do not use the loop
     name = recorder.begin("j1", {"kind": "move_to"})
     assert seen == [(name, False)] and recorder.current == name
