@@ -18,7 +18,8 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import (BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict,
                                TomlConfigSettingsSource)
 
-from model.control import GAIN_PRESETS, ControlMode
+from model.control import ControlMode
+from model.gains import GAIN_PRESETS
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LOOPBACK_NAMES = ("localhost",)

@@ -28,7 +28,8 @@ from model.profiles import PEAK_RATE, min_jerk
 from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
 from backend.control.supervisor import Supervisor, SupervisorLimits, Trip
 from model import dynamics, kinematics
-from model.control import GAIN_PRESETS, CableController, ControlGains, ControlMode
+from model.control import CableController, ControlMode
+from model.gains import GAIN_PRESETS, ControlGains
 from model.params import N_CABLES, RobotParams
 
 # A tick advances the references by at most this many periods: a longer stall delays them.

@@ -34,7 +34,7 @@ from backend.control.snapshot import LoopState, Snapshot
 from backend.control.supervisor import SupervisorLimits
 from backend.loophost.child import LoopSpec, main as child_main
 from backend.loophost.ring import RingTrip, SnapshotRing, Truth, snapshot_of
-from model.control import ControlGains
+from model.gains import ControlGains
 from model.params import RobotParams
 
 START_TIMEOUT = 120.0        # s for a loop process to report ready (a cold machine compiles kernels)
@@ -306,7 +306,7 @@ class LoopProcess:
                 self._gains = self._call("gains")
             except LoopUnavailable:
                 if self._gains is None:
-                    from model.control import GAIN_PRESETS
+                    from model.gains import GAIN_PRESETS
 
                     self._gains = GAIN_PRESETS[self.config.gains]
         return self._gains

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from model.control import (DRIVE_MAX_SPEED, GAIN_BOUNDS, GAIN_PRESETS, MAX_PERIOD_TRAVEL, NOMINAL_CABLE_STIFFNESS,
-                           NOMINAL_RATE_HZ, PAPER_GAINS, TUNED_GAINS, CableController, ControlGains, ControlMode,
-                           cable_stiffnesses, gain_bounds_json, gain_warnings, static_loop_limit)
+from model.cables import cable_stiffnesses
+from model.control import CableController, ControlMode
+from model.gains import (DRIVE_MAX_SPEED, GAIN_BOUNDS, GAIN_PRESETS, MAX_PERIOD_TRAVEL, NOMINAL_CABLE_STIFFNESS,
+                         NOMINAL_RATE_HZ, PAPER_GAINS, TUNED_GAINS, ControlGains, gain_bounds_json, gain_warnings,
+                         static_loop_limit)
 from model.params import N_CABLES
 
 TUNED = TUNED_GAINS.model_dump()

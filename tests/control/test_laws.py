@@ -5,8 +5,9 @@ import pytest
 from pydantic import ValidationError
 
 from model import dynamics, kinematics
-from model.control import (PAPER_GAINS, TUNED_GAINS, CableController, ControlGains, ControlMode,
-                           cable_free_lengths, open_loop_command)
+from model.cables import cable_free_lengths
+from model.control import CableController, ControlMode, open_loop_command
+from model.gains import PAPER_GAINS, TUNED_GAINS, ControlGains
 
 
 def test_open_loop_is_theory_length_minus_the_elastic_preload(params):

@@ -23,7 +23,7 @@ from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, Ga
                                  ModeRequest, TipTargetRequest)
 from backend.control.loop import LoopCommandError
 from backend.runtime import ESTOP_CONFIRM_WAIT
-from model.control import GAIN_PRESETS, ControlGains, gain_bounds_json, gain_warnings
+from model.gains import GAIN_PRESETS, ControlGains, gain_bounds_json, gain_warnings
 from model.kinematics import KinematicsError, check_table_within_travel
 from model.tip_ik import solve_tip_ik
 

@@ -138,7 +138,8 @@ def _scene(runtime) -> SceneState:
 # ============================================================================ settings
 @router.get("/config", response_model=ConsoleConfig, summary="limits and settings of the console")
 def get_config(runtime: RuntimeDep) -> ConsoleConfig:
-    from model.control import GAIN_PRESETS, ControlMode
+    from model.control import ControlMode
+    from model.gains import GAIN_PRESETS
     from model.params import ANGLE_NAMES
 
     p, loop = runtime.params, runtime.loop

@@ -15,7 +15,8 @@ from backend.api.wsproxy import relay
 from backend.api.schemas import LeaseInfo, LoopTiming, RobotInfo, StateResponse
 from backend.telemetry import snapshot_message
 from backend.wire import TelemetryRate
-from model.control import GAIN_PRESETS, ControlMode
+from model.control import ControlMode
+from model.gains import GAIN_PRESETS
 from model.params import ANGLE_NAMES
 
 router = APIRouter(tags=["state"], route_class=StrictJsonRoute)
