@@ -11,6 +11,11 @@ Other threads never touch the loop's state: their commands are validated where t
 called (a bad target raises there, and nothing moves) and then queued; the loop applies them
 at the start of its next tick. The e-stop is the exception: it reaches the driver at once.
 Readers take :attr:`snapshot`, an immutable object replaced once per tick.
+
+What stands apart lives beside it (``reference.py``: the references; ``supervisor.py``: the
+trips; ``timing.py``: its own timing; ``snapshot.py``: what it publishes). This file stays one
+class of some 600 lines on purpose: the commands, the tension-up and the tick share the state
+the loop thread owns, and that one-owner rule is easier to check in one place than across files.
 """
 
 from __future__ import annotations
@@ -24,21 +29,20 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.control.reference import HoldReference, SetpointMove, TrajectoryReference
-from model.profiles import PEAK_RATE, min_jerk
 from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
 from backend.control.supervisor import Supervisor, SupervisorLimits, Trip
+from backend.control.timing import TickTiming
 from model import dynamics, kinematics
 from model.control import CableController, ControlMode
 from model.gains import GAIN_PRESETS, ControlGains
 from model.params import N_CABLES, RobotParams
+from model.profiles import PEAK_RATE, min_jerk
 
 # A tick advances the references by at most this many periods: a longer stall delays them.
 # Ticks a few milliseconds late (a loaded machine) still advance in full.
 MAX_REFERENCE_STEP = 5.0
 # A trajectory may start at most this long before the tick that applies it (s, the references' clock).
 MAX_START_AGE = 0.25
-TICK_HISTORY = 1 << 16          # ticks whose wall-clock times are kept (a minute at 1 kHz)
-TICK_TIMES = np.dtype([("wall_time", "<f8"), ("compute", "<f8")])    # what tick_times() returns
 
 
 class LoopConfig(BaseModel):
@@ -98,13 +102,8 @@ class ControlLoop:
         self._first_tick = first_tick
         self._overruns = 0
         self._consecutive_overruns = 0
-        # the last stats_window tick periods and compute times (s), as rings: NaN until filled
-        self._periods = np.full(self.config.stats_window, np.nan)
-        self._computes = np.full(self.config.stats_window, np.nan)
-        self._samples = 0                   # periods written so far (the ring's cursor)
-        self._compute_samples = 0
+        self.timing = TickTiming(self.period, self.config.stats_window)
         self._stats = LoopStats(self.period)
-        self._last_start: float | None = None
         self._snapshot: Snapshot | None = None
         self._tick_event = threading.Condition()
         self._thread: threading.Thread | None = None
@@ -124,8 +123,6 @@ class ControlLoop:
         self._before_tick: Callable[[], None] | None = None
         self.last_compute = 0.0                # s the last tick took, sense to publish
         self._estop_label: str | None = None   # a reason that arrived before its e-stop was latched
-        self._tick_walls = np.zeros(TICK_HISTORY)  # wall clock of the last ticks' starts, s
-        self._tick_computes = np.zeros(TICK_HISTORY)  # and their compute times, s
         self.last_start_wall = 0.0             # wall clock when the last tick started, s
         self._published_wall: float | None = None
 
@@ -157,13 +154,8 @@ class ControlLoop:
     def tick_times(self, seconds: float) -> np.ndarray:
         """The ticks of the last ``seconds``, oldest first: a structured array of ``wall_time``
         (s since the epoch, when each started) and ``compute`` (s it took, sense to command)."""
-        n = min(self._tick - self._first_tick + 1, int(seconds / self.period) + 2, TICK_HISTORY - 1)
-        if n <= 0:
-            return np.zeros(0, TICK_TIMES)
-        idx = np.arange(self._tick - n + 1, self._tick + 1) % TICK_HISTORY
-        out = np.empty(n, TICK_TIMES)
-        out["wall_time"], out["compute"] = self._tick_walls[idx], self._tick_computes[idx]
-        return out[out["wall_time"] >= time.time() - seconds]
+        ticks = min(self._tick - self._first_tick + 1, int(seconds / self.period) + 2)
+        return self.timing.history(self._tick, ticks, time.time() - seconds)
 
     def truth(self):
         """The driver's true pose now (``.angles`` (6, 2) rad, ``.table_position`` m) if it has one
@@ -559,10 +551,7 @@ class ControlLoop:
         """One control period. Returns the snapshot it published."""
         start = time.perf_counter()
         self.last_start_wall = time.time()
-        if self._last_start is not None:
-            self._periods[self._samples % len(self._periods)] = start - self._last_start
-            self._samples += 1
-        self._last_start = start
+        self.timing.started(start)
         while True:
             try:
                 self._commands.get_nowait()()
@@ -618,8 +607,7 @@ class ControlLoop:
         else:
             command = self._last_command if self._last_command is not None else command
         self.last_compute = time.perf_counter() - start
-        self._computes[self._compute_samples % len(self._computes)] = self.last_compute
-        self._compute_samples += 1
+        self.timing.computed(self.last_compute)
         self._tick += 1
         if self._tick % 50 == 0:
             self._stats = self._compute_stats()
@@ -635,8 +623,7 @@ class ControlLoop:
             tensioning=self.tensioning)
         self._snapshot = snap
         self._published_wall = time.time()
-        self._tick_walls[self._tick % TICK_HISTORY] = self.last_start_wall
-        self._tick_computes[self._tick % TICK_HISTORY] = self.last_compute
+        self.timing.published(self._tick, self.last_start_wall, self.last_compute)
         with self._tick_event:
             self._tick_event.notify_all()
         for fn in self._listeners:
@@ -689,24 +676,5 @@ class ControlLoop:
             self._trip_now([Trip("driver.write", f"driver refused the command: {exc}", self._time)])
 
     def _compute_stats(self) -> LoopStats:
-        """The statistics of the last ``stats_window`` ticks (a sort per ring: tens of microseconds,
-        where ``np.quantile`` takes hundreds)."""
-        n = min(self._samples, len(self._periods))
-        periods = np.sort(self._periods[:n]) if n else np.full(1, self.period)
-        m = min(self._compute_samples, len(self._computes))
-        computes = np.sort(self._computes[:m]) if m else np.zeros(1)
-        jitter = np.sort(np.abs(periods - self.period))
-        return LoopStats(period=self.period, period_p50=_quantile(periods, 0.5), period_p99=_quantile(periods, 0.99),
-                         period_max=float(periods[-1]), jitter_p99=_quantile(jitter, 0.99),
-                         compute_p50=_quantile(computes, 0.5), compute_p99=_quantile(computes, 0.99),
-                         overruns=self._overruns, ticks=self._tick,
-                         reference_delay=self._time - self._ref_clock)
-
-
-def _quantile(ordered: np.ndarray, q: float) -> float:
-    """The ``q`` quantile of sorted values, linearly interpolated (as ``np.quantile``)."""
-    x = q * (len(ordered) - 1)
-    k = int(x)
-    if k + 1 >= len(ordered):
-        return float(ordered[-1])
-    return float(ordered[k] + (x - k) * (ordered[k + 1] - ordered[k]))
+        """The statistics of the last ``stats_window`` ticks."""
+        return self.timing.stats(overruns=self._overruns, ticks=self._tick, reference_delay=self._time - self._ref_clock)

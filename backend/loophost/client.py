@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from backend.control import loop as loop_module
+from backend.control.timing import TICK_TIMES
 from backend.control.loop import LoopCommandError, LoopConfig, ReferenceSuperseded
 from backend.control.snapshot import LoopState, Snapshot
 from backend.control.supervisor import SupervisorLimits
@@ -258,7 +259,7 @@ class LoopProcess:
         """The ticks of the last ``seconds``, oldest first (``wall_time``, ``compute``; s), as
         :meth:`ControlLoop.tick_times <backend.control.loop.ControlLoop.tick_times>`."""
         t = self.ring.tick_times(int(seconds / self.period) + 2)
-        out = np.empty(len(t), loop_module.TICK_TIMES)
+        out = np.empty(len(t), TICK_TIMES)
         out["wall_time"], out["compute"] = t["wall_time"], t["compute"]
         return out[out["wall_time"] >= time.time() - seconds]
 
