@@ -1,7 +1,7 @@
 """What the browser console and the 3D scene share: the path being edited, obstacles, view flags.
 
 One :class:`ConsoleState` per service (``console_of(runtime)``). The HTML panels change it over
-the API (``backend/api/routes/console.py``), the viser scene (``backend/console_scene.py``)
+the API (``backend/api/routes/console.py``), the viser scene (``backend/scene/``)
 changes it from gizmo drags and clicks and draws it; both see the same list of waypoints.
 
 - **Waypoints** (world frame, m; at most 200) and **obstacles** (spheres, world frame, m) are

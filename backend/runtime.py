@@ -35,7 +35,7 @@ from backend.jobs.model import JobState
 from backend.jobs.runner import JobContext, JobRunner
 from backend.jobs.store import JobStore
 from backend.recording import FoxgloveLive, Recorder
-from backend.scene_sessions import SceneSessions
+from backend.scene import ConsoleScene, SceneSessions
 from backend.telemetry import TelemetryHub
 from model.params import RobotParams
 from drivers.realtime import kernel_preemption
@@ -125,8 +125,6 @@ class Runtime:
 
             self.teleop = Teleop(self)
             if s.viser:
-                from backend.console_scene import ConsoleScene
-
                 try:
                     self.scene = ConsoleScene(self, s.host, s.viser_port)
                 except Exception as exc:  # noqa: BLE001

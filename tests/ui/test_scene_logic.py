@@ -326,8 +326,8 @@ def test_drawing_helpers():
     """Quaternions against SciPy, the cable segments hole to hole, the tension colour classes."""
     from scipy.spatial.transform import Rotation
 
-    from backend.console_scene import (_CABLE_SEGMENTS, OVERLOAD_COLOUR, SLACK_COLOUR, cable_segments,
-                                       tension_colours, wxyz_from_matrices)
+    from backend.scene.geometry import (CABLE_SEGMENTS, OVERLOAD_COLOUR, SLACK_COLOUR, cable_segments,
+                                        tension_colours, wxyz_from_matrices)
     from backend.telemetry import tension_classes
     from model.kinematics import pose_from_angles
     from model.params import CABLE_JOINT, RobotParams
@@ -341,7 +341,7 @@ def test_drawing_helpers():
     pose = pose_from_angles(angles, params)
     segs = cable_segments(pose, 0.1)
     assert len(segs) == sum(2 * int(t) + 1 for t in CABLE_JOINT)
-    for n, (j, k) in enumerate(_CABLE_SEGMENTS):
+    for n, (j, k) in enumerate(CABLE_SEGMENTS):
         if k == 2 * int(CABLE_JOINT[j]):                 # each cable ends on the proximal disc of Link_t
             assert np.allclose(segs[n, 1], pose.holes_p[CABLE_JOINT[j], j] + [0.1, 0.0, 0.0])
         if k > 0:                                         # the segments of a cable join up

@@ -3,7 +3,7 @@
 The viser server listens on loopback only (``Settings.viser_port``, any free port by default)
 and talks to nobody but this proxy. Here, the same checks as the rest of the API apply: the
 Host allow-list (middleware), the Origin of the WebSocket, and the token (through a scene
-session, :mod:`backend.scene_sessions`):
+session, :mod:`backend.scene.sessions`):
 
 - ``GET /scene/`` and ``WS /scene``: a view of the scene (nothing it sends changes anything);
 - ``POST /api/console/scene-session``: with the token, a session id; with the lease as well, the

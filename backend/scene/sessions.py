@@ -8,7 +8,7 @@ its 3D view (``/scene/s/<id>/``), bound to the control lease the console holds, 
 rebound whenever that changes. ``/scene/`` without a session is a view: it shows the robot and
 the camera moves, but nothing it sends can change anything.
 
-The scene (``backend/console_scene.py``) asks :meth:`SceneSessions.may_control` on every
+The scene (:class:`backend.scene.ConsoleScene`) asks :meth:`SceneSessions.may_control` on every
 gizmo drag and click: only a session bound to the current lease may act, the same rule as the
 REST API's token and lease. Thread-safe.
 """

@@ -1,0 +1,59 @@
+"""The 3D scene's camera presets (a part of :class:`ConsoleScene`).
+
+A preset is a camera position and look-at point computed from the commanded pose (``arm``,
+``tip``, ``top``, ``side``, ``travel``); ``POST /api/console/camera`` moves every connected
+client's camera to one, and the scene's initial camera is the ``arm`` preset.
+:class:`SceneCameras` is a mixin of :class:`backend.scene.server.ConsoleScene` (it reads
+``runtime``, ``params`` and ``server`` from it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from backend.scene.geometry import X_AXIS
+from model.kinematics import pose_from_angles
+
+
+class SceneCameras:
+    """The camera presets; see the module docstring."""
+
+    CAMERA_PRESETS = ("arm", "tip", "top", "side", "travel")
+
+    def camera_preset(self, name: str) -> tuple[tuple, tuple]:
+        """Camera position and look-at point (world, m) of a preset, from the commanded pose:
+        ``arm`` three-quarter view of the arm, ``tip`` close to the tip, ``top`` from above,
+        ``side`` from -Y, ``travel`` the whole table travel."""
+        loop = self.runtime.loop
+        snap = None if loop is None else loop.snapshot
+        p = self.params
+        angles = np.zeros((6, 2)) if snap is None else np.asarray(snap.desired_angles)
+        table = p.table_travel[0] if snap is None else float(snap.table_desired)
+        centres = pose_from_angles(angles, p).joint_centers + table * X_AXIS
+        tip = centres[-1]
+        mid = np.array([table + 0.5 * float(centres[-1, 0] - table), 0.0, 0.0])
+        if name == "tip":
+            position, look_at = tip + (0.10, -0.32, 0.16), tip + (-0.08, 0.0, -0.02)
+        elif name == "top":
+            position, look_at = mid + (0.0, -0.06, 1.05), mid
+        elif name == "side":
+            position, look_at = mid + (0.0, -0.95, 0.04), mid
+        elif name == "travel":
+            lo, hi = p.table_travel
+            centre = np.array([0.5 * (lo - 0.2 + hi + float(p.link_length_array().sum())), 0.0, 0.0])
+            position, look_at = centre + (0.25, -0.95, 0.45), centre + (-0.05, 0.0, -0.04)
+        elif name == "arm":
+            position, look_at = mid + (0.3, -0.62, 0.32), mid + (0.0, 0.0, -0.04)
+        else:
+            raise ValueError(f"unknown camera preset {name!r}; use one of {', '.join(self.CAMERA_PRESETS)}")
+        return tuple(float(v) for v in position), tuple(float(v) for v in look_at)
+
+    def set_camera(self, name: str) -> int:
+        """Move every connected client's camera to a preset; the number of clients moved."""
+        position, look_at = self.camera_preset(name)
+        clients = list(self.server.get_clients().values())
+        for client in clients:
+            with client.atomic():
+                client.camera.look_at = look_at
+                client.camera.position = position
+        return len(clients)
