@@ -49,8 +49,13 @@ def _session(srv, headers) -> str:
 
 
 def _drag_moves_the_tip(srv, url: str, headers: dict | None = None) -> tuple[str, float]:
-    """Drag the gizmo 10 mm sideways through ``url``; (outcome, how far the commanded tip moved, m)."""
+    """Drag the gizmo 10 mm sideways through ``url``; (outcome, how far the commanded tip moved, m).
+    Starts once the commanded tip is at rest (the hold that ended an earlier drag brings it to
+    rest along a quintic: on a loaded machine that can still run when the next drag starts)."""
     with srv.client() as c:
+        deadline = time.monotonic() + 5.0
+        while not snapshot(c)["reference_done"] and time.monotonic() < deadline:
+            time.sleep(0.05)
         start = _tip(snapshot(c))
         outcome = drag(url, GIZMO, [start + [0.0, 0.002 * k, 0.0] for k in range(1, 6)], headers, hold_s=0.6)
         time.sleep(0.3)
