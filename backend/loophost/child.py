@@ -55,7 +55,7 @@ class LoopSpec:
 
 def _make_driver(spec: LoopSpec):
     if spec.driver == "sim":
-        from drivers.sim.device import SimDeviceDriver
+        from drivers.sim.device_driver import SimDeviceDriver
 
         return SimDeviceDriver(spec.sim_device)
     if spec.driver == "can":
