@@ -25,6 +25,30 @@ def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _hole(o, rot, axial, r, c, sn):
+    """A hole of a disc (m): ``o + axial x_rot + r (cos y_rot + sin z_rot)``, the disc's frame
+    ``rot`` (3, 3) (its axes as columns), ``axial`` m along its axis from the joint centre ``o``."""
+    return (o[0] + axial * rot[0, 0] + r * (c * rot[0, 1] + sn * rot[0, 2]),
+            o[1] + axial * rot[1, 0] + r * (c * rot[1, 1] + sn * rot[1, 2]),
+            o[2] + axial * rot[2, 0] + r * (c * rot[2, 1] + sn * rot[2, 2]))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pull(force, moment, b, ax, ay, az, tx, ty, tz, tension_per_length):
+    """A cable segment at ``a`` on body ``b`` pulling towards ``t`` (m) with ``tension_per_length``
+    (N/m, the tension over the segment's length): adds its force (N) and its moment about the
+    origin (N m) to ``force[b]`` and ``moment[b]``."""
+    gx, gy, gz = tension_per_length * (tx - ax), tension_per_length * (ty - ay), tension_per_length * (tz - az)
+    force[b, 0] += gx
+    force[b, 1] += gy
+    force[b, 2] += gz
+    mx, my, mz = _cross(ax, ay, az, gx, gy, gz)
+    moment[b, 0] += mx
+    moment[b, 1] += my
+    moment[b, 2] += mz
+
+
 @njit(cache=True, nogil=True)
 def _cross_v(a, b, out):
     out[0] = a[1] * b[2] - a[2] * b[1]
@@ -260,32 +284,15 @@ def solve(q, qd, qdd, lengths, link_mass, link_com, link_inertia, ring_mass, rin
                 continue
             c, sn = _COS[j], _SIN[j]
             # gap k: P_kj on Link_k pulled towards D_kj
-            px = o[0] + d * rk[0, 0] + r * (c * rk[0, 1] + sn * rk[0, 2])
-            py = o[1] + d * rk[1, 0] + r * (c * rk[1, 1] + sn * rk[1, 2])
-            pz = o[2] + d * rk[2, 0] + r * (c * rk[2, 1] + sn * rk[2, 2])
-            dx = o[0] - d * rp[0, 0] + r * (c * rp[0, 1] + sn * rp[0, 2])
-            dy = o[1] - d * rp[1, 0] + r * (c * rp[1, 1] + sn * rp[1, 2])
-            dz = o[2] - d * rp[2, 0] + r * (c * rp[2, 1] + sn * rp[2, 2])
-            tk = seg_tension_out[k - 1, j] / s[k - 1, j]
-            gx, gy, gz2 = tk * (dx - px), tk * (dy - py), tk * (dz - pz)
-            cable_f[b, 0] += gx; cable_f[b, 1] += gy; cable_f[b, 2] += gz2
-            mx, my, mz = _cross(px, py, pz, gx, gy, gz2)
-            cable_m[b, 0] += mx; cable_m[b, 1] += my; cable_m[b, 2] += mz
+            px, py, pz = _hole(o, rk, d, r, c, sn)
+            dx, dy, dz = _hole(o, rp, -d, r, c, sn)
+            _pull(cable_f, cable_m, b, px, py, pz, dx, dy, dz, seg_tension_out[k - 1, j] / s[k - 1, j])
             if t > k:
                 # gap k+1: D_(k+1)j on Link_k pulled towards P_(k+1)j
-                rn = link_rot[k + 1]
                 on = centers[k]
-                px = on[0] + d * rn[0, 0] + r * (c * rn[0, 1] + sn * rn[0, 2])
-                py = on[1] + d * rn[1, 0] + r * (c * rn[1, 1] + sn * rn[1, 2])
-                pz = on[2] + d * rn[2, 0] + r * (c * rn[2, 1] + sn * rn[2, 2])
-                dx = on[0] - d * rk[0, 0] + r * (c * rk[0, 1] + sn * rk[0, 2])
-                dy = on[1] - d * rk[1, 0] + r * (c * rk[1, 1] + sn * rk[1, 2])
-                dz = on[2] - d * rk[2, 0] + r * (c * rk[2, 1] + sn * rk[2, 2])
-                tk = seg_tension_out[k, j] / s[k, j]
-                gx, gy, gz2 = tk * (px - dx), tk * (py - dy), tk * (pz - dz)
-                cable_f[b, 0] += gx; cable_f[b, 1] += gy; cable_f[b, 2] += gz2
-                mx, my, mz = _cross(dx, dy, dz, gx, gy, gz2)
-                cable_m[b, 0] += mx; cable_m[b, 1] += my; cable_m[b, 2] += mz
+                px, py, pz = _hole(on, link_rot[k + 1], d, r, c, sn)
+                dx, dy, dz = _hole(on, rk, -d, r, c, sn)
+                _pull(cable_f, cable_m, b, dx, dy, dz, px, py, pz, seg_tension_out[k, j] / s[k, j])
     sfx = sfy = sfz = smx = smy = smz = 0.0
     for b in range(nb - 1, -1, -1):
         sfx += cable_f[b, 0]; sfy += cable_f[b, 1]; sfz += cable_f[b, 2]

@@ -35,23 +35,23 @@ def _segment(breaks, u):
 
 @njit(cache=True)
 def _eval1(breaks, coeffs, u, p, dp):
+    """The spline's point ``p`` and first derivative ``dp`` (3,) at ``u``; returns the segment
+    and ``u``'s offset in it."""
     k = _segment(breaks, u)
     x = u - breaks[k]
     for d in range(3):
         c0, c1, c2, c3 = coeffs[k, 0, d], coeffs[k, 1, d], coeffs[k, 2, d], coeffs[k, 3, d]
         p[d] = c0 + x * (c1 + x * (c2 + x * c3))
         dp[d] = c1 + x * (2.0 * c2 + 3.0 * x * c3)
+    return k, x
 
 
 @njit(cache=True)
 def _eval2(breaks, coeffs, u, p, dp, ddp):
-    k = _segment(breaks, u)
-    x = u - breaks[k]
+    """:func:`_eval1` and the second derivative ``ddp`` (3,)."""
+    k, x = _eval1(breaks, coeffs, u, p, dp)
     for d in range(3):
-        c0, c1, c2, c3 = coeffs[k, 0, d], coeffs[k, 1, d], coeffs[k, 2, d], coeffs[k, 3, d]
-        p[d] = c0 + x * (c1 + x * (c2 + x * c3))
-        dp[d] = c1 + x * (2.0 * c2 + 3.0 * x * c3)
-        ddp[d] = 2.0 * c2 + 6.0 * x * c3
+        ddp[d] = 2.0 * coeffs[k, 2, d] + 6.0 * x * coeffs[k, 3, d]
 
 
 @njit(cache=True)
