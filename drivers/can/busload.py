@@ -30,7 +30,8 @@ import sys
 from dataclasses import dataclass
 from functools import lru_cache
 
-from drivers.can.config import DRIVE_TYPES, OD_TARGET_POSITION, CanConfig, NodeConfig, load_config
+from drivers.can.config import DRIVE_TYPES, CanConfig, NodeConfig, load_config
+from drivers.can.protocol import OD_TARGET_POSITION
 
 UTILISATION_LIMIT = 0.80
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -103,7 +104,7 @@ class Frame:
 
 def node_frames(config: CanConfig, node: NodeConfig, *, merge_board_tpdos: bool = False) -> list[Frame]:
     """The cyclic frames one device adds to a SYNC cycle."""
-    from drivers.can.config import PdoLayout
+    from drivers.can.pdo_layout import PdoLayout
 
     pdos = config.pdos_of(node)
     od = _object_dictionary(str(config.eds_path(node.type)))

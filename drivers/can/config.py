@@ -16,18 +16,17 @@ default; ``load_config(path)`` reads another):
   N per count of each force channel, and the zero offsets in counts (:class:`UnitsConfig`);
 - ``[limits]``: travel and plausibility limits in SI units (:class:`LimitsConfig`).
 
-The pure parts the driver and the emulator share live here too: the counts <-> SI conversions
-(:class:`Units`) and the byte layout of one PDO (:class:`PdoLayout`), so that both sides of
-the bus use one definition and the tests can check that they round-trip.
+What the configuration describes is used elsewhere: the counts <-> SI conversions of the
+``[units]`` section are :class:`drivers.can.units.Units` (``CanConfig.units_table``), the bytes
+of a PDO :class:`drivers.can.pdo_layout.PdoLayout`, the CANopen objects named here
+:mod:`drivers.can.protocol`.
 """
 
 from __future__ import annotations
 
 import math
 import re
-import struct
 import tomllib
-from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
@@ -36,21 +35,15 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from drivers.can.protocol import (OD_ANALOGUE_INPUT, OD_CONTROLWORD, OD_POSITION_ACTUAL, OD_STATUSWORD,
+                                  OD_TARGET_POSITION)
+from drivers.can.units import Units
 from model.fields import Finite, FrozenSection, NonNegative, Positive
-
 from model.params import ANGLE_NAMES, N_ANGLES, N_CABLES
 
 NodeType = Literal["cable_drive", "table_drive", "force_board", "angle_board"]
 NODE_TYPES: tuple[str, ...] = ("cable_drive", "table_drive", "force_board", "angle_board")
 DRIVE_TYPES = ("cable_drive", "table_drive")
-
-# CiA 301 / 402 / 401 objects the driver gives a meaning to.
-OD_CONTROLWORD = (0x6040, 0)
-OD_STATUSWORD = (0x6041, 0)
-OD_MODE = (0x6060, 0)
-OD_POSITION_ACTUAL = (0x6064, 0)
-OD_TARGET_POSITION = (0x607A, 0)
-OD_ANALOGUE_INPUT = 0x6401          # 0x6401:k is channel k of a sensor board (CiA 401)
 
 DEFAULT_CONFIG = "robot.toml"
 
@@ -452,7 +445,7 @@ class CanConfig(FrozenSection):
         return Path(str(resources.files("drivers.can"))) / path
 
     @cached_property
-    def units_table(self) -> "Units":
+    def units_table(self) -> Units:
         return Units.from_config(self.units)
 
     def with_updates(self, **sections: Any) -> "CanConfig":
@@ -480,160 +473,3 @@ def load_config(source: str | Path | None = None, **sections: Any) -> CanConfig:
         data = tomllib.load(f)
     config = CanConfig.model_validate(data)
     return config.with_updates(**sections) if sections else config
-
-
-# ---------------------------------------------------------------------------------- units
-def _per_channel(value, n: int, dtype=float) -> np.ndarray:
-    arr = np.asarray(value, dtype=dtype)
-    out = np.broadcast_to(arr, (n,)).astype(dtype)
-    out.setflags(write=False)
-    return out
-
-
-INT32 = (-(2**31), 2**31 - 1)
-INT16 = (-(2**15), 2**15 - 1)
-
-
-@dataclass(frozen=True)
-class Units:
-    """Counts <-> SI for every channel (arrays in cable / generalised-coordinate order).
-
-    motor: L_s = (counts - zero) / counts_per_m      m
-    table: x   = (counts - zero) / counts_per_m      m
-    angle: a   = (counts - zero) / counts_per_rad    rad, order alpha_1, beta_1, ..., beta_6
-    force: F   = (counts - zero) * n_per_count       N
-    """
-
-    drive_counts_per_m: np.ndarray       # (18,)
-    drive_zero: np.ndarray               # (18,)
-    table_counts_per_m: float
-    table_zero: int
-    angle_counts_per_rad: np.ndarray     # (12,)
-    angle_zero: np.ndarray               # (12,)
-    force_n_per_count: np.ndarray        # (18,)
-    force_zero: np.ndarray               # (18,) float: a tare may set fractions of a count
-
-    @classmethod
-    def from_config(cls, u: UnitsConfig) -> "Units":
-        return cls(_per_channel(u.drive_counts_per_m, N_CABLES), _per_channel(u.drive_zero_counts, N_CABLES),
-                   float(u.table_counts_per_m), int(u.table_zero_counts),
-                   _per_channel(u.angle_counts_per_rad, N_ANGLES), _per_channel(u.angle_zero_counts, N_ANGLES),
-                   _per_channel(u.force_n_per_count, N_CABLES), _per_channel(u.force_zero_counts, N_CABLES))
-
-    def with_force_zero(self, zero: np.ndarray) -> "Units":
-        return Units(self.drive_counts_per_m, self.drive_zero, self.table_counts_per_m, self.table_zero,
-                     self.angle_counts_per_rad, self.angle_zero, self.force_n_per_count,
-                     _per_channel(zero, N_CABLES))
-
-    # motor displacement L_s (m) <-> encoder counts
-    def metres_from_drive_counts(self, counts, idx=slice(None)) -> np.ndarray:
-        return (np.asarray(counts, dtype=float) - self.drive_zero[idx]) / self.drive_counts_per_m[idx]
-
-    def drive_counts_from_metres(self, metres, idx=slice(None)) -> np.ndarray:
-        c = np.rint(np.asarray(metres, dtype=float) * self.drive_counts_per_m[idx] + self.drive_zero[idx])
-        return np.clip(c, *INT32).astype(np.int64)
-
-    def metres_from_table_counts(self, counts) -> float:
-        return (float(counts) - self.table_zero) / self.table_counts_per_m
-
-    def table_counts_from_metres(self, metres: float) -> int:
-        return int(np.clip(round(float(metres) * self.table_counts_per_m + self.table_zero), *INT32))
-
-    def radians_from_angle_counts(self, counts, idx=slice(None)) -> np.ndarray:
-        return (np.asarray(counts, dtype=float) - self.angle_zero[idx]) / self.angle_counts_per_rad[idx]
-
-    def angle_counts_from_radians(self, radians, idx=slice(None)) -> np.ndarray:
-        c = np.rint(np.asarray(radians, dtype=float) * self.angle_counts_per_rad[idx] + self.angle_zero[idx])
-        return np.clip(c, *INT16).astype(np.int64)
-
-    def newtons_from_force_counts(self, counts, idx=slice(None)) -> np.ndarray:
-        return (np.asarray(counts, dtype=float) - self.force_zero[idx]) * self.force_n_per_count[idx]
-
-    def force_counts_from_newtons(self, newtons, idx=slice(None)) -> np.ndarray:
-        c = np.rint(np.asarray(newtons, dtype=float) / self.force_n_per_count[idx] + self.force_zero[idx])
-        return np.clip(c, *INT16).astype(np.int64)
-
-    def resolution(self) -> dict[str, float]:
-        """Worst step of one count per kind, SI."""
-        return {"motor_m": float(np.max(1.0 / np.abs(self.drive_counts_per_m))),
-                "table_m": 1.0 / abs(self.table_counts_per_m),
-                "angle_rad": float(np.max(1.0 / np.abs(self.angle_counts_per_rad))),
-                "force_n": float(np.max(np.abs(self.force_n_per_count)))}
-
-
-# ---------------------------------------------------------------------------------- PDO bytes
-# CiA 301 data types -> struct codes (little-endian on the bus).
-_STRUCT_CODES = {0x0001: "?", 0x0002: "b", 0x0003: "h", 0x0004: "i", 0x0005: "B", 0x0006: "H", 0x0007: "I",
-                 0x0008: "f", 0x0015: "q", 0x001B: "Q", 0x0011: "d"}
-
-
-@dataclass(frozen=True)
-class PdoLayout:
-    """The bytes of one PDO: mapped entries in order, packed little-endian, byte-aligned.
-
-    ``entries`` ((index, subindex), ...), ``codes`` their struct codes; ``size`` in bytes.
-    """
-
-    cob_id: int
-    trans_type: int
-    entries: tuple[tuple[int, int], ...]
-    codes: str
-
-    @cached_property
-    def struct(self) -> struct.Struct:
-        return struct.Struct("<" + self.codes)
-
-    @property
-    def size(self) -> int:
-        return self.struct.size
-
-    @property
-    def bits(self) -> int:
-        return 8 * self.size
-
-    def pack(self, values) -> bytes:
-        return self.struct.pack(*values)
-
-    def unpack(self, data) -> tuple:
-        """Values from the bytes; raises ``ValueError`` if the length is not the layout's."""
-        if len(data) != self.struct.size:
-            raise ValueError(f"PDO 0x{self.cob_id:03X}: {len(data)} bytes, the mapping has {self.struct.size}")
-        return self.struct.unpack(bytes(data))
-
-    def position(self, entry: tuple[int, int]) -> int:
-        return self.entries.index(entry)
-
-    @classmethod
-    def from_od(cls, od, entries, cob_id: int, trans_type: int) -> "PdoLayout":
-        """Layout of ``entries`` with the data types of the object dictionary ``od`` (canopen)."""
-        codes = []
-        for index, sub in entries:
-            try:
-                obj = od[index]
-                if not hasattr(obj, "data_type"):
-                    obj = obj[sub]
-            except KeyError:
-                raise ValueError(f"PDO 0x{cob_id:03X}: 0x{index:04X}:{sub:02X} is not in the object "
-                                 f"dictionary") from None
-            if not getattr(obj, "pdo_mappable", True):
-                raise ValueError(f"PDO 0x{cob_id:03X}: 0x{index:04X}:{sub:02X} ({obj.name}) is not PDO-mappable")
-            code = _STRUCT_CODES.get(obj.data_type)
-            if code is None:
-                raise ValueError(f"PDO 0x{cob_id:03X}: 0x{index:04X}:{sub:02X} has data type "
-                                 f"0x{obj.data_type:04X}, which cannot be mapped byte-aligned")
-            codes.append(code)
-        layout = cls(int(cob_id), int(trans_type), tuple((int(i), int(s)) for i, s in entries), "".join(codes))
-        if layout.size > 8:
-            raise ValueError(f"PDO 0x{cob_id:03X}: {layout.size} bytes mapped; a classic CAN PDO holds 8")
-        return layout
-
-    @classmethod
-    def from_pdo_map(cls, pdo_map) -> "PdoLayout":
-        """Layout of a canopen ``PdoMap`` as its node currently has it configured."""
-        od = pdo_map.pdo_node.node.object_dictionary
-        entries = [(v.index, v.subindex) for v in pdo_map.map if v.length]
-        for v in pdo_map.map:
-            if v.length and v.length != len(v.od):
-                raise ValueError(f"PDO 0x{pdo_map.cob_id:03X}: 0x{v.index:04X} mapped with {v.length} bits, "
-                                 f"not its {len(v.od)}")
-        return cls.from_od(od, entries, pdo_map.cob_id, pdo_map.trans_type or 0)

@@ -77,15 +77,23 @@ from typing import TYPE_CHECKING, Callable
 import can
 import canopen
 import numpy as np
-from canopen.emcy import EMCY_STRUCT, EmcyError
+from canopen.emcy import EMCY_STRUCT
 from canopen.profiles.p402 import State402
 from canopen.sdo.constants import (ABORT_TIMED_OUT, REQUEST_DOWNLOAD, REQUEST_UPLOAD, RESPONSE_ABORTED,
                                    RESPONSE_DOWNLOAD, RESPONSE_UPLOAD)
 
 from drivers.base import SENSOR, DriverError, DriverState, DriverStateError, Fault, MotorCommand, RobotDriver, \
     SensorFrame
-from drivers.can.config import (DRIVE_TYPES, OD_ANALOGUE_INPUT, OD_CONTROLWORD, OD_POSITION_ACTUAL,
-                                OD_STATUSWORD, OD_TARGET_POSITION, CanConfig, NodeConfig, PdoLayout, Units)
+from drivers.can.cia402 import CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, interpolation_period, \
+    state_from_statusword
+from drivers.can.config import DRIVE_TYPES, CanConfig, NodeConfig
+from drivers.can.pdo_layout import PdoLayout
+from drivers.can.protocol import (CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, NMT_BOOTUP, NMT_NAMES, NMT_OPERATIONAL,
+                                  NMT_PRE_OP, NMT_PRE_OPERATIONAL, NMT_RESET_COMM, NMT_START, NO_READING,
+                                  NOTIFIER_CYCLE, OD_ANALOGUE_INPUT, OD_CONTROLWORD, OD_POSITION_ACTUAL,
+                                  OD_STATUSWORD, OD_TARGET_POSITION, SYNC_COB_ID, BusTap, describe_emcy,
+                                  log_path_for)
+from drivers.can.units import Units
 from model.params import ANGLE_NAMES, N_ANGLES, N_CABLES
 
 if TYPE_CHECKING:
@@ -103,52 +111,11 @@ PDO_MALFORMED = "can.pdo_malformed"
 ENABLE_REFUSED = "can.enable_refused"
 DRIVE_FAULT = "can.drive_fault"
 
-NMT_OPERATIONAL = 5
-NMT_PRE_OPERATIONAL = 127
-NMT_BOOTUP = 0
-NMT_NAMES = {0: "boot-up", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
-NMT_START, NMT_STOP, NMT_PRE_OP, NMT_RESET_NODE, NMT_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
-SYNC_COB_ID = 0x080
-CW_SHUTDOWN = State402.CW_SHUTDOWN
-CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE
-CW_FAULT_RESET = State402.CW_SWITCH_ON_DISABLED      # 0x80: bit 7, the fault reset
-#: Force/angle board value meaning "no reading" (sensor error): the most negative count.
-NO_READING = -(2**15)
-# SocketCAN error-frame classes (linux/can/error.h), as python-can reports them.
-CAN_ERR_BUSOFF = 0x040
-CAN_ERR_RESTARTED = 0x100
-#: Receive threads wake up this often to see a stop request (s): closing takes at most this long.
-NOTIFIER_CYCLE = 0.05
 #: The console's own stalls remembered (the latest ones; older than STALL_MEMORY_S are dropped).
 STALL_HISTORY = 32
 STALL_MEMORY_S = 60.0
 #: A stall of the console lasts until its first SYNC after it, but at most this many SYNC periods.
 STALL_RESUME_PERIODS = 5
-
-#: EMCY codes the drives and boards of this robot use (CiA 301 / CiA 402), beyond the classes.
-EMCY_CODES = {
-    0x0000: "error reset / no error", 0x1000: "generic error", 0x2310: "continuous over-current",
-    0x3210: "DC link over-voltage", 0x3220: "DC link under-voltage", 0x4210: "excess temperature (device)",
-    0x5000: "device hardware", 0x6100: "internal software", 0x7121: "motor blocked",
-    0x7305: "position sensor fault", 0x8110: "CAN overrun (objects lost)", 0x8120: "CAN error passive",
-    0x8130: "heartbeat or life guard error", 0x8140: "recovered from bus off", 0x8611: "following error",
-}
-ERROR_REGISTER_BITS = ("generic", "current", "voltage", "temperature", "communication", "device profile",
-                       "reserved", "manufacturer")
-
-
-def describe_emcy(code: int, register: int, data: bytes = b"") -> str:
-    """Human text of an EMCY: ``0x7121 motor blocked (Additional Modules); error register: generic``."""
-    text = f"0x{code:04X} {EMCY_CODES.get(code, EmcyError(code, register, data, 0.0).get_desc() or 'unknown')}"
-    cls = EmcyError(code, register, data, 0.0).get_desc()
-    if cls and cls.lower() not in text.lower():
-        text += f" ({cls})"
-    bits = [name for k, name in enumerate(ERROR_REGISTER_BITS) if register >> k & 1]
-    if bits:
-        text += "; error register: " + ", ".join(bits)
-    if data and any(data):
-        text += f"; data {bytes(data).hex()}"
-    return text
 
 
 def stall_tolerant_sdo(sdo: canopen.sdo.SdoClient, slice_s: float = 0.01) -> canopen.sdo.SdoClient:
@@ -225,78 +192,6 @@ def stall_tolerant_sdo(sdo: canopen.sdo.SdoClient, slice_s: float = 0.01) -> can
     sdo.read_response = read_response          # instance attributes shadow the methods
     sdo.request_response = request_response
     return sdo
-
-
-def state_from_statusword(statusword: int) -> str:
-    """CiA 402 state name of a statusword (canopen's masks); 'UNKNOWN' if none matches."""
-    for state, (mask, value) in State402.SW_MASK.items():
-        if statusword & mask == value:
-            return state
-    return "UNKNOWN"
-
-
-# ---------------------------------------------------------------------------------- bus tap
-class BusTap(can.Listener):
-    """Counts the frames a bus sends and receives, writes them to a raw log if asked, and hands
-    error frames to a callback. It wraps the bus's ``send`` (so python-can's periodic tasks are
-    seen too) and is a listener of the bus's notifier (installed after canopen's own)."""
-
-    def __init__(self, bus: can.BusABC, name: str, log_path: str | Path | None = None,
-                 on_error_frame: Callable[[can.Message], None] | None = None):
-        self.bus = bus
-        self.name = name
-        self.tx = 0
-        self.rx = 0
-        self._cond = threading.Condition()
-        self._log_lock = threading.Lock()
-        self._writer = None
-        if log_path is not None:
-            Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-            self._writer = can.Logger(str(log_path))
-        self.on_error_frame = on_error_frame
-        self._send = bus.send
-        bus.send = self.send          # an instance attribute shadows the method
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._send(msg, timeout)
-        with self._cond:
-            self.tx += 1
-        if self._writer is not None:
-            out = can.Message(timestamp=_time.time(), arbitration_id=msg.arbitration_id,
-                              is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                              is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data, is_rx=False,
-                              is_fd=msg.is_fd, channel=self.name)
-            with self._log_lock:
-                self._writer.on_message_received(out)
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.is_error_frame and self.on_error_frame is not None:
-            self.on_error_frame(msg)
-        if self._writer is not None:
-            with self._log_lock:
-                self._writer.on_message_received(msg)
-        with self._cond:
-            self.rx += 1
-            self._cond.notify_all()
-
-    def wait_rx(self, count: int, timeout: float) -> bool:
-        """Block until ``count`` frames have been received (and processed by the listeners before)."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self.rx >= count, timeout)
-
-    def stop(self) -> None:
-        if self._writer is not None:
-            with self._log_lock:
-                self._writer.stop()
-                self._writer = None
-
-
-def log_path_for(template: str | Path | None, channel: str) -> Path | None:
-    """``var/can.blf`` and channel ``can0`` -> ``var/can-can0.blf``."""
-    if template is None:
-        return None
-    p = Path(template)
-    return p.with_name(f"{p.stem}-{channel}{p.suffix}")
 
 
 # ---------------------------------------------------------------------------------- node state
@@ -637,7 +532,7 @@ class CanDriver(RobotDriver):
         self._configure_pdos(node)
         if node.is_drive:
             self._sdo_write(node, 0x6060, 0, 8)                       # cyclic synchronous position
-            value, index = _interpolation_period(self._period)
+            value, index = interpolation_period(self._period)
             self._sdo_write(node, 0x60C2, 1, value)
             self._sdo_write(node, 0x60C2, 2, index)
             if cfg.type == "cable_drive":
@@ -1380,14 +1275,3 @@ class CanDriver(RobotDriver):
             return {i: NMT_NAMES.get(n.hb_state, str(n.hb_state)) for i, n in self._nodes.items()}
 
 
-def _interpolation_period(period: float) -> tuple[int, int]:
-    """0x60C2 value and index (10^index s) representing ``period`` s, as exactly as a U8 allows."""
-    for index in (-3, -4, -5, -2):
-        value = period / 10.0**index
-        if abs(value - round(value)) < 1e-6 and 1 <= round(value) <= 255:
-            return int(round(value)), index
-    for index in (-3, -4, -5):
-        value = round(period / 10.0**index)
-        if 1 <= value <= 255:
-            return int(value), index
-    raise DriverError(f"SYNC period {period} s cannot be written to 0x60C2")

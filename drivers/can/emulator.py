@@ -44,66 +44,18 @@ import numpy as np
 from canopen.sdo import SdoAbortedError
 
 from drivers.base import MOTOR_STALL, PLANT_DIVERGED, DriverState, MotorCommand
-from drivers.can.config import (DRIVE_TYPES, OD_ANALOGUE_INPUT, OD_CONTROLWORD, OD_POSITION_ACTUAL, OD_STATUSWORD,
-                                OD_TARGET_POSITION, CanConfig, NodeConfig, PdoLayout)
-from drivers.can.driver import (CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL,
-                                NO_READING, NOTIFIER_CYCLE, SYNC_COB_ID, BusTap)
+from drivers.can.cia402 import DEVICE_TRANSITIONS, STATE_BITS, command_from_controlword
+from drivers.can.config import DRIVE_TYPES, CanConfig, NodeConfig
+from drivers.can.pdo_layout import PdoLayout
+from drivers.can.protocol import (CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, NMT_OPERATIONAL, NMT_STOPPED, NMT_PRE_OPERATIONAL,
+                                  NO_READING, NOTIFIER_CYCLE, OD_ANALOGUE_INPUT, OD_CONTROLWORD,
+                                  OD_POSITION_ACTUAL, OD_STATUSWORD, OD_TARGET_POSITION, SYNC_COB_ID, BusTap)
 from drivers.sim import SimDriver
 from model.params import ANGLE_NAMES, N_CABLES
 
 logger = logging.getLogger(__name__)
 
-NMT_STOPPED = 4
 _NAMESPACE = itertools.count()
-
-# ---------------------------------------------------------------------------------- CiA 402 device side
-#: Statusword bits of each state (bit 4 voltage enabled, bit 9 remote are added where they apply).
-STATE_BITS = {
-    "NOT READY TO SWITCH ON": 0x0000, "SWITCH ON DISABLED": 0x0040, "READY TO SWITCH ON": 0x0021,
-    "SWITCHED ON": 0x0023, "OPERATION ENABLED": 0x0027, "QUICK STOP ACTIVE": 0x0007,
-    "FAULT REACTION ACTIVE": 0x000F, "FAULT": 0x0008,
-}
-
-#: (state, command) -> next state, CiA 402 figure "state machine", transitions 2-16. Quick stop
-#: (option code 2 in 0x605A): the drive stops and goes on to SWITCH ON DISABLED at once, so it is
-#: never seen in QUICK STOP ACTIVE; the rows from there are for completeness.
-DEVICE_TRANSITIONS = {
-    ("SWITCH ON DISABLED", "shutdown"): "READY TO SWITCH ON",            # 2
-    ("READY TO SWITCH ON", "switch on"): "SWITCHED ON",                  # 3
-    ("READY TO SWITCH ON", "enable operation"): "OPERATION ENABLED",     # 3 + 4
-    ("SWITCHED ON", "enable operation"): "OPERATION ENABLED",            # 4
-    ("OPERATION ENABLED", "switch on"): "SWITCHED ON",                   # 5 (disable operation)
-    ("SWITCHED ON", "shutdown"): "READY TO SWITCH ON",                   # 6
-    ("READY TO SWITCH ON", "disable voltage"): "SWITCH ON DISABLED",     # 7
-    ("READY TO SWITCH ON", "quick stop"): "SWITCH ON DISABLED",          # 7
-    ("OPERATION ENABLED", "shutdown"): "READY TO SWITCH ON",             # 8
-    ("OPERATION ENABLED", "disable voltage"): "SWITCH ON DISABLED",      # 9
-    ("SWITCHED ON", "disable voltage"): "SWITCH ON DISABLED",            # 10
-    ("SWITCHED ON", "quick stop"): "SWITCH ON DISABLED",                 # 10
-    ("OPERATION ENABLED", "quick stop"): "SWITCH ON DISABLED",           # 11 + 12 (option code 2)
-    ("QUICK STOP ACTIVE", "disable voltage"): "SWITCH ON DISABLED",      # 12
-    ("FAULT", "fault reset"): "SWITCH ON DISABLED",                      # 15
-    ("QUICK STOP ACTIVE", "enable operation"): "OPERATION ENABLED",      # 16
-}
-
-
-def command_from_controlword(controlword: int, previous: int) -> str | None:
-    """The CiA 402 device command a controlword gives (bits 7, 3..0); a fault reset is the
-    rising edge of bit 7."""
-    if controlword & 0x80:
-        return "fault reset" if not previous & 0x80 else None
-    if not controlword & 0x02:
-        return "disable voltage"
-    if not controlword & 0x04:
-        return "quick stop"
-    if controlword & 0x07 == 0x06:
-        return "shutdown"
-    if controlword & 0x0F == 0x07:
-        return "switch on"
-    if controlword & 0x0F == 0x0F:
-        return "enable operation"
-    return None
-
 
 # ---------------------------------------------------------------------------------- devices
 class _Device:

@@ -11,10 +11,12 @@ import pytest
 from canopen.profiles.p402 import State402
 from pydantic import ValidationError
 
-from drivers.can.config import (NODE_TYPES, PdoLayout, Units, UnitsConfig, default_config_path, load_config,
-                                parse_entry)
-from drivers.can.driver import describe_emcy, state_from_statusword
-from drivers.can.emulator import DEVICE_TRANSITIONS, STATE_BITS, command_from_controlword
+from drivers.can.cia402 import (DEVICE_TRANSITIONS, OPERATION_ENABLED, STATE_BITS, TOWARDS_OPERATION_ENABLED,
+                                command_from_controlword, state_from_statusword)
+from drivers.can.config import NODE_TYPES, UnitsConfig, default_config_path, load_config, parse_entry
+from drivers.can.pdo_layout import PdoLayout
+from drivers.can.protocol import describe_emcy
+from drivers.can.units import Units
 
 
 @pytest.fixture(scope="module")
@@ -185,6 +187,35 @@ def test_emulated_drive_obeys_every_master_transition():
             assert got == dst, (src, dst, hex(controlword), command)
     for state, bits in STATE_BITS.items():
         assert state_from_statusword(bits | 0x0200 | 0x0010 * (state == "SWITCHED ON")) == state
+
+
+def test_the_masters_walk_is_canopens_path_to_operation_enabled():
+    """Our table is canopen's ``State402`` path written out: from every state, the next state it
+    chooses (direct if it can) and, last, the controlword of that transition."""
+    for state in State402.SW_MASK:
+        if state == OPERATION_ENABLED:
+            assert state not in TOWARDS_OPERATION_ENABLED
+            continue
+        direct = (state, OPERATION_ENABLED) in State402.TRANSITIONTABLE
+        expected = OPERATION_ENABLED if direct else State402.next_state_indirect(state)
+        nxt, controlwords = TOWARDS_OPERATION_ENABLED[state]
+        assert nxt == expected and controlwords[-1] == State402.TRANSITIONTABLE[(state, nxt)], state
+
+
+def test_the_masters_walk_enables_the_emulated_drive_from_every_commanded_state():
+    """Following the table, the device model reaches OPERATION ENABLED (the states a drive
+    leaves by itself, NOT READY TO SWITCH ON and FAULT REACTION ACTIVE, are not commanded)."""
+    for start in ("SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "FAULT", "QUICK STOP ACTIVE"):
+        state, previous = start, 0x06
+        for _ in range(len(TOWARDS_OPERATION_ENABLED)):
+            if state == OPERATION_ENABLED:
+                break
+            _, controlwords = TOWARDS_OPERATION_ENABLED[state]
+            for controlword in controlwords:
+                command = command_from_controlword(controlword, previous)
+                state = DEVICE_TRANSITIONS.get((state, command), state)
+                previous = controlword
+        assert state == OPERATION_ENABLED, start
 
 
 def test_fault_reset_needs_a_rising_edge():
