@@ -1,8 +1,10 @@
 """The robot over CAN (CANopen with python-can): the hardware driver, its configuration, an
-emulation of the devices (on python-can's ``virtual`` bus in this process, or in a process of its
-own on the host bus ``csr_host``: :mod:`drivers.can.device`), and the bus-load arithmetic.
+emulation of the devices (on python-can's ``virtual`` bus in this process,
+:mod:`drivers.can.emulator`, or in a process of its own on the host bus ``csr_host``:
+:mod:`drivers.can.device`), and the bus-load arithmetic.
 
-- :func:`make_driver` builds a :class:`CanDriver` (real hardware, or the emulated bus);
+- :func:`make_driver` builds a :class:`CanDriver` (real hardware), or for the emulated bus an
+  :class:`~drivers.can.emulator.EmulatedCanDriver` (the same master on the emulated devices);
 - :func:`from_settings` does it from the service's settings (``backend.runtime.make_driver``
   looks for it);
 - ``drivers/can/robot.toml`` is the default configuration, ``drivers/can/eds/`` the EDS files;
@@ -70,10 +72,10 @@ def make_driver(config_path: str | Path | None = None, emulate: bool = False, *,
     config = make_config(config_path, emulate, lockstep=lockstep, rate_hz=rate_hz, bus_log=bus_log, **sections)
     if not emulate:
         return CanDriver(config)
-    from drivers.can.emulator import CanEmulator
+    from drivers.can.emulator import CanEmulator, EmulatedCanDriver
 
     emulator = CanEmulator(config, sim=sim, preset=preset, seed=seed, realtime=not lockstep)
-    return CanDriver(config, emulator=emulator, lockstep=lockstep)
+    return EmulatedCanDriver(config, emulator, lockstep=lockstep)
 
 
 def _truthy(value) -> bool:
@@ -99,8 +101,8 @@ def from_settings(settings) -> CanDriver:
     config, emulate = settings_config(settings)
     if not emulate:
         return CanDriver(config)
-    from drivers.can.emulator import CanEmulator
+    from drivers.can.emulator import CanEmulator, EmulatedCanDriver
 
     emulator = CanEmulator(config, preset=getattr(settings, "sim_preset", "prototype"),
                            seed=getattr(settings, "sim_seed", 0), realtime=True)
-    return CanDriver(config, emulator=emulator)
+    return EmulatedCanDriver(config, emulator)

@@ -17,7 +17,7 @@ from drivers.base import DriverError, DriverState, DriverStateError
 from drivers.can import make_driver
 from drivers.can.config import load_config
 from drivers.can.driver import CanDriver
-from drivers.can.emulator import CanEmulator
+from drivers.can.emulator import CanEmulator, EmulatedCanDriver
 from drivers.sim import SimDriver
 from model.params import RobotParams
 
@@ -169,7 +169,7 @@ def test_connect_names_a_node_that_does_not_boot():
             n["id"] = 20
     drv_cfg = emu_cfg.model_validate({**emu_cfg.model_dump(), "nodes": nodes,
                                       "bus": {**emu_cfg.bus.model_dump(), "boot_timeout_s": 0.2}})
-    drv = CanDriver(drv_cfg, emulator=CanEmulator(emu_cfg), lockstep=True)
+    drv = EmulatedCanDriver(drv_cfg, CanEmulator(emu_cfg), lockstep=True)
     try:
         with pytest.raises(DriverError, match=r"no boot-up within 0.2 s from can3: node 20 \(table drive\)"):
             drv.connect("tests")
@@ -179,8 +179,6 @@ def test_connect_names_a_node_that_does_not_boot():
 
 
 def test_lockstep_needs_the_emulator():
-    with pytest.raises(DriverError, match="lockstep needs the emulated bus"):
-        CanDriver(load_config(), lockstep=True)
     with pytest.raises(ValueError, match="emulate=True"):
         make_driver(None, emulate=False, lockstep=True)
 
@@ -199,5 +197,5 @@ def test_from_settings_builds_the_emulated_driver_at_the_loop_rate():
         assert drv.config.bus.heartbeat_timeout_s >= 0.1          # floors of the emulated real-time mode
     finally:
         drv.close()
-    with pytest.raises(DriverError, match="no ground truth"):
-        CanDriver(load_config()).truth()
+    hardware = CanDriver(load_config())
+    assert not hardware.is_simulated and not hasattr(hardware, "truth") and not hasattr(hardware, "advance")

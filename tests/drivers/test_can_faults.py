@@ -17,7 +17,8 @@ from backend.control.loop import ControlLoop, LoopConfig
 from backend.control.snapshot import LoopState
 from drivers.base import DriverError, DriverStateError
 from drivers.can import make_driver
-from drivers.can.driver import HEARTBEAT_LOST, stall_tolerant_sdo
+from drivers.can.recovery import HEARTBEAT_LOST
+from drivers.can.sdo import stall_tolerant_sdo
 from model.params import RobotParams
 
 BUDGET = 0.050          # s of simulated time from the cause to the protective stop
