@@ -178,6 +178,23 @@ def test_connect_names_a_node_that_does_not_boot():
         drv.close()
 
 
+def test_the_master_does_not_know_the_emulation():
+    """No module of the master imports the emulator (python-can's masters never learn that a bus
+    is virtual); only the factories that build the emulated robot do."""
+    import ast
+    from pathlib import Path
+
+    import drivers.can
+
+    for path in Path(drivers.can.__file__).parent.glob("*.py"):
+        if path.name in ("__init__.py", "device.py"):
+            continue
+        tree = ast.parse(path.read_text())
+        modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        modules |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert not any(m and m.startswith("drivers.can.emulator") for m in modules), path.name
+
+
 def test_lockstep_needs_the_emulator():
     with pytest.raises(ValueError, match="emulate=True"):
         make_driver(None, emulate=False, lockstep=True)
