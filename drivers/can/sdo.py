@@ -9,6 +9,7 @@ import queue
 import struct
 import time
 
+import can
 import canopen
 from canopen.sdo.constants import (ABORT_TIMED_OUT, REQUEST_DOWNLOAD, REQUEST_UPLOAD, RESPONSE_ABORTED,
                                    RESPONSE_DOWNLOAD, RESPONSE_UPLOAD)
@@ -17,7 +18,9 @@ from drivers.base import DriverError
 
 logger = logging.getLogger(__name__)
 
-SDO_ERRORS = (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError)
+# what an SDO transfer can end in: an abort, no answer, an unknown object, or the interface
+# refusing the frames (python-can's errors; the OS's for a socketcan interface gone down)
+SDO_ERRORS = (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError, can.CanError, OSError)
 
 
 def _entry(sdo: canopen.sdo.SdoClient, index: int, sub: int):

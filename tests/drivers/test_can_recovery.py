@@ -14,7 +14,7 @@ import time
 import can
 import pytest
 
-from drivers.base import DriverState, DriverStateError
+from drivers.base import DriverError, DriverState, DriverStateError
 from drivers.can import make_config
 from drivers.can.driver import CanDriver
 from drivers.can.emulator import CanEmulator, EmulatedBus
@@ -82,3 +82,24 @@ def test_bus_off_stops_the_drives_and_is_cleared_only_when_the_interface_is_back
     assert not drv.faults()
     drv.enable()
     assert drv.state is DriverState.ACTIVE and not drv.faults()
+
+
+def test_a_reset_whose_frames_are_refused_fails_with_the_driver_s_error(hardware_on_virtual_bus):
+    """The interface says error-active again but its sends still fail: the reset's SDO transfers
+    fail (each one logged, naming the node), the fault stays, and the caller gets the driver's
+    error saying so (not python-can's own exception from inside canopen)."""
+    drv, buses, _ = hardware_on_virtual_bus
+    bus = buses[CHANNEL]
+    bus.state = can.BusState.ERROR
+    bus.refuse_sends("bus-off")
+    assert wait_until(lambda: BUS_OFF in {f.code for f in drv.faults()}), drv.faults()
+    bus.state = can.BusState.ACTIVE                      # the interface claims to be back ...
+    with pytest.raises(DriverError, match="can.bus_off .* still present") as caught:   # ... frames do not go out
+        drv.reset()
+    assert not isinstance(caught.value, can.CanError)
+    assert drv.faulted and drv.state is not DriverState.ACTIVE
+    bus.refuse_sends(None)
+    drv.reset()
+    assert not drv.faults()
+    drv.enable()
+    assert drv.state is DriverState.ACTIVE
