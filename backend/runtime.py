@@ -38,7 +38,6 @@ from backend.recording import FoxgloveLive, Recorder
 from backend.scene import ConsoleScene, SceneSessions
 from backend.telemetry import TelemetryHub
 from model.params import RobotParams
-from drivers.realtime import kernel_preemption
 from model.warmup import compile_kernels
 
 log = logging.getLogger("csr")
@@ -178,9 +177,9 @@ class Runtime:
         refused = loop.realtime.get("refused") or []
         if refused:
             self.warnings.append("the control loop runs without some real-time settings: " + "; ".join(refused))
-        model, kernel = kernel_preemption()
-        if loop.realtime.get("policy") != "other" and model in ("none", "voluntary"):
-            self.warnings.append(f"the control loop runs at real-time priority, but {kernel}")
+        # the kernel's preemption model as the loop process read it (its real-time report)
+        if loop.realtime.get("policy") != "other" and loop.realtime.get("kernel_model") in ("none", "voluntary"):
+            self.warnings.append(f"the control loop runs at real-time priority, but {loop.realtime['kernel']}")
         return loop
 
     def _in_process_loop(self, config: LoopConfig) -> ControlLoop:

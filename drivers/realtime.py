@@ -31,7 +31,8 @@ class RealtimeReport:
     memory_locked: bool = False
     gc: str = "automatic"
     parent_death_signal: bool = False
-    kernel: str = ""                 # the kernel's preemption model, and what it means here
+    kernel_model: str = ""           # the kernel's preemption model (kernel_preemption's first value)
+    kernel: str = ""                 # and what it means here, in a sentence
     refused: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict:

@@ -106,7 +106,7 @@ class LoopHost:
         # so that no process of another CPU can preempt it while it holds the interpreter lock)
         lock = realtime.apply(None, cpus=list(self.spec.cpus) or None, lock_memory=self.spec.lock_memory)
         self.report.memory_locked, self.report.refused = lock.memory_locked, lock.refused
-        self.report.kernel = realtime.kernel_preemption()[1]
+        self.report.kernel_model, self.report.kernel = realtime.kernel_preemption()
         params = RobotParams.from_toml(self.spec.robot_params) if self.spec.robot_params else RobotParams()
         compile_kernels(params)                                            # cached: milliseconds
         # the one full collection, before the driver's threads run (a CAN bus is live from connect)

@@ -235,7 +235,7 @@ def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
             from drivers.realtime import kernel_preemption
             model, sentence = kernel_preemption()
             realtime = before["loop_process"]["realtime"]
-            assert realtime["kernel"] == sentence
+            assert (realtime["kernel_model"], realtime["kernel"]) == (model, sentence)
             if realtime["policy"] != "other" and model in ("none", "voluntary"):
                 assert any(sentence in w for w in before["warnings"]), before["warnings"]
             os.kill(srv.proc.pid, signal.SIGSTOP)
