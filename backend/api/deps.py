@@ -61,7 +61,7 @@ Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 def require_running(runtime: Runtime, what: str) -> None:
     """409 unless the loop runs (after an e-stop or a trip, commands wait for a reset)."""
-    lost = getattr(runtime.loop, "lost", None)
+    lost = runtime.loop.lost
     if lost is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, f"cannot {what}: {lost}")
     snap = runtime.loop.snapshot

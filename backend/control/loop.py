@@ -146,6 +146,14 @@ class ControlLoop:
         """The supervisor's limits (tension window, joint limits, staleness, overruns)."""
         return self.supervisor.limits
 
+    #: why the loop cannot take commands, beyond its state: never, in this process (a loop in a
+    #: process of its own, :class:`~backend.loophost.client.LoopProcess`, says so when that died)
+    lost: str | None = None
+
+    def status(self) -> dict | None:
+        """The loop process's status for ``/api/state``: None, the loop runs in this process."""
+        return None
+
     @property
     def wall_time(self) -> float | None:
         """When the newest snapshot was published (s since the epoch)."""

@@ -39,7 +39,7 @@ def _running_snapshot(ctx: JobContext):
 def _wait_tensioned(ctx: JobContext, timeout: float = 10.0) -> None:
     """Wait for the loop's start-up tension ramp to end before moving."""
     end = time.monotonic() + timeout
-    while getattr(ctx.runtime.loop, "tensioning", False):
+    while ctx.runtime.loop.tensioning:
         if time.monotonic() > end:
             raise JobFailed("the cables did not tension up at start-up")
         ctx.wait(POLL)

@@ -243,7 +243,7 @@ def clear_trace(runtime: RuntimeDep, _: Authenticated) -> SceneState:
              responses={404: {"description": "no 3D scene"}})
 def set_camera(body: CameraBody, runtime: RuntimeDep, _: Authenticated) -> CameraResult:
     scene = runtime.scene
-    if scene is None or not hasattr(scene, "set_camera"):
+    if scene is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "the 3D scene is not running (csr serve --no-viser)")
     return CameraResult(view=body.view, clients=scene.set_camera(body.view))
 

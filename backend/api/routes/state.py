@@ -36,12 +36,11 @@ def get_state(runtime: RuntimeDep) -> StateResponse:
     if snap is not None:
         data = snapshot_message(snap, runtime.loop.wall_time, runtime.params, runtime.tension_window())
     recorder = runtime.recorder
-    status = getattr(runtime.loop, "status", None)
     return StateResponse(snapshot=data, lease=lease_info(runtime),
                          active_jobs=runtime.jobs.active() if runtime.jobs else [],
                          recording=None if recorder is None else recorder.current,
                          recorder=None if recorder is None else recorder.stats(),
-                         loop_process=status() if status is not None else None)
+                         loop_process=runtime.loop.status())
 
 
 @router.get("/api/robot", response_model=RobotInfo, summary="the robot's limits and the loop's settings")
@@ -75,10 +74,9 @@ def health(runtime: RuntimeDep) -> dict:
     its real-time settings (what the OS refused, the kernel's preemption model); the recorder's
     lost records; the ports; the warnings of the service's start."""
     snap = runtime.loop.snapshot
-    status = getattr(runtime.loop, "status", None)
     recorder = runtime.recorder
     return {"ok": True, "state": None if snap is None else snap.state.value,
-            "loop_process": status() if status is not None else None,
+            "loop_process": runtime.loop.status(),
             "sim_device": None if runtime.device is None else {"pid": runtime.device.pid,
                                                                "alive": runtime.device.alive},
             "can_emulator": None if runtime.can_emulator is None else {
@@ -86,7 +84,7 @@ def health(runtime: RuntimeDep) -> dict:
                 "devices": runtime.can_emulator.status(timeout=1.0)},
             "recorder": None if recorder is None else recorder.stats(),
             "tick": None if snap is None else snap.tick,
-            "tensioning": bool(getattr(runtime.loop, "tensioning", False)), "telemetry_clients": runtime.telemetry.client_count,
+            "tensioning": bool(runtime.loop.tensioning), "telemetry_clients": runtime.telemetry.client_count,
             "scene_path": None if runtime.scene is None else "/scene/",
             "viser_port": None if runtime.scene is None else runtime.scene.port,   # loopback, behind /scene/
             "foxglove_port": None if runtime.foxglove is None else runtime.foxglove.port,
