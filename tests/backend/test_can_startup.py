@@ -6,6 +6,11 @@ the master counted its own stall as silent nodes. Now the master runs in the loo
 collection before the driver connects, none after) and the devices in a process of their own.
 Three real starts in a row, each must reach ``running`` with no trip and no driver fault and
 stay so for a few seconds.
+
+What it needs of the machine: no other real-time service beside it. Measured on the 2-core
+machine: 9 of 9 starts with two CPU hogs or another ``csr serve`` running; with another service
+*and* a browser rendering its 3D scene in software, 1 of 3 (the two services' real-time threads
+then share the two cores, and the emulated devices, Python threads, miss their PDO deadlines).
 """
 
 from __future__ import annotations
@@ -37,9 +42,6 @@ def _problems(snap: dict) -> list[str]:
     return out
 
 
-@pytest.mark.xfail(reason="on this 2-core machine the emulated bus in real time (26 devices at 100 Hz, in Python "
-                          "threads) still misses its PDO deadlines at start-up under load: issue 11 item 9 is open",
-                   strict=False)
 @pytest.mark.parametrize("start", range(1, STARTS + 1))
 def test_the_emulated_can_service_starts_running_without_faults(tmp_path, start):
     srv = CanServer(tmp_path / "var", "--driver", "can", "--emulate", "--rate", "100")

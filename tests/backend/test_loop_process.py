@@ -129,9 +129,6 @@ def test_a_killed_server_leaves_the_robot_stopped_and_nothing_running(tmp_path):
     assert device["exit"] == "the service that started it is gone", device
 
 
-@pytest.mark.xfail(reason="the emulated devices' process and the host bus are built, but on this 2-core machine "
-                          "the emulated bus does not yet reach a running, enabled robot reliably (PDO deadlines): "
-                          "issue 12, CAN part open", strict=False)
 def test_over_emulated_can_a_killed_loop_process_makes_every_drive_quick_stop_on_its_heartbeat_consumer(tmp_path):
     """The emulated CAN devices run in a process of their own (as hardware outlives its master):
     with the loop process gone, no master heartbeat comes; every drive's heartbeat consumer
