@@ -8,7 +8,10 @@ Run: ``.venv/bin/python -m benchmarks.bench_planning``. Prints median and p99 of
 - planning a 0.5 m tip path at 1 ms resolution, end to end (path, chain, time profile,
   feasibility report with inverse dynamics every 10 ms), and without the tension check;
 - one tip-IK solve: a drag event (target 1 mm from the last solution, warm-started) and a
-  jump to a random reachable target; target <= 1000 us.
+  jump to a random reachable target; target <= 1000 us;
+- one steered follow-the-leader update (``SteeredPath.advance``: the path's C2 extension at the
+  tip, the chain solved on it, the joint-limit and table checks), 0.5 mm a step with changing
+  steering, and one retract step; target <= 200 us.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from model._path_kernels import _follow_batch
 from model.kinematics import pose_from_angles
 from model.params import RobotParams
 from model.planning import feasibility
+from model.planning.steering import SteeredPath
 from model.tip_ik import solve_tip_ik
 
 
@@ -113,6 +117,20 @@ def main() -> None:
         solve_tip_ik(goals[i], starts[i], params)
 
     print(row("tip IK, random reachable target", per_call(jump, repeat=2000), target_us=1000))
+
+    # Steered follow-the-leader: 0.5 mm steps, the steering turning (a path of ~0.5 m at the end)
+    steered = SteeredPath(straight, 0.02, params)
+    step = [0]
+
+    def advance():
+        k = step[0]
+        step[0] += 1
+        steered.advance(0.0005, [4.0 * np.sin(k / 80.0), 2.0 * np.cos(k / 50.0)])
+
+    print(row("steered follow-the-leader update (advance 0.5 mm)", per_call(advance, repeat=900, warmup=20),
+              target_us=200))
+    print(row("steered follow-the-leader retract (0.5 mm)", per_call(lambda: steered.retract(0.0005), repeat=800),
+              target_us=200))
 
 
 if __name__ == "__main__":

@@ -255,3 +255,95 @@ def _follow_batch(breaks, coeffs, line_start, straight, x1s, lengths, u_out, pts
                          angles_out[k], p, dp, ddp)
         st_out[k] = st
         dev_out[k] = dev
+
+
+# ---------------------------------------------------------------- steered extension (model/planning/steering.py)
+@njit(cache=True, inline="always")
+def _carry(old, new, n_in, n_out):
+    """Rows of ``n_in`` (2, 3) rotated by the smallest rotation taking unit ``old`` to unit
+    ``new`` (no twist), then made orthonormal to ``new`` (y, and z = new x y): ``n_out``."""
+    ax0 = old[1] * new[2] - old[2] * new[1]
+    ax1 = old[2] * new[0] - old[0] * new[2]
+    ax2 = old[0] * new[1] - old[1] * new[0]
+    s = math.sqrt(ax0 * ax0 + ax1 * ax1 + ax2 * ax2)
+    c = old[0] * new[0] + old[1] * new[1] + old[2] * new[2]
+    y0, y1, y2 = n_in[0, 0], n_in[0, 1], n_in[0, 2]
+    if s >= 1e-15:
+        k0, k1, k2 = ax0 / s, ax1 / s, ax2 / s
+        kn = k0 * y0 + k1 * y1 + k2 * y2
+        cx0, cx1, cx2 = k1 * y2 - k2 * y1, k2 * y0 - k0 * y2, k0 * y1 - k1 * y0
+        y0 = y0 * c + cx0 * s + k0 * kn * (1.0 - c)
+        y1 = y1 * c + cx1 * s + k1 * kn * (1.0 - c)
+        y2 = y2 * c + cx2 * s + k2 * kn * (1.0 - c)
+    along = y0 * new[0] + y1 * new[1] + y2 * new[2]
+    y0, y1, y2 = y0 - along * new[0], y1 - along * new[1], y2 - along * new[2]
+    n = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    y0, y1, y2 = y0 / n, y1 / n, y2 / n
+    n_out[0, 0], n_out[0, 1], n_out[0, 2] = y0, y1, y2
+    n_out[1, 0] = new[1] * y2 - new[2] * y1
+    n_out[1, 1] = new[2] * y0 - new[0] * y2
+    n_out[1, 2] = new[0] * y1 - new[1] * y0
+
+
+@njit(cache=True)
+def _steer_piece(p, d, dd, normals, target, ds, kmax, krate, c_out, normals_out):
+    """One cubic piece (``c_out`` (4, 3), power basis, parameter length ``ds``) continuing a path
+    whose end has position ``p``, derivatives ``d``, ``dd`` (3,) and tip-frame normals ``normals``
+    (2, 3): its curvature (tip frame y, z) moves from the end's towards ``target`` (2,) by at most
+    ``krate * ds`` and stays within ``kmax``; its speed returns to 1 at its end. ``normals_out``
+    (2, 3): the normals carried to its end. Returns the curvature (y, z) it ends with, 1/m."""
+    speed2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    along = (dd[0] * d[0] + dd[1] * d[1] + dd[2] * d[2]) / speed2
+    now = np.empty(2)
+    for i in range(2):
+        acc = 0.0
+        for k in range(3):
+            acc += normals[i, k] * (dd[k] - d[k] * along)
+        now[i] = acc / speed2
+    t0, t1 = target[0], target[1]
+    norm = math.sqrt(t0 * t0 + t1 * t1)
+    if norm > kmax:
+        t0, t1 = t0 * kmax / norm, t1 * kmax / norm
+    s0, s1 = t0 - now[0], t1 - now[1]
+    step = math.sqrt(s0 * s0 + s1 * s1)
+    largest = krate * ds
+    if step > largest:
+        s0, s1 = s0 * largest / step, s1 * largest / step
+    k0, k1 = now[0] + s0, now[1] + s1
+    speed = math.sqrt(speed2)
+    tangent = np.empty(3)
+    for k in range(3):
+        tangent[k] = d[k] / speed
+    normal = np.empty(3)
+    for k in range(3):
+        normal[k] = k0 * normals[0, k] + k1 * normals[1, k]
+    a = np.empty(3)
+    end = np.empty(3)
+    carried = np.empty((2, 3))
+    t = 0.0
+    for _ in range(2):
+        for k in range(3):
+            a[k] = d[k] + 0.5 * ds * (dd[k] + normal[k])
+        at = a[0] * tangent[0] + a[1] * tangent[1] + a[2] * tangent[2]
+        aa = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+        t = -at + math.sqrt(max(at * at - aa + 1.0, 0.0))
+        for k in range(3):
+            end[k] = a[k] + t * tangent[k]
+        n = math.sqrt(end[0] * end[0] + end[1] * end[1] + end[2] * end[2])
+        for k in range(3):
+            end[k] /= n
+        _carry(tangent, end, normals, carried)
+        for k in range(3):
+            normal[k] = k0 * carried[0, k] + k1 * carried[1, k]
+    for k in range(3):
+        dd_new = normal[k] + (2.0 * t / ds) * tangent[k]
+        c_out[0, k] = p[k]
+        c_out[1, k] = d[k]
+        c_out[2, k] = 0.5 * dd[k]
+        c_out[3, k] = (dd_new - dd[k]) / (6.0 * ds)
+        end[k] = d[k] + ds * (dd[k] + dd_new) * 0.5          # the end's derivative
+    n = math.sqrt(end[0] * end[0] + end[1] * end[1] + end[2] * end[2])
+    for k in range(3):
+        end[k] /= n
+    _carry(tangent, end, normals, normals_out)
+    return k0, k1

@@ -15,7 +15,10 @@ The package, in dependency order (each module imports only those before it):
 - :mod:`~model.planning.feasibility`: every limit checked on a sampled trajectory;
 - :mod:`~model.planning.tip_plan`: :func:`plan_tip_path`, :class:`Plan`;
 - :mod:`~model.planning.joint_moves`: :func:`plan_joint_move`, :class:`JointTrajectory`;
-- :mod:`~model.planning.continuous`: :func:`paper_continuous_path`, the paper's test path.
+- :mod:`~model.planning.continuous`: :func:`paper_continuous_path`, the paper's test path;
+- :mod:`~model.planning.steering`: :class:`SteeredPath`, the path that grows where the tip is
+  steered (follow-the-leader teleoperation), :func:`min_bend_radius`,
+  :func:`curvature_from_steering`.
 
 The public names are all importable from ``model.planning``.
 """
@@ -28,6 +31,7 @@ from model.planning.follow_the_leader import FollowTheLeader, follow_the_leader,
 from model.planning.joint_moves import JointTrajectory, plan_joint_move
 from model.planning.path import TipPath, tip_path
 from model.planning.report import FeasibilityReport, Problem
+from model.planning.steering import SteeredPath, curvature_from_steering, min_bend_radius
 from model.planning.tip_plan import Plan, plan_tip_path
 
 __all__ = [
@@ -38,9 +42,12 @@ __all__ = [
     "PlanLimits",
     "PlanningError",
     "Problem",
+    "SteeredPath",
     "TipPath",
+    "curvature_from_steering",
     "follow_the_leader",
     "follow_the_leader_step",
+    "min_bend_radius",
     "paper_continuous_path",
     "plan_joint_move",
     "plan_tip_path",
