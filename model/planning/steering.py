@@ -170,6 +170,7 @@ class SteeredPath:
         self.start_angles = a.copy()
         self._build_start(a, table)
         self.table = table
+        self._fed_to = table                 # the furthest table position fed to on this path
         self.angles = a.copy()
 
     # ------------------------------------------------------------------ the start
@@ -260,7 +261,7 @@ class SteeredPath:
             else:
                 self._pieces.n = pieces
             raise
-        self.table, self.angles, self._retracted = table, angles, False
+        self.table, self.angles, self._retracted, self._fed_to = table, angles, False, table
         self._lead = float(self._pieces.breaks[self._pieces.n]) - u_tip
         return angles
 
@@ -268,7 +269,33 @@ class SteeredPath:
         """Withdraw ``ds`` m (> 0) along the path, at most back to ``start_table``; returns the new
         joint angles (6, 2) rad. At the start it changes nothing."""
         ds = _positive_step(ds)
-        table = max(self.table - ds, self.start_table)
+        return self.move_to(max(self.table - ds, self.start_table))
+
+    def pose_at(self, tables) -> np.ndarray:
+        """Joint angles (N, 6, 2) rad of the chain on the path at each table position (N,) m,
+        between ``start_table`` and the furthest point fed (where the path is recorded); the
+        state is kept."""
+        t = np.atleast_1d(np.asarray(tables, dtype=float))
+        if not np.all(np.isfinite(t)) or t.min() < self.start_table - 1e-12 or t.max() > self._fed_to + 1e-12:
+            raise ValueError(f"table positions must lie on the recorded path, between {self.start_table:.6f} "
+                             f"and {self._fed_to:.6f} m; got {t.min():.6f} to {t.max():.6f} m")
+        res = follow_the_leader(self._pieces.tip_path(self.line_start, self.straight, self._run, copy=False),
+                                t, self.params)
+        if res.status.any():
+            raise PlanningError("the chain cannot follow the path here (a joint centre has no place on it)",
+                                reason="path")
+        out = res.angles
+        out[t == self.start_table] = self.start_angles
+        return out
+
+    def move_to(self, table: float) -> np.ndarray:
+        """Put the table at ``table`` m on the recorded path (between ``start_table`` and the
+        furthest point fed so far: a withdrawal, or a return along it); returns the joint angles
+        (6, 2) rad. The next :meth:`advance` cuts the path there and steers on from it."""
+        table = float(table)
+        if not (math.isfinite(table) and self.start_table <= table <= self._fed_to + 1e-12):
+            raise ValueError(f"table {table!r} m is off the recorded path ({self.start_table:.6f} to "
+                             f"{self._fed_to:.6f} m)")
         if table == self.table:
             return self.angles
         if table == self.start_table:

@@ -153,3 +153,22 @@ def test_a_chain_that_cannot_follow_is_refused_and_changes_nothing():
     assert sp.table == table and np.array_equal(sp.angles, angles)
     sp.retract(STEP)                                   # retracting is always allowed
     assert sp.table < table
+
+
+def test_move_to_and_pose_at_stay_on_the_recorded_path():
+    sp = SteeredPath(np.zeros((6, 2)), 0.02, P)
+    poses = {}
+    for k in range(200):
+        sp.advance(STEP, [3.0, -1.0])
+        if k % 40 == 39:
+            poses[sp.table] = sp.angles.copy()
+    furthest = sp.table
+    tables = np.array(sorted(poses))
+    assert np.allclose(sp.pose_at(tables), np.array([poses[t] for t in tables]), atol=1e-9)
+    assert np.allclose(sp.move_to(tables[1]), poses[tables[1]], atol=1e-9)
+    assert np.allclose(sp.move_to(furthest), poses[furthest], atol=1e-9)      # back out to the furthest
+    with pytest.raises(ValueError, match="off the recorded path"):
+        sp.move_to(furthest + 0.001)
+    with pytest.raises(ValueError, match="recorded path"):
+        sp.pose_at([0.0])
+    assert np.array_equal(sp.pose_at([0.02])[0], np.zeros((6, 2)))
