@@ -85,6 +85,8 @@ class Runtime:
         self.scene = None
         self.console = ConsoleState()          # the console's tip path draft, obstacles, scene mode
         self.teleop = None                     # backend.teleop.Teleop, once started
+        self.follow_teleop = None              # backend.teleop_follow.FollowTeleop, once started
+        self.last_route = None                 # backend.jobs.kinds.Route of the last executed tip path
         self.foxglove: FoxgloveLive | None = None
         self.started_at: float | None = None
         self.warmup_s: float | None = None     # s the numba kernels took at start (compiled or cached)
@@ -121,8 +123,10 @@ class Runtime:
             self.jobs = JobRunner(self, self.store, HANDLERS, on_start=self._job_started, on_end=self._job_ended)
             self.jobs.start()
             from backend.teleop import Teleop
+            from backend.teleop_follow import FollowTeleop
 
             self.teleop = Teleop(self)
+            self.follow_teleop = FollowTeleop(self)
             if s.viser:
                 try:
                     self.scene = ConsoleScene(self, s.host, s.viser_port)
@@ -191,6 +195,8 @@ class Runtime:
         log.error(why)
         if self.teleop is not None:
             self.teleop.end(why, hold=False)
+        if self.follow_teleop is not None:
+            self.follow_teleop.end(why, stop=False)
         if self.jobs is not None:
             self.jobs.abort_robot_jobs(why)
         if self.recorder is not None:
@@ -223,6 +229,8 @@ class Runtime:
         with self._lock:
             if self.teleop is not None:
                 self.teleop.close()            # ends a session and holds; refuses new ones
+            if self.follow_teleop is not None:
+                self.follow_teleop.close()     # ends a session, stopping along the path
             if self.jobs is not None:
                 self.jobs.stop()
                 self.jobs = None
@@ -300,6 +308,8 @@ class Runtime:
             pass
         if self.teleop is not None:
             self.teleop.end(f"e-stop: {reason}", hold=False)
+        if self.follow_teleop is not None:
+            self.follow_teleop.end(f"e-stop: {reason}", stop=False)
         if self.jobs is not None:
             self.jobs.abort_robot_jobs(f"e-stop: {reason}")
         if self.recorder is not None:

@@ -53,6 +53,23 @@ class TeleopRefused(Exception):
         self.status = status
 
 
+def check_can_teleoperate(runtime):
+    """The latest snapshot if the robot can be teleoperated now, else :class:`TeleopRefused`:
+    the loop not running (503) or not RUNNING, tensioning up, or a job on the robot (409)."""
+    loop = runtime.loop
+    if loop is None or loop.snapshot is None:
+        raise TeleopRefused("the control loop is not running", 503)
+    snap = loop.snapshot
+    if snap.state is not LoopState.RUNNING:
+        raise TeleopRefused(f"cannot teleoperate: the control loop is {snap.state.value}; reset it first")
+    if loop.tensioning:
+        raise TeleopRefused("cannot teleoperate yet: the cables are tensioning up")
+    busy = runtime.jobs.robot_busy() if runtime.jobs is not None else None
+    if busy is not None:
+        raise TeleopRefused(f"cannot teleoperate: job {busy} is running on the robot")
+    return snap
+
+
 @dataclass
 class _Segment:
     """A quintic from (p0, v0, a0) to (p1, 0, 0) over ``duration`` s, starting at loop time ``t0``."""
@@ -133,17 +150,11 @@ class Teleop:
         return self.runtime.loop
 
     def _check_can_move(self):
-        loop = self.loop
-        if loop is None or loop.snapshot is None:
-            raise TeleopRefused("the control loop is not running", 503)
-        snap = loop.snapshot
-        if snap.state is not LoopState.RUNNING:
-            raise TeleopRefused(f"cannot teleoperate: the control loop is {snap.state.value}; reset it first")
-        if loop.tensioning:
-            raise TeleopRefused("cannot teleoperate yet: the cables are tensioning up")
-        busy = self.runtime.jobs.robot_busy() if self.runtime.jobs is not None else None
-        if busy is not None:
-            raise TeleopRefused(f"cannot teleoperate: job {busy} is running on the robot")
+        snap = check_can_teleoperate(self.runtime)
+        follow = getattr(self.runtime, "follow_teleop", None)
+        if follow is not None and follow.active_owner is not None:
+            raise TeleopRefused(f"cannot teleoperate the tip: follow-the-leader teleoperation is active "
+                                f"({follow.active_owner}); end that first")
         return snap
 
     def tip_of(self, angles, table: float) -> np.ndarray:

@@ -1,6 +1,7 @@
 // Tip teleoperation: arm the 3D gizmo, or drive with held keys. The deadman is the server's: every
 // step refreshes it, and the robot holds when the steps stop (key up, lost focus, lost connection).
 import { get } from "./api.js";
+import { FollowPanel } from "./follow.js";
 import { $, fmt, h, mm, num } from "./util.js";
 
 const KEYS = {
@@ -17,6 +18,7 @@ export class TeleopPanel {
     this.timer = null;
     this.visible = false;
     this.sending = false;
+    this.follow = new FollowPanel(app);      // the follow-the-leader section of this tab
     $("#teleop-gizmo").addEventListener("change", async (ev) => {
       const mode = ev.target.checked ? "teleop" : "view";
       try {
@@ -39,10 +41,12 @@ export class TeleopPanel {
 
   onVisible(visible) {
     this.visible = visible;
+    this.follow.onVisible(visible);
     if (visible && $("#tip-x").value === "") this.fillHere();
   }
 
   onAuth(auth) {
+    this.follow.onAuth(auth);
     if (!auth.holdsLease) {
       this.releaseAll();
       $("#teleop-keys").checked = false;
@@ -69,6 +73,7 @@ export class TeleopPanel {
 
   // ---------------------------------------------------------------- keyboard (held keys)
   onKey(ev, down) {
+    if (this.follow.onKey(ev, down)) return;
     const dir = KEYS[ev.key];
     if (!dir || !$("#teleop-keys").checked || !this.app.auth.holdsLease) return;
     ev.preventDefault();
@@ -108,6 +113,7 @@ export class TeleopPanel {
 
   /** Stop driving now (the server holds the robot). */
   releaseAll() {
+    this.follow.releaseAll();
     const wasDriving = this.timer !== null;
     this.held.clear();
     clearInterval(this.timer);

@@ -267,6 +267,12 @@ class TipPathRequest(Request):
         return self
 
 
+class RetractRequest(Request):
+    """Retract along the path the robot came in by, to its start."""
+
+    timeout_s: float | None = Field(None, gt=0.0, le=3600.0, description="fail after this long, s")
+
+
 class ExperimentRequest(Request):
     """A section 6 experiment on fresh simulated robots (never the live one), in a subprocess."""
 

@@ -1,4 +1,4 @@
-"""What each kind of job does: move-to, tip-following path, the section 6 experiments.
+"""What each kind of job does: move-to, tip-following path, retract along it, the section 6 experiments.
 
 Handlers run in a lane thread of the :class:`~backend.jobs.runner.JobRunner`. They talk to the
 control loop only through its public command methods and its ``snapshot``. Parameters come
@@ -12,6 +12,7 @@ import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,24 @@ from backend.control.reference import synchronised_duration
 from backend.control.snapshot import LoopState
 from backend.jobs.runner import JobCancelled, JobContext, JobFailed
 from backend.telemetry import jsonable
+from model.profiles import PEAK_RATE, min_jerk
 
 POLL = 0.02   # s between looks at the snapshot while a job waits for the robot
+
+
+@dataclass(frozen=True, eq=False)
+class Route:
+    """A motion the robot came in by: ``times`` (n,) s, ``angles`` (n, 6, 2) rad, ``table`` (n,) m."""
+
+    kind: str                  # "tip path", "teleoperation path"
+    times: np.ndarray
+    angles: np.ndarray
+    table: np.ndarray
+
+    def reversed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same motion backwards in time (the same poses, rates and speeds: within the same
+        limits), from the route's end to its start."""
+        return self.times[-1] - self.times[::-1], self.angles[::-1].copy(), self.table[::-1].copy()
 
 
 # ============================================================================ helpers
@@ -198,8 +215,66 @@ def tip_path(ctx: JobContext):
         raise JobFailed(str(exc)) from None
     ctx.progress(0.0, f"following the path ({plan.duration:.1f} s)", force=True)
     _follow(ctx, ref_id, plan.duration, timeout, "the path")
+    rt.last_route = Route("tip path", plan.times, plan.angles, plan.table)
     final = _settle(ctx, 0.3)
     result.update(_arrival(final, plan.angles[-1], float(plan.table[-1])))
+    return result
+
+
+# ============================================================================ retract
+RETRACT_SPEED = 0.02          # m/s, the table's peak speed retracting a teleoperation path
+
+
+def _retract_route(rt, snap) -> Route:
+    """The route the robot came in by and is still at the end of: the last executed tip path, or
+    the last follow-the-leader teleoperation path (whichever is the robot's); else JobFailed."""
+    angles, table = np.asarray(snap.desired_angles, dtype=float), float(snap.table_desired)
+    follow = getattr(rt, "follow_teleop", None)
+    steered = None if follow is None else follow.last_path
+    routes = []
+    if steered is not None and steered.start_table < table <= steered.fed_to + 1e-9:
+        try:
+            on_path = np.abs(steered.pose_at([table])[0] - angles).max() < 1e-6
+        except ValueError:
+            on_path = False
+        if on_path:
+            distance = table - steered.start_table
+            duration = max(PEAK_RATE * distance / RETRACT_SPEED, 0.5)
+            times = np.arange(0.0, duration + 1e-9, rt.loop.period * 5)
+            s, _, _ = min_jerk(times / duration)
+            tables = steered.start_table + distance * s           # forward: start -> here
+            routes.append(Route("teleoperation path", times, steered.pose_at(tables), tables))
+    tip = getattr(rt, "last_route", None)
+    if tip is not None and np.abs(tip.angles[-1] - angles).max() < 1e-6 and abs(tip.table[-1] - table) < 1e-6:
+        routes.append(tip)
+    if not routes:
+        raise JobFailed("the robot is not at the end of a path it came in by (the last tip path or "
+                        "follow-the-leader session): nothing to retract along")
+    return routes[0]
+
+
+def retract(ctx: JobContext):
+    """Back along the path the robot came in by, to its start (the time-reversed motion)."""
+    rt = ctx.runtime
+    loop = rt.loop
+    _wait_tensioned(ctx)
+    snap = _running_snapshot(ctx)
+    if not snap.reference_done:
+        raise JobFailed("the robot is moving: wait for the current motion to end")
+    route = _retract_route(rt, snap)
+    times, angles, table = route.reversed()
+    duration = float(times[-1])
+    try:
+        ref_id = loop.run_trajectory(times, angles, table)
+    except LoopCommandError as exc:
+        raise JobFailed(str(exc)) from None
+    ctx.progress(0.0, f"retracting along the {route.kind} ({duration:.1f} s)", force=True)
+    timeout = float(ctx.params.get("timeout_s") or max(rt.settings.move_timeout_s, 2.0 * duration + 10.0))
+    _follow(ctx, ref_id, duration, timeout, f"the retract along the {route.kind}")
+    final = _settle(ctx, 0.3)
+    result = {"route": route.kind, "duration": duration, "start_table": float(table[0]),
+              "end_table": float(table[-1])}
+    result.update(_arrival(final, angles[-1], float(table[-1])))
     return result
 
 
@@ -285,4 +360,5 @@ HANDLERS = {
     "move_to": ("robot", move_to),
     "tip_path": (tip_path_lane, tip_path),
     "experiment": ("compute", experiment),
+    "retract": ("robot", retract),
 }

@@ -45,6 +45,9 @@ _X = np.array([1.0, 0.0, 0.0])
 #: from the table's by microns a step where the path bends)
 LEAD = 1e-5
 
+#: links of length over which the curvature may rise from 0 to its maximum (its rate's bound)
+CURVATURE_RAMP_LINKS = 0.25
+
 #: the fraction of a joint's limit the chain may use on the sharpest path it is let follow: the
 #: rest is margin for a path whose curvature changes along a link (the chords then bend unevenly)
 BEND_LIMIT_FRACTION = 0.9
@@ -163,9 +166,10 @@ class SteeredPath:
         self.min_radius = float(min_radius) if min_radius is not None else min_bend_radius(params)
         self.max_curvature = 1.0 / self.min_radius
         lengths = params.link_length_array()
-        # by default the curvature may rise from 0 to its maximum over one link length
+        # by default the curvature may rise from 0 to its maximum over a quarter of a link length
+        # (25 mm: at 20 mm/s the heading follows a change of steering within ~1 s)
         self.max_curvature_rate = (float(max_curvature_rate) if max_curvature_rate is not None
-                                   else self.max_curvature / float(lengths[1:].min()))
+                                   else self.max_curvature / (CURVATURE_RAMP_LINKS * float(lengths[1:].min())))
         self.start_table = table
         self.start_angles = a.copy()
         self._build_start(a, table)
@@ -223,6 +227,11 @@ class SteeredPath:
         speed2 = float(self._d @ self._d)
         normal = self._dd - self._d * (self._dd @ self._d) / speed2
         return self._normals @ normal / speed2
+
+    @property
+    def fed_to(self) -> float:
+        """The furthest table position fed to on this path, m (where the recorded path ends)."""
+        return self._fed_to
 
     @property
     def fed(self) -> float:

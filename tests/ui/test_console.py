@@ -236,6 +236,89 @@ def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, 
     shot(page, artifacts, "teleop")
 
 
+def test_follow_the_leader_by_keys_and_gamepad_then_retract(console, console_server, artifacts):
+    """W and A held: the table feeds and the arm bends left; a gamepad (navigator.getGamepads
+    provided by the test) with A held, RT pulled and the stick right bends it right; letting go
+    of the deadman stops it; the retract button brings it back to where it started."""
+    ensure_running_at_home(console_server)
+    page = console
+    page.click(".tabs button[data-tab=teleop]")
+    url = console_server.url + "/api/console/follow"
+
+    def session_for(seconds_active: float) -> list:
+        statuses = []
+        deadline = time.monotonic() + 8.0 + seconds_active
+        while time.monotonic() < deadline and sum(st["active"] for st in statuses) < seconds_active / 0.1:
+            time.sleep(0.1)
+            statuses.append(httpx.get(url, timeout=5).json())
+        return statuses
+
+    def heading(snap) -> np.ndarray:
+        """The tip link's direction, world frame."""
+        from model.kinematics import world_joint_centres
+        from model.params import RobotParams
+
+        c = world_joint_centres(np.array(snap["desired_angles"]), snap["table_desired"], RobotParams())
+        return (c[-1] - c[-2]) / np.linalg.norm(c[-1] - c[-2])
+
+    def drive():
+        take_control(page)
+        page.check("#follow-keys")
+        page.select_option("#follow-rate", "8")                 # deg/s
+        page.locator("#panel-teleop .panel-head").first.click()
+        start = snapshot(console_server)
+        page.keyboard.down("w")
+        page.keyboard.down("a")
+        try:
+            statuses = session_for(1.5)
+        finally:
+            page.keyboard.up("a")
+            page.keyboard.up("w")
+        assert any(st["active"] for st in statuses), statuses[-1]
+        keyed_curvature = [st["curvature"][0] for st in statuses if st["active"]][-1]
+        assert keyed_curvature > 0, statuses[-1]                      # turning left (+y)
+        wait_for(lambda: not httpx.get(url, timeout=5).json()["active"], 1.5, "the session to end on key up")
+        wait_for(lambda: snapshot(console_server)["reference_done"], 2.0, "the robot to come to rest")
+        keyed = snapshot(console_server)
+        fed = keyed["table_desired"] - start["table_desired"]
+        left = np.degrees(np.arcsin(heading(keyed)[1]))
+        assert fed > 0.008 and left > 0.5, f"fed {fed * 1e3:.1f} mm, heading {left:.2f} deg to the left"
+        shot(page, artifacts, "follow-keys")
+        # the gamepad: deadman A held, right trigger pulled, left stick right
+        page.uncheck("#follow-keys")
+        page.check("#follow-pad")
+        page.evaluate("""() => {
+            const button = (pressed, value) => ({ pressed, touched: pressed, value });
+            window.csrTestPad = { id: "test pad (standard)", connected: true, mapping: "standard", index: 0,
+                axes: [1, 0, 0, 0], buttons: Array.from({ length: 17 }, () => button(false, 0)), timestamp: 0 };
+            window.csrTestPad.buttons[0] = button(true, 1);
+            window.csrTestPad.buttons[7] = button(true, 1);
+            Object.defineProperty(navigator, "getGamepads", { configurable: true, value: () => [window.csrTestPad] });
+        }""")
+        try:
+            statuses = session_for(1.5)
+        finally:
+            page.evaluate("() => { window.csrTestPad.buttons[0] = { pressed: false, touched: false, value: 0 }; }")
+        assert any(st["active"] and st["feed"] > 0 and st["yaw_rate"] < 0 for st in statuses), statuses[-1]
+        wait_for(lambda: not httpx.get(url, timeout=5).json()["active"], 1.5, "the session to end on the deadman")
+        wait_for(lambda: snapshot(console_server)["reference_done"], 2.0, "the robot to come to rest")
+        padded = snapshot(console_server)
+        assert padded["table_desired"] - keyed["table_desired"] > 0.008
+        # steering right: the path's curvature swings from left towards right (it is continuous, C2)
+        padded_curvature = [st["curvature"][0] for st in statuses if st["active"]][-1]
+        assert padded_curvature < keyed_curvature - 1.0, (keyed_curvature, padded_curvature)
+        assert "test pad" in page.inner_text("#follow-pad-state")
+        page.uncheck("#follow-pad")
+        shot(page, artifacts, "follow-gamepad")
+        # retract to the start of the path, by the button (a job)
+        page.click("#follow-retract")
+        wait_for(lambda: abs(snapshot(console_server)["table_desired"] - start["table_desired"]) < 1e-6
+                 and snapshot(console_server)["reference_done"], 20, "the retract to the start")
+        back = snapshot(console_server)
+        assert np.linalg.norm(tip_of(back) - tip_of(start)) < 0.5e-3
+    retry_once_after_environment_trip(console_server, drive, "follow-the-leader teleoperation")
+
+
 def test_teleop_deadman_without_updates(console_server):
     """No browser: one teleoperation step, then silence: the server holds within the timeout."""
     ensure_running_at_home(console_server)

@@ -18,6 +18,7 @@ from backend.api.deps import Authenticated, Operator, RuntimeDep
 from backend.api.schemas import Point3, Request, SphereObstacle
 from backend.console_state import MODES, ConsoleStateError, console_of, current_lease_id
 from backend.teleop import TeleopRefused, teleop_of
+from backend.teleop_follow import follow_teleop_of
 
 router = APIRouter(prefix="/api/console", tags=["console"], route_class=StrictJsonRoute)
 Index = Annotated[int, Path(ge=0, le=199, description="0-based waypoint index")]
@@ -123,6 +124,39 @@ class TeleopStatus(BaseModel):
     updates: int | None = None
     unreachable: str | None = None
     timeout_s: float
+    last_end: dict[str, Any] | None = Field(None, description="why the last session ended")
+
+
+class FollowBody(Request):
+    """The follow-the-leader command: feed along the path and steer the tip's heading."""
+
+    feed: Annotated[float, Field(ge=-0.05, le=0.05, allow_inf_nan=False,
+                                 description="m/s along the path: positive advances (the table feeds), "
+                                             "negative retracts along the path it came in by")]
+    yaw_rate: Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False,
+                                     description="rad/s the heading turns towards the tip frame's +y")] = 0.0
+    pitch_rate: Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False,
+                                       description="rad/s the heading turns towards the tip frame's +z")] = 0.0
+
+
+class FollowStatus(BaseModel):
+    active: bool
+    owner: str | None = None
+    feed: float | None = Field(None, description="commanded feed, m/s")
+    yaw_rate: float | None = Field(None, description="rad/s")
+    pitch_rate: float | None = Field(None, description="rad/s")
+    age_s: float | None = Field(None, description="time since the last update, s")
+    updates: int | None = None
+    timeout_s: float
+    stopped_by: str | None = Field(None, description="what stops or slows the feed now (a joint limit, the "
+                                   "table's travel, the start of the path, ...), in plain words")
+    start_table: float | None = Field(None, description="table position where the session's path starts, m")
+    fed: float | None = Field(None, description="m fed along the path since its start")
+    path_length: float | None = Field(None, description="arc length of the recorded path, m")
+    table_travel_left: float | None = Field(None, description="m the table can still feed")
+    min_bend_radius: float | None = Field(None, description="the sharpest curve the chain can follow, m")
+    curvature: list[float] | None = Field(None, description="the path's curvature where it ends (ahead of the "
+                                          "tip), tip frame [y, z], 1/m: positive y turns left, positive z up")
     last_end: dict[str, Any] | None = Field(None, description="why the last session ended")
 
 
@@ -278,3 +312,33 @@ def stop_teleop(runtime: RuntimeDep, lease: Operator) -> TeleopStatus:
     t = teleop_of(runtime)
     t.end("stopped by the operator")
     return TeleopStatus(**t.status())
+
+
+# ============================================================================ follow-the-leader
+@router.get("/follow", response_model=FollowStatus, summary="the follow-the-leader teleoperation session, if any")
+def get_follow(runtime: RuntimeDep) -> FollowStatus:
+    return FollowStatus(**follow_teleop_of(runtime).status())
+
+
+@router.post("/follow", response_model=FollowStatus,
+             summary="steer the tip and feed along the path (deadman: send again within the timeout)")
+def follow(body: FollowBody, runtime: RuntimeDep, lease: Operator) -> FollowStatus:
+    """Follow-the-leader: the path grows where the tip is steered and every joint centre stays on
+    it as the table feeds; a negative feed retracts along it, down to where the session started.
+    Each call refreshes the deadman; with no call for ``teleop_timeout_s`` (see /config) the
+    robot comes to rest on the path. ``stopped_by`` says what stops the feed."""
+    try:
+        out = follow_teleop_of(runtime).steer(feed=body.feed, yaw_rate=body.yaw_rate, pitch_rate=body.pitch_rate,
+                                              owner=f"http:{lease.operator}")
+    except TeleopRefused as exc:
+        if exc.status == 422:
+            raise _unprocessable(exc, "body") from None
+        raise HTTPException(exc.status, str(exc)) from None
+    return FollowStatus(**out)
+
+
+@router.delete("/follow", response_model=FollowStatus, summary="end follow-the-leader now (the robot stops on the path)")
+def stop_follow(runtime: RuntimeDep, lease: Operator) -> FollowStatus:
+    t = follow_teleop_of(runtime)
+    t.end("stopped by the operator")
+    return FollowStatus(**t.status())

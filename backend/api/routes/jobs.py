@@ -1,4 +1,4 @@
-"""Jobs: move-to, tip-following path (plan, preview, execute), the section 6 experiments.
+"""Jobs: move-to, tip-following path (plan, preview, execute), retract along it, the section 6 experiments.
 
 Submitting answers 202 with the job (id, state ``queued``); poll ``GET /api/jobs/{id}`` for
 its state, progress and result. Jobs on the robot run one at a time in submission order;
@@ -15,7 +15,8 @@ from fastapi import APIRouter, HTTPException, Path, Query, status
 
 from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Operator, RuntimeDep, require_running
-from backend.api.schemas import (ExperimentRequest, Job, JobList, JobState, MoveToRequest, TipPathRequest)
+from backend.api.schemas import (ExperimentRequest, Job, JobList, JobState, MoveToRequest, RetractRequest,
+                                 TipPathRequest)
 from backend.control.loop import LoopCommandError
 from model import kinematics
 
@@ -50,6 +51,16 @@ def tip_path(body: TipPathRequest, runtime: RuntimeDep, lease: Operator) -> Job:
     if body.action == "execute":
         require_running(runtime, "queue a path")
     return _submit(runtime, "tip_path", body.model_dump(mode="json"), lease.operator)
+
+
+@router.post("/retract", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
+             summary="retract to the start of the path the robot came in by")
+def retract(body: RetractRequest, runtime: RuntimeDep, lease: Operator) -> Job:
+    """Back along the last executed tip path, or the last follow-the-leader teleoperation path
+    (the one whose end the robot is at), to where it started: the same poses in reverse. Fails
+    (the job, with the reason) when the robot has left the end of both."""
+    require_running(runtime, "queue a retract")
+    return _submit(runtime, "retract", body.model_dump(mode="json"), lease.operator)
 
 
 @router.post("/experiment", response_model=Job, status_code=status.HTTP_202_ACCEPTED,

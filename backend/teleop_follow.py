@@ -1,0 +1,435 @@
+"""Follow-the-leader teleoperation: steer the tip and feed the arm in; the body follows the tip's path.
+
+A *session* starts with the first steering update from an operator (the console's keys or
+gamepad over ``POST /api/console/follow``, or a script) and lives while updates keep arriving.
+An update holds the operator's command: the feed speed (m/s along the path: positive advances,
+negative retracts) and the heading rates (rad/s, yaw and pitch in the tip frame). The session's
+:class:`~model.planning.steering.SteeredPath` grows where the tip is steered and keeps every
+joint centre on it as the table feeds; retracting slides the arm back along exactly that path,
+down to where the session started.
+
+A worker streams the motion to the control loop as short trajectories (:data:`STREAM_RATE_HZ`).
+Each one starts where the loop's reference will be when it is applied (the table's position,
+speed and acceleration continuous; the joint angles those of the chain on the path there) and
+**ends at rest**: the feed blends to the commanded speed over :data:`BLEND_S`, then stops over
+:data:`STOP_S`. While updates arrive, each trajectory replaces the last before its stop begins;
+if they stop arriving (a stalled server, a dead client) the robot comes to rest on the path by
+itself within ``BLEND_S + STOP_S``.
+
+Limits are said before they bite: each trajectory looks ahead along the path it would feed; a
+joint limit, the chain no longer able to follow, the table's travel, or (retracting) the
+session's start shorten it so that it stops short, and the status names what stopped the feed
+(``stopped_by``). Steering away or retracting is always allowed.
+
+The deadman is the tip mode's (server-side): an explicit end, no update for
+:data:`~backend.teleop.DEADMAN_TIMEOUT` s, the loop leaving RUNNING, a job on the robot, or
+another command replacing the reference end the session; the first two stop it along the
+path (a trajectory of the stop alone), the others leave the robot to what replaced it.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backend.control.loop import ReferenceSuperseded
+from backend.control.snapshot import LoopState
+from backend.teleop import DEADMAN_TIMEOUT, TAKEN_OVER, TeleopRefused, check_can_teleoperate
+from model.dynamics import inverse_dynamics
+from model.kinematics import cable_lengths, world_joint_centres
+from model.obstacles import backbone_clearance
+from model.planning import PlanningError
+from model.planning.steering import SteeredPath, curvature_from_steering
+
+STREAM_RATE_HZ = 25.0      # trajectories a second while the feed runs
+BLEND_S = 0.12             # s over which a trajectory's feed blends to the commanded speed
+STOP_S = 0.25              # s of its stop at the end (the robot's own stop if no update comes)
+LOOKAHEAD_STEP = 0.001     # m: the path is extended and checked ahead in steps of this
+SAMPLE_DT = 0.005          # s between a trajectory's samples
+MAX_HEADING_RATE = 1.0     # rad/s an operator may steer at
+MIN_FEED = 1e-4            # m/s: slower counts as not feeding
+MIN_CLEARANCE = 0.002      # m between a link tube and an obstacle before the feed stops
+
+
+@dataclass
+class FeedProfile:
+    """The table's motion in one trajectory: from (tau0, v0, a0) at reference time ``t0`` the
+    speed blends to ``v`` over ``blend`` s (a cubic in speed), then comes to rest over ``stop`` s
+    (speed ``v (1 - 3u^2 + 2u^3)``). Sampled every millisecond."""
+
+    t0: float
+    times: np.ndarray          # s from t0
+    tau: np.ndarray            # table, m
+    speed: np.ndarray          # m/s
+
+    @classmethod
+    def make(cls, t0: float, tau0: float, v0: float, a0: float, v: float, blend: float = BLEND_S,
+             stop: float = STOP_S) -> "FeedProfile":
+        dt = 0.001
+        t = np.arange(0.0, blend + stop + 0.5 * dt, dt)
+        u = np.clip(t / blend, 0.0, 1.0)
+        h00, h10, h01 = 1 - 3 * u**2 + 2 * u**3, u - 2 * u**2 + u**3, 3 * u**2 - 2 * u**3
+        speed = h00 * v0 + h10 * blend * a0 + h01 * v
+        w = np.clip((t - blend) / stop, 0.0, 1.0)
+        speed = np.where(t <= blend, speed, v * (1 - 3 * w**2 + 2 * w**3))
+        tau = tau0 + np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)])
+        return cls(t0, t, tau, speed)
+
+    @property
+    def end(self) -> float:
+        return float(self.tau[-1])
+
+    def state(self, t: float) -> tuple[float, float, float]:
+        """Table position (m), speed (m/s), acceleration (m/s^2) at reference time ``t``."""
+        x = min(max(t - self.t0, 0.0), float(self.times[-1]))
+        tau = float(np.interp(x, self.times, self.tau))
+        speed = float(np.interp(x, self.times, self.speed))
+        accel = float(np.interp(x, self.times[1:], np.diff(self.speed) / np.diff(self.times)))
+        if x >= self.times[-1]:
+            accel = 0.0
+        return tau, speed, accel
+
+
+@dataclass
+class _Session:
+    owner: str
+    path: SteeredPath
+    feed: float = 0.0          # m/s, commanded
+    yaw_rate: float = 0.0      # rad/s
+    pitch_rate: float = 0.0
+    last_update: float = 0.0
+    started: float = 0.0
+    updates: int = 0
+    profile: FeedProfile | None = None
+    reference_id: int | None = None
+    stopped_by: str | None = None
+    dirty: bool = True
+    last_post: float = 0.0
+    posted: int = 0
+    history: list = field(default_factory=list)
+
+
+class FollowTeleop:
+    """Follow-the-leader teleoperation of one runtime; see the module docstring."""
+
+    def __init__(self, runtime, timeout: float = DEADMAN_TIMEOUT, rate_hz: float = STREAM_RATE_HZ):
+        self.runtime = runtime
+        self.timeout = float(timeout)
+        self.period = 1.0 / rate_hz
+        self._lock = threading.RLock()
+        self._post_lock = threading.Lock()
+        self._session: _Session | None = None
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self.last_end: dict | None = None
+        self.last_path: SteeredPath | None = None       # the last session's path (for a retract job)
+        self._ended: tuple | None = None                # (reference id, FeedProfile) of the last stop posted
+
+    @property
+    def loop(self):
+        return self.runtime.loop
+
+    # ------------------------------------------------------------------ input (any thread)
+    def steer(self, *, feed: float, yaw_rate: float = 0.0, pitch_rate: float = 0.0, owner: str) -> dict:
+        """The operator's command (feed m/s, heading rates rad/s); starts or refreshes ``owner``'s
+        session. :class:`TeleopRefused` (409) when the robot cannot be teleoperated now, (422) for
+        a command out of bounds."""
+        params = self.runtime.params
+        for name, value, bound, unit in (("feed", feed, params.table_max_speed, "m/s"),
+                                         ("yaw_rate", yaw_rate, MAX_HEADING_RATE, "rad/s"),
+                                         ("pitch_rate", pitch_rate, MAX_HEADING_RATE, "rad/s")):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and abs(value) <= bound):
+                raise TeleopRefused(f"{name} must be a number within +-{bound:g} {unit}; got {value!r}", 422)
+        with self._lock:
+            if self._closed:
+                raise TeleopRefused("the service is stopping", 503)
+            session = self._session
+            if session is not None and session.owner != owner:
+                self.end(f"{owner} took over", owner=session.owner)
+                session = None
+            if session is None:
+                session = self._begin(owner)
+            session.feed, session.yaw_rate, session.pitch_rate = float(feed), float(yaw_rate), float(pitch_rate)
+            session.last_update = time.monotonic()
+            session.updates += 1
+            session.dirty = True
+            return self._status(session)
+
+    def _begin(self, owner: str) -> _Session:
+        snap = check_can_teleoperate(self.runtime)
+        tip = getattr(self.runtime, "teleop", None)
+        if tip is not None and tip.active_owner is not None:
+            raise TeleopRefused("cannot start follow-the-leader: the tip is being teleoperated "
+                                f"({tip.active_owner}); end that first")
+        ended = self._ended                                 # the last session's stop, if still running
+        ours = ended is not None and ended[0] is not None and self.loop.last_reference_id == ended[0]
+        if not snap.reference_done and not ours:
+            raise TeleopRefused("cannot teleoperate: the robot is moving; wait for the motion to end or hold")
+        angles, table = np.array(snap.desired_angles, dtype=float), float(snap.table_desired)
+        path = self._continued_path(angles, table)
+        now = time.monotonic()
+        session = _Session(owner=owner, path=path, last_update=now, started=now)
+        if ours and path is self.last_path and not snap.reference_done:
+            # the last session's stop is still under way on this path: take it over where it is
+            session.reference_id, session.profile = ended[0], ended[1]
+        self._session = session
+        if self._thread is None or not self._thread.is_alive():
+            self._thread = threading.Thread(target=self._work, name="teleop-follow", daemon=True)
+            self._thread.start()
+        return session
+
+    def _continued_path(self, angles: np.ndarray, table: float) -> SteeredPath:
+        """The last session's path if the robot is still on it (a new owner, a new session after a
+        pause, continue it: a retract then goes back to where the first started), else a new one."""
+        last = self.last_path
+        if last is not None and last.start_table <= table <= last.fed_to + 1e-9:
+            try:
+                if np.abs(last.pose_at([table])[0] - angles).max() < 1e-6:
+                    last.move_to(table)
+                    return last
+            except (ValueError, PlanningError):
+                pass
+        try:
+            return SteeredPath(angles, table, self.runtime.params)
+        except ValueError as exc:
+            raise TeleopRefused(f"cannot start follow-the-leader here: {exc}", 409) from None
+
+    def end(self, reason: str = "stopped by the operator", *, owner: str | None = None, stop: bool = True) -> bool:
+        """End the session (only ``owner``'s, if given); ``stop``: bring the robot to rest along the path."""
+        with self._lock:
+            session = self._session
+            if session is None or (owner is not None and session.owner != owner):
+                return False
+            self._session = None
+            self.last_end = {"reason": reason, "time": time.time(), "stopped": stop, "owner": session.owner}
+            self.last_path = session.path
+        with self._post_lock:
+            if stop and session.reference_id is not None:
+                try:
+                    self._post_motion(session, 0.0)
+                    self._ended = (session.reference_id, session.profile)
+                except ReferenceSuperseded:
+                    pass
+                except Exception:  # noqa: BLE001 - the loop refused or is stopping: hold instead
+                    try:
+                        self.loop.hold(supersedes=session.reference_id)
+                    except Exception:  # noqa: BLE001
+                        pass
+        recorder = self.runtime.recorder
+        if recorder is not None:
+            try:
+                recorder.event("teleop", f"follow-the-leader ended: {reason}")
+            except Exception:  # noqa: BLE001
+                pass
+        return True
+
+    def disconnected(self, owner: str) -> None:
+        self.end("the client disconnected", owner=owner)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+        self.end("the service is stopping")
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout=2.0)
+
+    # ------------------------------------------------------------------ status
+    def _status(self, session: _Session | None) -> dict:
+        if session is None:
+            return {"active": False, "timeout_s": self.timeout, "last_end": self.last_end}
+        path = session.path
+        lo, hi = self.runtime.params.table_travel
+        return {"active": True, "owner": session.owner, "feed": session.feed, "yaw_rate": session.yaw_rate,
+                "pitch_rate": session.pitch_rate, "age_s": time.monotonic() - session.last_update,
+                "updates": session.updates, "timeout_s": self.timeout, "stopped_by": session.stopped_by,
+                "start_table": path.start_table, "fed": path.table - path.start_table,
+                "path_length": path.path.length, "table_travel_left": hi - path.table,
+                "min_bend_radius": path.min_radius, "curvature": path.curvature.tolist(),
+                "last_end": self.last_end}
+
+    def status(self) -> dict:
+        with self._lock:
+            return self._status(self._session)
+
+    @property
+    def active_owner(self) -> str | None:
+        session = self._session
+        return None if session is None else session.owner
+
+    # ------------------------------------------------------------------ worker
+    def _work(self) -> None:
+        while True:
+            time.sleep(self.period / 4)
+            with self._lock:
+                session = self._session
+                if session is None:
+                    if self._thread is threading.current_thread():
+                        self._thread = None
+                    return
+            reason, stop = self._watch(session)
+            if reason is not None:
+                self.end(reason, owner=session.owner, stop=stop)
+                continue
+            moving = abs(session.feed) >= MIN_FEED
+            if (moving or session.dirty) and time.monotonic() - session.last_post >= self.period:
+                ended = None
+                with self._post_lock:
+                    if self._session is not session:
+                        continue
+                    try:
+                        self._post_motion(session, session.feed)
+                    except ReferenceSuperseded:
+                        ended = (TAKEN_OVER, False)
+                    except Exception as exc:  # noqa: BLE001 - a refused trajectory ends the session safely
+                        ended = (f"the loop refused the motion: {exc}", True)
+                if ended is not None:                       # (end takes the post lock itself)
+                    self.end(ended[0], owner=session.owner, stop=ended[1])
+
+    def _watch(self, session: _Session) -> tuple[str | None, bool]:
+        if time.monotonic() - session.last_update > self.timeout:
+            return f"deadman: no update for {self.timeout:g} s", True
+        loop = self.loop
+        snap = None if loop is None else loop.snapshot
+        if snap is None:
+            return "the control loop stopped", False
+        if snap.state is not LoopState.RUNNING:
+            return f"the control loop is {snap.state.value}", False
+        busy = self.runtime.jobs.robot_busy() if self.runtime.jobs is not None else None
+        if busy is not None:
+            return f"job {busy} started on the robot", False
+        if session.reference_id is not None and loop.last_reference_id > session.reference_id:
+            return TAKEN_OVER, False
+        return None, False
+
+    # ------------------------------------------------------------------ planning one trajectory
+    def _post_motion(self, session: _Session, feed: float) -> None:
+        """Plan and post the next trajectory at ``feed`` m/s (0: the stop alone); see the module
+        docstring. Called with ``_post_lock`` held."""
+        loop = self.loop
+        session.dirty = False
+        session.last_post = time.monotonic()
+        snap = loop.snapshot
+        t_apply = snap.reference_time
+        path = session.path
+        if session.profile is not None:
+            tau0, v0, a0 = session.profile.state(t_apply)
+        else:
+            tau0, v0, a0 = float(snap.table_desired), 0.0, 0.0
+        if session.profile is None and abs(feed) < MIN_FEED:
+            return                                          # nothing moving, nothing asked
+        tau0 = min(max(tau0, path.start_table), path.fed_to)
+        path.move_to(tau0)
+        profile = FeedProfile.make(t_apply, tau0, v0, a0, feed)
+        stopped_by = None
+        if profile.end > tau0 + 1e-9:                       # feeding: extend the path ahead, checking it
+            if feed >= MIN_FEED:
+                kappa = curvature_from_steering(session.yaw_rate, session.pitch_rate, feed)
+            else:                                           # coming to rest: no new steering
+                kappa = path.curvature
+            reach, stopped_by = self._extend_ahead(path, kappa, profile.end, max(feed, v0))
+            if profile.end > reach:
+                profile = self._fitted(t_apply, tau0, v0, a0, feed, reach)
+        if profile.tau.min() < path.start_table:            # retracting past the start: stop at it
+            profile = self._fitted(t_apply, tau0, v0, a0, feed, path.start_table)
+            stopped_by = stopped_by or "the start of the path (retracted all the way)"
+        at_start = profile.end < path.start_table + 1e-6
+        session.stopped_by = stopped_by
+        times = np.arange(0.0, float(profile.times[-1]) + 1e-9, max(loop.period, SAMPLE_DT))
+        taus = np.interp(times, profile.times, profile.tau)
+        taus = np.clip(taus, path.start_table, path.fed_to)
+        if at_start:                                        # land on the start exactly (the fitted
+            taus[-1] = path.start_table                     # profile's end is within a micron of it)
+        angles = path.pose_at(taus)
+        ref_id = loop.run_trajectory(times, angles, taus, supersedes=session.reference_id, start_at=t_apply)
+        session.reference_id = ref_id if isinstance(ref_id, int) else None
+        session.profile = profile
+        session.posted += 1
+
+    def _extend_ahead(self, path: SteeredPath, kappa: np.ndarray, target: float, speed: float
+                      ) -> tuple[float, str | None]:
+        """Extend ``path`` from its tip towards table ``target`` (m), steering towards curvature
+        ``kappa`` (2,) 1/m, in steps of :data:`LOOKAHEAD_STEP`, at most ``speed`` m/s; returns how
+        far it got (table, m) and what stopped it, if anything."""
+        speed = max(abs(speed), MIN_FEED)
+        params = self.runtime.params
+        hi = params.table_travel[1]
+        cable_limit = 0.9 * self.loop.config.max_cable_speed
+        last = path.angles
+        while path.table < target - 1e-12:
+            ds = min(LOOKAHEAD_STEP, target - path.table)
+            if path.table + ds > hi:
+                return path.table, f"the table's travel (at {hi * 1e3:.0f} mm)"
+            try:
+                angles = path.advance(ds, kappa)
+            except PlanningError as exc:
+                return path.table, str(exc)
+            except ValueError as exc:
+                return path.table, str(exc)
+            # cables must not need more than the drives' speed at this feed
+            need = np.abs(cable_lengths(angles, params) - cable_lengths(last, params))
+            if float(need.max()) / ds * speed > cable_limit:
+                return path.table - ds, (f"the cable speed this bend needs at {speed * 1e3:.0f} mm/s "
+                                         f"(feed slower)")
+            why = self._pose_problem(angles, path.table)
+            if why is not None:
+                return path.table - ds, why
+            last = angles
+        return path.table, None
+
+    def _pose_problem(self, angles: np.ndarray, table: float) -> str | None:
+        """What forbids the chain at ``angles`` (6, 2) rad, table ``table`` m: a cable tension
+        outside [T_min, T_max] by the model (at rest), or a link touching an obstacle."""
+        params = self.runtime.params
+        inv = inverse_dynamics(angles, np.zeros((6, 2)), np.zeros((6, 2)), params)
+        t_min, t_max = self.runtime.tension_window()
+        j = int(np.argmax(inv.tensions))
+        if inv.problems or inv.tensions[j] > t_max:
+            return (f"cable C{j + 1} would need {inv.tensions[j]:.0f} N there (T_max {t_max:.0f} N)" if not inv.problems
+                    else f"the inverse dynamics cannot hold the pose there: {inv.problems[0]}")
+        j = int(np.argmin(inv.tensions))
+        if inv.tensions[j] < t_min:
+            return f"cable C{j + 1} would go slack there ({inv.tensions[j]:.1f} N, T_min {t_min:.1f} N)"
+        obstacles = list(getattr(self.runtime.console, "obstacles", []) or [])
+        if obstacles:
+            centres = world_joint_centres(angles, table, params)
+            base = np.array([table, 0.0, 0.0])
+            for ob in obstacles:
+                clear = backbone_clearance(ob, centres, base, params.disc_radius)
+                k = int(np.argmin(clear))
+                if clear[k] < MIN_CLEARANCE:
+                    return (f"obstacle {getattr(ob, 'name', 'obstacle')}: link {k} would come within "
+                            f"{clear[k] * 1e3:.1f} mm of it")
+        return None
+
+    @staticmethod
+    def _fitted(t_apply, tau0, v0, a0, feed, bound) -> FeedProfile:
+        """The profile from (tau0, v0, a0) whose end lands on ``bound`` (m) or short of it: the
+        commanded speed scaled down (the distance is linear in it), at most to a stop."""
+        base = FeedProfile.make(t_apply, tau0, v0, a0, 0.0)
+        unit = FeedProfile.make(t_apply, tau0, v0, a0, 1.0)
+        per = unit.end - base.end                           # m of travel per m/s commanded
+        v = (bound - base.end) / per if per > 0 else 0.0
+        v = min(max(v, -abs(feed)), abs(feed)) if feed != 0 else 0.0
+        if feed > 0:
+            v = max(v, 0.0) if bound >= base.end else v
+        return FeedProfile.make(t_apply, tau0, v0, a0, v)
+
+
+_CREATE_LOCK = threading.Lock()
+
+
+def follow_teleop_of(runtime) -> FollowTeleop:
+    """The runtime's :class:`FollowTeleop` (created on first use)."""
+    teleop = getattr(runtime, "follow_teleop", None)
+    if teleop is None:
+        with _CREATE_LOCK:
+            teleop = getattr(runtime, "follow_teleop", None)
+            if teleop is None:
+                teleop = FollowTeleop(runtime)
+                runtime.follow_teleop = teleop
+    return teleop

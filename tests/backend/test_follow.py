@@ -1,0 +1,130 @@
+"""Follow-the-leader teleoperation on the simulated robot, over the REST API of a real ``csr serve``:
+feed and steer, the body on the path, the deadman, the table's travel, retract to the start."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from model.kinematics import world_joint_centres
+from model.params import RobotParams
+from serverproc import wait_job, wait_running
+
+P = RobotParams()
+SEND = 0.1                    # s between commands (the console sends at 10 Hz)
+
+
+def _drive(c, op, seconds: float, **command) -> dict:
+    """Send ``command`` every SEND s for ``seconds``; the last status."""
+    end = time.monotonic() + seconds
+    status = None
+    while time.monotonic() < end:
+        r = c.post("/api/console/follow", headers=op, json=command)
+        assert r.status_code == 200, r.text
+        status = r.json()
+        time.sleep(SEND)
+    return status
+
+
+def _snap(c) -> dict:
+    return c.get("/api/state").json()["snapshot"]
+
+
+def _at_rest(c, timeout: float = 3.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        snap = _snap(c)
+        if snap["reference_done"]:
+            return snap
+        time.sleep(0.05)
+    raise AssertionError("the robot did not come to rest")
+
+
+def _tip(snap, key="desired") -> np.ndarray:
+    table = snap["table_desired"] if key == "desired" else snap["table_measured"]
+    return world_joint_centres(np.array(snap[f"{key}_angles"]), table, P)[-1]
+
+
+def test_feed_steer_and_retract_to_the_start(server, op):
+    with server.client() as c:
+        wait_running(c, op)
+        assert c.post("/api/commands/joint-target", headers=op,
+                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.05}).status_code == 200
+        start = _at_rest(c, 10.0)
+        start_tip = _tip(start)
+        # straight in: a pure table feed
+        st = _drive(c, op, 1.0, feed=0.02)
+        assert st["active"] and st["stopped_by"] is None
+        snap = _snap(c)
+        assert snap["table_desired"] > 0.05 + 0.012
+        assert np.abs(np.array(snap["desired_angles"])).max() < 1e-9
+        # steering: the arm bends left and up as it feeds; every joint centre on the recorded path
+        _drive(c, op, 2.5, feed=0.02, yaw_rate=0.06, pitch_rate=0.03)
+        snap = _snap(c)
+        bent = np.array(snap["desired_angles"])
+        assert np.abs(bent).max() > np.radians(1.0) and snap["state"] == "running", snap["trips"]
+        # let go: the deadman brings the robot to rest on the path by itself
+        let_go = time.monotonic()
+        rest = _at_rest(c)
+        assert time.monotonic() - let_go < 1.5
+        status = c.get("/api/console/follow").json()
+        assert not status["active"] and "deadman" in status["last_end"]["reason"]
+        tip = _tip(rest)
+        assert tip[1] > 0.001 and tip[2] > 0.0005               # it went left (+y) and up (+z)
+        # the measured body is on the commanded path (the dual loop holds it there)
+        measured = world_joint_centres(np.array(rest["measured_angles"]), rest["table_measured"], P)
+        desired = world_joint_centres(np.array(rest["desired_angles"]), rest["table_desired"], P)
+        assert np.linalg.norm(measured - desired, axis=1).max() < 0.001
+        # retract: back along the same path, and it stops at the start by itself
+        st = _drive(c, op, 5.0, feed=-0.02)
+        assert "start of the path" in (st["stopped_by"] or ""), st
+        back = _at_rest(c)
+        assert abs(back["table_desired"] - 0.05) < 1e-9
+        assert np.linalg.norm(_tip(back) - start_tip) < 0.5e-3
+        assert np.abs(np.array(back["desired_angles"])).max() < 1e-9
+        assert back["state"] == "running" and not back["trips"]
+        c.delete("/api/console/follow", headers=op)
+
+
+def test_retract_job_runs_back_along_the_last_follow_path(server, op):
+    with server.client() as c:
+        wait_running(c, op)
+        assert c.post("/api/commands/joint-target", headers=op,
+                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.1}).status_code == 200
+        start = _at_rest(c, 15.0)
+        _drive(c, op, 2.0, feed=0.02, yaw_rate=-0.08)
+        c.delete("/api/console/follow", headers=op)
+        bent = _at_rest(c)
+        assert np.abs(np.array(bent["desired_angles"])).max() > np.radians(1.0)
+        job = wait_job(c, c.post("/api/jobs/retract", headers=op, json={}).json()["id"], timeout=60)
+        assert job["state"] == "succeeded", job
+        assert job["result"]["route"] == "teleoperation path"
+        back = _at_rest(c)
+        assert np.linalg.norm(_tip(back) - _tip(start)) < 0.5e-3
+        # nothing left to retract along: the job says so
+        job = wait_job(c, c.post("/api/jobs/retract", headers=op, json={}).json()["id"], timeout=30)
+        assert job["state"] == "failed" and "nothing to retract" in job["error"], job
+
+
+def test_the_feed_stops_at_the_end_of_the_table_s_travel(server, op):
+    with server.client() as c:
+        wait_running(c, op)
+        hi = P.table_travel[1]
+        assert c.post("/api/commands/joint-target", headers=op,
+                      json={"angles": [[0.0, 0.0]] * 6, "table": hi - 0.01}).status_code == 200
+        _at_rest(c, 40.0)                                   # (0.5 m at the table's top speed: ~20 s)
+        st = _drive(c, op, 1.5, feed=0.02)
+        assert st["stopped_by"] and "travel" in st["stopped_by"], st
+        snap = _at_rest(c)
+        assert hi - 0.002 <= snap["table_desired"] <= hi and snap["state"] == "running"
+        c.delete("/api/console/follow", headers=op)
+
+
+@pytest.mark.parametrize("body, field", [({"feed": 0.5}, "feed"), ({"feed": 0.01, "yaw_rate": 3.0}, "yaw_rate"),
+                                         ({"feed": "0.01"}, "feed"), ({}, "feed")])
+def test_bad_commands_are_refused_naming_the_field(server, op, body, field):
+    with server.client() as c:
+        r = c.post("/api/console/follow", headers=op, json=body)
+    assert r.status_code == 422 and field in r.text, r.text
