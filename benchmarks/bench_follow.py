@@ -1,0 +1,121 @@
+"""Benchmark of follow-the-leader teleoperation on the simulated robot in real time.
+
+Run: ``.venv/bin/python -m benchmarks.bench_follow [--seconds S] [--feed MM_PER_S]``. A service
+runtime (the loop in its real-time process, the prototype robot in dual loop) is driven the way
+the console drives it, a command every 100 ms: feed straight in, then steer left and up, right,
+down, for ``--seconds``; then it retracts all the way. Prints, side by side:
+
+- the true joint centres' (the simulator's ground truth) largest distance from the path the tip
+  traced (the recorded steered path), median and max over the feed, mm; target <= 1 mm;
+- the commanded joint centres' distance from it (the follow-the-leader solution itself), mm;
+- the retract's return error at the tip, commanded and true, mm; target <= 0.5 mm;
+- protective stops (none expected).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from backend.config import Settings
+from backend.runtime import Runtime
+from model.kinematics import world_joint_centres
+
+PHASES = [  # (fraction of the feed time, yaw rate, pitch rate) rad/s
+    (0.15, 0.0, 0.0), (0.3, 0.08, 0.04), (0.3, -0.08, 0.0), (0.25, 0.0, -0.06)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=12.0, help="s of feeding in")
+    parser.add_argument("--feed", type=float, default=20.0, help="feed speed, mm/s")
+    args = parser.parse_args()
+    settings = Settings(data_dir=Path(tempfile.mkdtemp()) / "var", viser=False, foxglove_port=None,
+                        token="bench-follow-token-0123", record_motion=False)
+    rt = Runtime(settings).start()
+    try:
+        run(rt, args.seconds, args.feed / 1000.0)
+    finally:
+        rt.stop()
+
+
+def _wait_running(rt, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        snap = rt.loop.snapshot
+        if snap is not None and snap.state.value == "running" and not rt.loop.tensioning:
+            return
+        if snap is not None and snap.state.value == "protective_stop":
+            rt.loop.reset()
+        time.sleep(0.1)
+    raise SystemExit("the loop did not start running")
+
+
+def run(rt, seconds: float, feed: float) -> None:
+    params = rt.params
+    _wait_running(rt)
+    rt.loop.set_joint_target(np.zeros((6, 2)), 0.05)
+    time.sleep(0.2)                                # (the move starts at a later tick)
+    while not rt.loop.snapshot.reference_done:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    start = rt.loop.snapshot
+    start_tip = world_joint_centres(start.desired_angles, start.table_desired, params)[-1]
+    follow = rt.follow_teleop
+    samples = []                                   # (true centres, commanded centres)
+    stops = 0
+    for fraction, yaw, pitch in PHASES:
+        end = time.monotonic() + fraction * seconds
+        while time.monotonic() < end:
+            try:
+                follow.steer(feed=feed, yaw_rate=yaw, pitch_rate=pitch, owner="bench")
+            except Exception as exc:
+                raise SystemExit(f"refused: {exc}; the last session ended: {follow.last_end}") from None
+            time.sleep(0.1)
+            truth = rt.loop.truth()
+            snap = rt.loop.snapshot
+            if snap.state.value != "running":
+                stops += 1
+                break
+            if truth is not None:
+                samples.append((world_joint_centres(truth.angles, truth.table_position, params),
+                                world_joint_centres(snap.desired_angles, snap.table_desired, params)))
+    follow.end("bench: fed in")
+    time.sleep(1.0)
+    path = follow.last_path.path
+    fed = follow.last_path.fed_to - follow.last_path.start_table
+    true_dev = np.array([path.closest(t[1:])[1].max() for t, _ in samples[5:]])
+    cmd_dev = np.array([path.closest(c[1:])[1].max() for _, c in samples[5:]])
+    bent = np.degrees(np.abs(rt.loop.snapshot.desired_angles).max())
+    # retract all the way
+    end = time.monotonic() + fed / feed + 3.0
+    while time.monotonic() < end:
+        status = follow.steer(feed=-feed, owner="bench")
+        if status.get("stopped_by") and "start" in status["stopped_by"] and rt.loop.snapshot.reference_done:
+            break
+        time.sleep(0.1)
+    follow.end("bench: retracted")
+    time.sleep(1.5)
+    back = rt.loop.snapshot
+    truth = rt.loop.truth()
+    cmd_err = np.linalg.norm(world_joint_centres(back.desired_angles, back.table_desired, params)[-1] - start_tip)
+    true_err = (np.nan if truth is None else
+                np.linalg.norm(world_joint_centres(truth.angles, truth.table_position, params)[-1]
+                               - world_joint_centres(start.measured_angles, start.table_measured, params)[-1]))
+    print(f"follow-the-leader benchmark: prototype robot, dual loop, {feed * 1e3:.0f} mm/s, "
+          f"{fed * 1e3:.0f} mm fed, largest joint angle {bent:.1f} deg, path {path.length * 1e3:.0f} mm")
+    print(f"true joint centres off the traced path       median {np.median(true_dev) * 1e3:6.3f} mm   "
+          f"max {true_dev.max() * 1e3:6.3f} mm   target <= 1 mm: {'met' if true_dev.max() <= 1e-3 else 'NOT met'}")
+    print(f"commanded joint centres off the traced path  median {np.median(cmd_dev) * 1e3:6.3f} mm   "
+          f"max {cmd_dev.max() * 1e3:6.3f} mm")
+    print(f"retract to the start: tip error commanded {cmd_err * 1e3:.4f} mm, true {true_err * 1e3:.4f} mm "
+          f"(true against the true start)   target <= 0.5 mm: {'met' if max(cmd_err, true_err) <= 5e-4 else 'NOT met'}")
+    print(f"protective stops: {stops}; state at the end: {back.state.value}")
+
+
+if __name__ == "__main__":
+    main()
