@@ -41,7 +41,7 @@ from backend.control.snapshot import LoopState
 from backend.teleop import DEADMAN_TIMEOUT, TAKEN_OVER, TeleopRefused, check_can_teleoperate
 from model.dynamics import inverse_dynamics
 from model.kinematics import cable_lengths, world_joint_centres
-from model.obstacles import backbone_clearance
+from model.obstacles import Sphere, backbone_clearance
 from model.planning import PlanningError
 from model.planning.steering import SteeredPath, curvature_from_steering
 
@@ -128,6 +128,7 @@ class FollowTeleop:
         self.last_end: dict | None = None
         self.last_path: SteeredPath | None = None       # the last session's path (for a retract job)
         self._ended: tuple | None = None                # (reference id, FeedProfile) of the last stop posted
+        self._obstacle_cache: tuple = (None, [])
 
     @property
     def loop(self):
@@ -394,7 +395,7 @@ class FollowTeleop:
         j = int(np.argmin(inv.tensions))
         if inv.tensions[j] < t_min:
             return f"cable C{j + 1} would go slack there ({inv.tensions[j]:.1f} N, T_min {t_min:.1f} N)"
-        obstacles = list(getattr(self.runtime.console, "obstacles", []) or [])
+        obstacles = self._obstacles()
         if obstacles:
             centres = world_joint_centres(angles, table, params)
             base = np.array([table, 0.0, 0.0])
@@ -402,9 +403,16 @@ class FollowTeleop:
                 clear = backbone_clearance(ob, centres, base, params.disc_radius)
                 k = int(np.argmin(clear))
                 if clear[k] < MIN_CLEARANCE:
-                    return (f"obstacle {getattr(ob, 'name', 'obstacle')}: link {k} would come within "
-                            f"{clear[k] * 1e3:.1f} mm of it")
+                    return (f"obstacle {ob.name}: link {k} would come within {max(clear[k], 0.0) * 1e3:.1f} mm "
+                            f"of it (the feed stops {MIN_CLEARANCE * 1e3:.0f} mm short)")
         return None
+
+    def _obstacles(self) -> list[Sphere]:
+        """The console's obstacles (spheres, world frame) as the planner's, rebuilt when they change."""
+        console = self.runtime.console
+        if self._obstacle_cache[0] != console.version:
+            self._obstacle_cache = (console.version, [Sphere(o.center, o.radius, o.name) for o in console.obstacles])
+        return self._obstacle_cache[1]
 
     @staticmethod
     def _fitted(t_apply, tau0, v0, a0, feed, bound) -> FeedProfile:

@@ -18,6 +18,10 @@ export class PathPanel {
     $("#wp-add").addEventListener("click", () => this.addWaypoint());
     $("#wp-clear").addEventListener("click", () => this.send("PUT", "/api/console/waypoints", { waypoints: [] }, "clear waypoints"));
     $("#obs-add").addEventListener("click", () => this.addObstacle());
+    $("#course-load").addEventListener("click", () => this.loadCourse());
+    get("/api/console/courses").then((courses) => {
+      $("#course").append(...courses.map((c) => h("option", { value: c.name, text: c.name, title: c.description })));
+    }).catch(() => {});
     $("#plan").addEventListener("click", () => this.submit("preview"));
     $("#execute").addEventListener("click", () => this.submit("execute"));
     $("#path-cancel").addEventListener("click", () => this.cancel());
@@ -32,6 +36,17 @@ export class PathPanel {
       return s;
     } catch {
       return null;
+    }
+  }
+
+  async loadCourse() {
+    const name = $("#course").value;
+    if (!name) {
+      this.app.notify("Pick a course first.", "bad");
+      return;
+    }
+    if (await this.send("PUT", "/api/console/course", { name }, "load the course")) {
+      this.app.log("info", `course ${name} loaded as the obstacles`);
     }
   }
 

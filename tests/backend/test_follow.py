@@ -108,6 +108,55 @@ def test_retract_job_runs_back_along_the_last_follow_path(server, op):
         assert job["state"] == "failed" and "nothing to retract" in job["error"], job
 
 
+def _clearance(snap, obstacles) -> float:
+    """Least clearance (m) of the measured link tubes from the obstacles (spheres)."""
+    from model.obstacles import Sphere, backbone_clearance
+
+    centres = world_joint_centres(np.array(snap["measured_angles"]), snap["table_measured"], P)
+    base = np.array([snap["table_measured"], 0.0, 0.0])
+    return min(float(backbone_clearance(Sphere(o["center"], o["radius"]), centres, base, P.disc_radius).min())
+               for o in obstacles)
+
+
+def test_the_straight_course_is_entered_without_touching_and_an_obstacle_stops_the_feed(server, op):
+    with server.client() as c:
+        wait_running(c, op)
+        assert c.post("/api/commands/joint-target", headers=op,
+                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.05}).status_code == 200
+        _at_rest(c, 15.0)
+        courses = {k["name"]: k for k in c.get("/api/console/courses").json()}
+        assert courses["rings-straight"]["obstacles"] == 36
+        r = c.put("/api/console/course", headers=op, json={"name": "rings-straight"})
+        assert r.status_code == 200, r.text
+        obstacles = r.json()["obstacles"]
+        assert len(obstacles) == 36
+        least, end = np.inf, time.monotonic() + 11.0        # 220 mm: the tip through all three rings
+        while time.monotonic() < end:
+            st = c.post("/api/console/follow", headers=op, json={"feed": 0.02}).json()
+            assert st["stopped_by"] is None, st
+            least = min(least, _clearance(_snap(c), obstacles))
+            time.sleep(SEND)
+        c.delete("/api/console/follow", headers=op)
+        through = _at_rest(c)
+        assert _tip(through)[0] > 0.95 and through["state"] == "running" and not through["trips"]
+        assert least > 0.015                                # the rings' 19 mm, less the sag
+        # a sphere on the axis ahead: the feed slows and stops short of it, naming it
+        tip = _tip(through)
+        block = {"center": [tip[0] + 0.05, 0.0, 0.0], "radius": 0.01, "name": "blocker"}   # 15 mm clear
+        assert c.put("/api/console/obstacles", headers=op, json={"obstacles": [block]}).status_code == 200
+        st = _drive(c, op, 2.5, feed=0.02)
+        assert st["stopped_by"] and "blocker" in st["stopped_by"], st
+        stopped = _at_rest(c)
+        assert 0.0 < _clearance(stopped, [block]) < 0.006
+        # retracting is always allowed
+        st = _drive(c, op, 0.5, feed=-0.02)
+        assert st["stopped_by"] is None
+        c.delete("/api/console/follow", headers=op)
+        assert c.put("/api/console/obstacles", headers=op, json={"obstacles": []}).status_code == 200
+        bad = c.put("/api/console/course", headers=op, json={"name": "nope"})
+        assert bad.status_code == 422 and "no course" in bad.text
+
+
 def test_the_feed_stops_at_the_end_of_the_table_s_travel(server, op):
     with server.client() as c:
         wait_running(c, op)

@@ -18,6 +18,7 @@ from backend.api.deps import Authenticated, Operator, RuntimeDep
 from backend.api.schemas import Point3, Request, SphereObstacle
 from backend.console_state import MODES, ConsoleStateError, console_of, current_lease_id
 from backend.teleop import TeleopRefused, teleop_of
+from backend.courses import CourseError, course_names, load_course
 from backend.teleop_follow import follow_teleop_of
 
 router = APIRouter(prefix="/api/console", tags=["console"], route_class=StrictJsonRoute)
@@ -258,6 +259,38 @@ def put_obstacles(body: ObstaclesBody, runtime: RuntimeDep, lease: Operator) -> 
         console_of(runtime).set_obstacles([o.model_dump() for o in body.obstacles])
     except ConsoleStateError as exc:
         raise _unprocessable(exc) from None
+    return _scene(runtime)
+
+
+class CourseOut(BaseModel):
+    name: str
+    description: str
+    obstacles: int = Field(description="spheres in it")
+
+
+class CourseBody(Request):
+    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[\w.-]+$",
+                               description="a course of GET /api/console/courses")]
+
+
+@router.get("/courses", response_model=list[CourseOut], summary="the confined-space courses (obstacle presets)")
+def list_courses() -> list[CourseOut]:
+    out = []
+    for name in course_names():
+        description, obstacles = load_course(name)
+        out.append(CourseOut(name=name, description=description, obstacles=len(obstacles)))
+    return out
+
+
+@router.put("/course", response_model=SceneState, summary="load a confined-space course as the obstacles",
+            responses={422: {"description": "no such course"}})
+def put_course(body: CourseBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
+    """Replaces the obstacles by the course's spheres (``backend/courses/<name>.toml``)."""
+    try:
+        _, obstacles = load_course(body.name)
+        console_of(runtime).set_obstacles(obstacles)
+    except (CourseError, ConsoleStateError) as exc:
+        raise _unprocessable(exc, "name") from None
     return _scene(runtime)
 
 
