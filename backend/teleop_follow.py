@@ -258,6 +258,12 @@ class FollowTeleop:
             return self._status(self._session)
 
     @property
+    def current_path(self) -> SteeredPath | None:
+        """The active session's path (None without one)."""
+        session = self._session
+        return None if session is None else session.path
+
+    @property
     def active_owner(self) -> str | None:
         session = self._session
         return None if session is None else session.owner

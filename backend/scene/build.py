@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from backend.scene.bodies import Body
-from backend.scene.geometry import (GHOST_COLOUR, NOMINAL_LOW, PATH_COLOUR, PREVIEW_COLOUR, SWEPT_COLOUR,
-                                    TRACE_COLOUR, TRUTH_COLOUR, backbone_points, cable_segments,
+from backend.scene.geometry import (FOLLOW_COLOUR, GHOST_COLOUR, NOMINAL_LOW, PATH_COLOUR, PREVIEW_COLOUR,
+                                    SWEPT_COLOUR, TRACE_COLOUR, TRUTH_COLOUR, backbone_points, cable_segments,
                                     polyline_segments)
 from model.kinematics import pose_from_angles
 
@@ -73,6 +73,9 @@ class SceneBuild:
                                                 thickness=7.0, **line)
         self._trace = scene.add_line_segments("/plan/trace", np.zeros((1, 2, 3)), TRACE_COLOUR, thickness=3.0,
                                               **line)
+        self._follow_path = scene.add_line_segments("/follow/path", np.zeros((1, 2, 3)), FOLLOW_COLOUR,
+                                                    thickness=4.0, **line)
+        self._follow_drawn = None             # (path object, its furthest table) last drawn
         self._waypoints: list[dict] = []
         self._obstacles: list = []
         self._drawn_obstacles: list | None = None

@@ -115,6 +115,22 @@ class PlanAnimation:
                     self._trace.points = polyline_segments(np.array(self._trace_points)).astype(np.float32)
         self._trace.visible = show and len(self._trace_points) > 1
 
+    def _draw_follow(self, show: bool) -> None:
+        """The path of the current (or last) follow-the-leader session (from Link_0's proximal end
+        at its start to where it has been extended), redrawn when it grows or changes."""
+        follow = getattr(self.runtime, "follow_teleop", None)
+        steered = None if follow is None else (follow.current_path or follow.last_path)
+        if steered is None:
+            self._follow_path.visible = False
+            return
+        key = (id(steered), round(steered.fed_to, 4), steered.start_table)
+        if key != self._follow_drawn:
+            self._follow_drawn = key
+            path = steered.path
+            s = np.linspace(0.0, path.length, max(2, int(path.length / 0.003)))
+            self._follow_path.points = polyline_segments(path.point(s)).astype(np.float32)
+        self._follow_path.visible = show
+
     def _sync_plan(self, view: dict) -> None:
         """The console's view flags and requests (clear the trace, play the plan) since the last frame."""
         self._path.visible = view["path"] and self._plan_preview is not None

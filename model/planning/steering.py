@@ -131,17 +131,19 @@ class _Pieces:
         return out
 
     def tip_path(self, line_start: float, straight: float, run: float, *, copy: bool) -> TipPath:
-        """The path with a straight run of ``run`` m past its end (views of the arrays unless ``copy``)."""
+        """The path with a straight run of ``run`` m past its end: views of the arrays (the run
+        written into their spare slot: for the owner's thread only), or with ``copy`` new arrays
+        (the stored ones only read: safe beside the owner's appends)."""
         n = self.n
-        p, d, _ = self.end()
-        d = d / np.linalg.norm(d)
-        self.coeffs[n] = 0.0
-        self.coeffs[n, 0], self.coeffs[n, 1] = p, d
-        self.breaks[n + 1] = self.breaks[n] + run
-        self.arcs[n + 1] = self.arcs[n] + run
         breaks, coeffs, arcs = self.breaks[:n + 2], self.coeffs[:n + 1], self.arcs[:n + 2]
         if copy:
             breaks, coeffs, arcs = breaks.copy(), coeffs.copy(), arcs.copy()
+        c, h = coeffs[n - 1], breaks[n] - breaks[n - 1]
+        p, d = c[0] + h * (c[1] + h * (c[2] + h * c[3])), c[1] + h * (2.0 * c[2] + 3.0 * h * c[3])
+        coeffs[n] = 0.0
+        coeffs[n, 0], coeffs[n, 1] = p, d / np.linalg.norm(d)
+        breaks[n + 1] = breaks[n] + run
+        arcs[n + 1] = arcs[n] + run
         length = float(arcs[-2])
         return TipPath(breaks, coeffs, arcs, line_start, straight, breaks[-2:-1].copy(), np.array([length]),
                        length, length)

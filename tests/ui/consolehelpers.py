@@ -67,6 +67,11 @@ def ensure_running_at_home(server) -> None:
     """
     headers = operator_headers(server)
     with httpx.Client(base_url=server.url, headers=headers, timeout=10) as c:
+        # a job an earlier attempt left running on the robot (a retract after a trip) is cancelled
+        for job in c.get("/api/jobs", params={"state": "running"}).json()["jobs"]:
+            c.post(f"/api/jobs/{job['id']}/cancel")
+            wait_for(lambda: c.get(f"/api/jobs/{job['id']}").json()["state"] != "running", 10,
+                     f"job {job['id']} to end")
         for attempt in range(3):
             s = snapshot(server)
             if s["state"] != "running":
