@@ -251,7 +251,30 @@ class FollowTeleop:
                 "start_table": path.start_table, "fed": path.table - path.start_table,
                 "path_length": path.path.length, "table_travel_left": hi - path.table,
                 "min_bend_radius": path.min_radius, "curvature": path.curvature.tolist(),
-                "last_end": self.last_end}
+                **self._live_view(path), "last_end": self.last_end}
+
+    def _live_view(self, steered: SteeredPath) -> dict:
+        """The body against its path and the obstacles now: the measured joint centres' (and, on
+        the simulator, the true ones') largest distance from the path, and the least clearance of
+        the measured link tubes to an obstacle (m; None when there is nothing to measure)."""
+        params = self.runtime.params
+        snap = self.loop.snapshot if self.loop is not None else None
+        if snap is None:
+            return {}
+        path = steered.path
+        measured = world_joint_centres(np.asarray(snap.measured_angles), float(snap.table_measured), params)
+        out = {"deviation_measured": float(path.closest(measured[1:])[1].max()), "deviation_true": None,
+               "clearance": None}
+        truth = self.loop.truth()
+        if truth is not None:
+            true = world_joint_centres(np.asarray(truth.angles), float(truth.table_position), params)
+            out["deviation_true"] = float(path.closest(true[1:])[1].max())
+        obstacles = self._obstacles()
+        if obstacles:
+            base = np.array([float(snap.table_measured), 0.0, 0.0])
+            out["clearance"] = min(float(backbone_clearance(ob, measured, base, params.disc_radius).min())
+                                   for ob in obstacles)
+        return out
 
     def status(self) -> dict:
         with self._lock:

@@ -33,12 +33,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=12.0, help="s of feeding in")
     parser.add_argument("--feed", type=float, default=20.0, help="feed speed, mm/s")
+    parser.add_argument("--course", help="a confined-space course (backend/courses/): feed straight through it "
+                                         "and report the least clearance of the true link tubes")
     args = parser.parse_args()
     settings = Settings(data_dir=Path(tempfile.mkdtemp()) / "var", viser=False, foxglove_port=None,
                         token="bench-follow-token-0123", record_motion=False)
     rt = Runtime(settings).start()
     try:
-        run(rt, args.seconds, args.feed / 1000.0)
+        run(rt, args.seconds, args.feed / 1000.0, args.course)
     finally:
         rt.stop()
 
@@ -55,8 +57,18 @@ def _wait_running(rt, timeout: float = 60.0) -> None:
     raise SystemExit("the loop did not start running")
 
 
-def run(rt, seconds: float, feed: float) -> None:
+def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
     params = rt.params
+    phases = PHASES
+    obstacles = []
+    if course is not None:
+        from backend.courses import load_course
+        from model.obstacles import Sphere
+
+        _, spheres = load_course(course)
+        rt.console.set_obstacles(spheres)
+        obstacles = [Sphere(o["center"], o["radius"], o["name"]) for o in spheres]
+        phases = [(1.0, 0.0, 0.0)]
     _wait_running(rt)
     rt.loop.set_joint_target(np.zeros((6, 2)), 0.05)
     time.sleep(0.2)                                # (the move starts at a later tick)
@@ -68,11 +80,11 @@ def run(rt, seconds: float, feed: float) -> None:
     follow = rt.follow_teleop
     samples = []                                   # (true centres, commanded centres)
     stops = 0
-    for fraction, yaw, pitch in PHASES:
+    for fraction, yaw, pitch in phases:
         end = time.monotonic() + fraction * seconds
         while time.monotonic() < end:
             try:
-                follow.steer(feed=feed, yaw_rate=yaw, pitch_rate=pitch, owner="bench")
+                in_status = follow.steer(feed=feed, yaw_rate=yaw, pitch_rate=pitch, owner="bench")
             except Exception as exc:
                 raise SystemExit(f"refused: {exc}; the last session ended: {follow.last_end}") from None
             time.sleep(0.1)
@@ -89,6 +101,11 @@ def run(rt, seconds: float, feed: float) -> None:
     path = follow.last_path.path
     fed = follow.last_path.fed_to - follow.last_path.start_table
     true_dev = np.array([path.closest(t[1:])[1].max() for t, _ in samples[5:]])
+    if obstacles:
+        from model.obstacles import backbone_clearance
+
+        least = min(float(backbone_clearance(ob, t, np.array([t[0, 0] - params.link_length_array()[0], 0, 0]),
+                                             params.disc_radius).min()) for t, _ in samples for ob in obstacles)
     cmd_dev = np.array([path.closest(c[1:])[1].max() for _, c in samples[5:]])
     bent = np.degrees(np.abs(rt.loop.snapshot.desired_angles).max())
     # retract all the way
@@ -114,6 +131,9 @@ def run(rt, seconds: float, feed: float) -> None:
           f"max {cmd_dev.max() * 1e3:6.3f} mm")
     print(f"retract to the start: tip error commanded {cmd_err * 1e3:.4f} mm, true {true_err * 1e3:.4f} mm "
           f"(true against the true start)   target <= 0.5 mm: {'met' if max(cmd_err, true_err) <= 5e-4 else 'NOT met'}")
+    if obstacles:
+        print(f"course {course}: least clearance of the true link tubes {least * 1e3:.1f} mm "
+              f"(the feed stops 2 mm short of an obstacle); feed stopped by: {in_status.get('stopped_by')}")
     print(f"protective stops: {stops}; state at the end: {back.state.value}")
 
 

@@ -163,6 +163,11 @@ export class FollowPanel {
         + `pitch ${fmt((st.pitch_rate * 180) / Math.PI, 0)} °/s`]);
       rows.push(["fed", `${fmt(mm(st.fed), 1)} mm along a ${fmt(mm(st.path_length), 0)} mm path`]);
       rows.push(["table travel left", `${fmt(mm(st.table_travel_left), 0)} mm`]);
+      if (st.deviation_measured != null) {
+        rows.push(["body off the path", `${fmt(mm(st.deviation_measured), 2)} mm measured`
+          + (st.deviation_true != null ? `, ${fmt(mm(st.deviation_true), 2)} mm true` : "")]);
+      }
+      if (st.clearance != null) rows.push(["nearest obstacle", `${fmt(mm(st.clearance), 1)} mm clear`]);
       rows.push(["sharpest bend", `radius ${fmt(mm(st.min_bend_radius), 0)} mm`]);
       if (st.stopped_by) rows.push(["feed stopped by", st.stopped_by]);
     }

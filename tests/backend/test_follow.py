@@ -61,7 +61,8 @@ def test_feed_steer_and_retract_to_the_start(server, op):
         assert snap["table_desired"] > 0.05 + 0.012
         assert np.abs(np.array(snap["desired_angles"])).max() < 1e-9
         # steering: the arm bends left and up as it feeds; every joint centre on the recorded path
-        _drive(c, op, 2.5, feed=0.02, yaw_rate=0.06, pitch_rate=0.03)
+        st = _drive(c, op, 2.5, feed=0.02, yaw_rate=0.06, pitch_rate=0.03)
+        assert st["deviation_measured"] < 0.001 and st["deviation_true"] < 0.001, st   # the live view
         snap = _snap(c)
         bent = np.array(snap["desired_angles"])
         assert np.abs(bent).max() > np.radians(1.0) and snap["state"] == "running", snap["trips"]
@@ -134,6 +135,7 @@ def test_the_straight_course_is_entered_without_touching_and_an_obstacle_stops_t
         while time.monotonic() < end:
             st = c.post("/api/console/follow", headers=op, json={"feed": 0.02}).json()
             assert st["stopped_by"] is None, st
+            assert st["clearance"] > 0.015, st
             least = min(least, _clearance(_snap(c), obstacles))
             time.sleep(SEND)
         c.delete("/api/console/follow", headers=op)

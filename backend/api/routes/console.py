@@ -158,6 +158,12 @@ class FollowStatus(BaseModel):
     min_bend_radius: float | None = Field(None, description="the sharpest curve the chain can follow, m")
     curvature: list[float] | None = Field(None, description="the path's curvature where it ends (ahead of the "
                                           "tip), tip frame [y, z], 1/m: positive y turns left, positive z up")
+    deviation_measured: float | None = Field(None, description="largest distance of the measured joint centres "
+                                             "from the path, m")
+    deviation_true: float | None = Field(None, description="the same of the true ones (the simulator's ground "
+                                         "truth; null on hardware), m")
+    clearance: float | None = Field(None, description="least clearance of the measured link tubes to an obstacle, "
+                                    "m (null without obstacles)")
     last_end: dict[str, Any] | None = Field(None, description="why the last session ended")
 
 
