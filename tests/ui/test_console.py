@@ -318,6 +318,31 @@ def test_follow_the_leader_by_keys_and_gamepad_then_retract(console, console_ser
         assert np.linalg.norm(tip_of(back) - tip_of(start)) < 0.5e-3
     retry_once_after_environment_trip(console_server, drive, "follow-the-leader teleoperation")
 
+    # the straight course from the Path panel, entered by feeding straight in (W held)
+    page.click(".tabs button[data-tab=path]")
+    page.locator("#panel-path summary", has_text="Obstacles").click()
+    page.select_option("#course", "rings-straight")
+    page.click("#course-load")
+    wait_for(lambda: len(httpx.get(console_server.url + "/api/console/scene", timeout=5).json()["obstacles"]) == 36,
+             5, "the course's 36 spheres")
+    page.click(".tabs button[data-tab=teleop]")
+    page.check("#follow-keys")
+    page.locator("#panel-teleop .panel-head").first.click()
+    page.keyboard.down("w")
+    try:
+        session_for(2.0)
+    finally:
+        page.keyboard.up("w")
+    wait_for(lambda: snapshot(console_server)["reference_done"], 3.0, "the robot to come to rest")
+    entered = snapshot(console_server)
+    alarms = page.evaluate("Array.from(document.querySelectorAll('#log li')).slice(0, 6).map(e => e.textContent)")
+    assert tip_of(entered)[0] > 0.80 and entered["state"] == "running", (tip_of(entered), alarms)   # in ring 1
+    page.wait_for_timeout(1500)                                  # the scene redraws (software WebGL)
+    shot(page, artifacts, "follow-course")
+    page.uncheck("#follow-keys")
+    headers = operator_headers(console_server)
+    httpx.put(console_server.url + "/api/console/obstacles", headers=headers, json={"obstacles": []}, timeout=5)
+
 
 def test_teleop_deadman_without_updates(console_server):
     """No browser: one teleoperation step, then silence: the server holds within the timeout."""
