@@ -194,7 +194,7 @@ class Runtime:
         """The loop process died: say so, end what was moving (the drives brake by themselves)."""
         log.error(why)
         if self.teleop is not None:
-            self.teleop.end(why, hold=False)
+            self.teleop.end(why, stop=False)
         if self.follow_teleop is not None:
             self.follow_teleop.end(why, stop=False)
         if self.jobs is not None:
@@ -307,7 +307,7 @@ class Runtime:
         except LoopCommandError:              # a lost loop process: the stop is the drives' own
             pass
         if self.teleop is not None:
-            self.teleop.end(f"e-stop: {reason}", hold=False)
+            self.teleop.end(f"e-stop: {reason}", stop=False)
         if self.follow_teleop is not None:
             self.follow_teleop.end(f"e-stop: {reason}", stop=False)
         if self.jobs is not None:

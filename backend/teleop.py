@@ -33,41 +33,14 @@ import numpy as np
 
 from backend.control.loop import ReferenceSuperseded
 from backend.control.reference import synchronised_duration
-from backend.control.snapshot import LoopState
+from backend.deadman import DEADMAN_TIMEOUT, TAKEN_OVER, DeadmanStream, TeleopRefused, check_can_teleoperate
 from model.kinematics import cable_lengths, pose_from_angles
 from model.profiles import quintic_to_rest
 
-DEADMAN_TIMEOUT = 0.3     # s without an update before the robot holds
 STREAM_RATE_HZ = 25.0     # how often a moving goal is re-sent to the loop
 TAKEOVER_TOLERANCE = 0.01  # rad: the reference off our trajectory by more: someone else commands
-TAKEN_OVER = "another command took over the robot"
                            # (used only with a loop that does not number its references)
 _X = np.array([1.0, 0.0, 0.0])
-
-
-class TeleopRefused(Exception):
-    """Teleoperation cannot start or go on now; ``status`` is the HTTP status to answer."""
-
-    def __init__(self, message: str, status: int = 409):
-        super().__init__(message)
-        self.status = status
-
-
-def check_can_teleoperate(runtime):
-    """The latest snapshot if the robot can be teleoperated now, else :class:`TeleopRefused`:
-    the loop not running (503) or not RUNNING, tensioning up, or a job on the robot (409)."""
-    loop = runtime.loop
-    if loop is None or loop.snapshot is None:
-        raise TeleopRefused("the control loop is not running", 503)
-    snap = loop.snapshot
-    if snap.state is not LoopState.RUNNING:
-        raise TeleopRefused(f"cannot teleoperate: the control loop is {snap.state.value}; reset it first")
-    if loop.tensioning:
-        raise TeleopRefused("cannot teleoperate yet: the cables are tensioning up")
-    busy = runtime.jobs.robot_busy() if runtime.jobs is not None else None
-    if busy is not None:
-        raise TeleopRefused(f"cannot teleoperate: job {busy} is running on the robot")
-    return snap
 
 
 @dataclass
@@ -128,27 +101,15 @@ class _Session:
     reference_id: int | None = None   # the loop's id of the trajectory posted last
 
 
-class Teleop:
+class Teleop(DeadmanStream):
     """Tip teleoperation of one runtime; see the module docstring."""
 
+    name = "teleoperation"
+
     def __init__(self, runtime, timeout: float = DEADMAN_TIMEOUT, rate_hz: float = STREAM_RATE_HZ):
-        self.runtime = runtime
-        self.timeout = float(timeout)
-        self.period = 1.0 / rate_hz
-        self._lock = threading.RLock()
-        # held while a segment is computed and posted: an end waits for the one in flight, so that
-        # its hold supersedes the session's last reference, never one posted just after it
-        self._post_lock = threading.Lock()
-        self._session: _Session | None = None
-        self._thread: threading.Thread | None = None
-        self._closed = False
-        self.last_end: dict | None = None       # {"reason", "time", "held"} of the last session
+        super().__init__(runtime, timeout, rate_hz)
 
     # ------------------------------------------------------------------ helpers
-    @property
-    def loop(self):
-        return self.runtime.loop
-
     def _check_can_move(self):
         snap = check_can_teleoperate(self.runtime)
         follow = getattr(self.runtime, "follow_teleop", None)
@@ -230,49 +191,31 @@ class Teleop:
                            segment=None if previous is None else previous.segment,
                            reference_id=None if previous is None else previous.reference_id)
         self._session = session
-        if self._thread is None or not self._thread.is_alive():
-            self._thread = threading.Thread(target=self._work, name="teleop", daemon=True)
-            self._thread.start()
+        self._start_worker()
         return session
 
-    def end(self, reason: str = "drag ended", *, owner: str | None = None, hold: bool = True) -> bool:
-        """End the session (only ``owner``'s, if given) and hold the robot; False if there was none."""
+    def end(self, reason: str = "drag ended", *, owner: str | None = None, stop: bool = True) -> bool:
+        """End the session (only ``owner``'s, if given) and, with ``stop``, hold the robot; False if
+        there was none."""
         with self._lock:
             session = self._session
             if session is None or (owner is not None and session.owner != owner):
                 return False
             self._session = None
-            self.last_end = {"reason": reason, "time": time.time(), "held": hold, "owner": session.owner}
+            self.last_end = {"reason": reason, "time": time.time(), "held": stop, "owner": session.owner}
         # hold what this session set moving, and only that: a session that never moved the robot,
         # or whose last segment another command has replaced since, leaves the robot as it is
         with self._post_lock:                  # a segment in flight lands first (and is the one held)
             reference_id = session.reference_id
-        if hold and self.loop is not None and reference_id is not None:
+        if stop and self.loop is not None and reference_id is not None:
             try:
                 self.loop.hold(supersedes=reference_id)
             except ReferenceSuperseded:
                 pass
             except Exception:  # noqa: BLE001 - the loop is stopping: nothing to hold
                 pass
-        recorder = self.runtime.recorder
-        if recorder is not None:
-            try:
-                recorder.event("teleop", f"teleoperation ended: {reason}")
-            except Exception:  # noqa: BLE001
-                pass
+        self._log_end(reason)
         return True
-
-    def disconnected(self, owner: str) -> None:
-        """The client ``owner`` went away: its session ends, the robot holds."""
-        self.end("the client disconnected", owner=owner)
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-        self.end("the service is stopping")
-        thread = self._thread
-        if thread is not None:
-            thread.join(timeout=2.0)
 
     # ------------------------------------------------------------------ status
     def _status(self, session: _Session | None) -> dict:
@@ -292,63 +235,24 @@ class Teleop:
         session = self._session
         return None if session is None else session.target.copy()
 
-    @property
-    def active_owner(self) -> str | None:
-        session = self._session
-        return None if session is None else session.owner
-
     # ------------------------------------------------------------------ worker
-    def _work(self) -> None:
-        while True:
-            time.sleep(self.period / 2)
-            with self._lock:
-                session = self._session
-                if session is None:
-                    if self._thread is threading.current_thread():
-                        self._thread = None
-                    return
-            reason, hold = self._watch(session)
-            if reason is not None:
-                self.end(reason, owner=session.owner, hold=hold)
-                continue
-            if session.dirty and time.monotonic() - session.last_post >= self.period:
-                try:
-                    self._post(session)
-                except ReferenceSuperseded:
-                    self.end(TAKEN_OVER, owner=session.owner)
-                except Exception as exc:  # noqa: BLE001 - a refused trajectory ends the session safely
-                    self.end(f"the loop refused the motion: {exc}", owner=session.owner)
+    def _due(self, session: _Session) -> bool:
+        return session.dirty and time.monotonic() - session.last_post >= self.period
 
     def _watch(self, session: _Session) -> tuple[str | None, bool]:
-        """Why the session must end now (reason, hold) or (None, False)."""
-        if time.monotonic() - session.last_update > self.timeout:
-            return f"deadman: no update for {self.timeout:g} s", True
-        loop = self.loop
-        snap = None if loop is None else loop.snapshot
-        if snap is None:
-            return "the control loop stopped", False
-        if snap.state is not LoopState.RUNNING:
-            return f"the control loop is {snap.state.value}", False
-        busy = self.runtime.jobs.robot_busy() if self.runtime.jobs is not None else None
-        if busy is not None:
-            return f"job {busy} started on the robot", False
-        seg = session.segment
-        if session.reference_id is not None:
-            if loop.last_reference_id > session.reference_id:             # applied or still queued
-                return TAKEN_OVER, False
-        elif seg is not None and snap.reference_time > seg.t0 + 4 * loop.period:
+        reason, stop = super()._watch(session)
+        if reason is not None or session.reference_id is not None:
+            return reason, stop
+        loop, seg = self.loop, session.segment      # a loop that does not number its references
+        snap = loop.snapshot
+        if seg is not None and snap.reference_time > seg.t0 + 4 * loop.period:
             expected, _, _ = seg.state(snap.reference_time)
             if np.abs(np.asarray(snap.desired_angles) - expected).max() > TAKEOVER_TOLERANCE:
                 return TAKEN_OVER, False
         return None, False
 
     def _post(self, session: _Session) -> None:
-        with self._post_lock:
-            if self._session is not session:      # ended meanwhile: it posts nothing more
-                return
-            self._post_segment(session)
-
-    def _post_segment(self, session: _Session) -> None:
+        """The next segment towards the session's goal (called with ``_post_lock`` held)."""
         loop = self.loop
         cfg = loop.config
         with self._lock:

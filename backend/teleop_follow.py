@@ -22,7 +22,7 @@ session's start shorten it so that it stops short, and the status names what sto
 (``stopped_by``). Steering away or retracting is always allowed.
 
 The deadman is the tip mode's (server-side): an explicit end, no update for
-:data:`~backend.teleop.DEADMAN_TIMEOUT` s, the loop leaving RUNNING, a job on the robot, or
+:data:`~backend.deadman.DEADMAN_TIMEOUT` s, the loop leaving RUNNING, a job on the robot, or
 another command replacing the reference end the session; the first two stop it along the
 path (a trajectory of the stop alone), the others leave the robot to what replaced it.
 """
@@ -37,8 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend.control.loop import ReferenceSuperseded
-from backend.control.snapshot import LoopState
-from backend.teleop import DEADMAN_TIMEOUT, TAKEN_OVER, TeleopRefused, check_can_teleoperate
+from backend.deadman import DEADMAN_TIMEOUT, DeadmanStream, TeleopRefused, check_can_teleoperate
 from model.dynamics import inverse_dynamics
 from model.kinematics import cable_lengths, world_joint_centres
 from model.obstacles import Sphere, backbone_clearance
@@ -113,26 +112,17 @@ class _Session:
     history: list = field(default_factory=list)
 
 
-class FollowTeleop:
+class FollowTeleop(DeadmanStream):
     """Follow-the-leader teleoperation of one runtime; see the module docstring."""
 
+    name = "follow-the-leader"
+    polls_per_period = 4
+
     def __init__(self, runtime, timeout: float = DEADMAN_TIMEOUT, rate_hz: float = STREAM_RATE_HZ):
-        self.runtime = runtime
-        self.timeout = float(timeout)
-        self.period = 1.0 / rate_hz
-        self._lock = threading.RLock()
-        self._post_lock = threading.Lock()
-        self._session: _Session | None = None
-        self._thread: threading.Thread | None = None
-        self._closed = False
-        self.last_end: dict | None = None
+        super().__init__(runtime, timeout, rate_hz)
         self.last_path: SteeredPath | None = None       # the last session's path (for a retract job)
         self._ended: tuple | None = None                # (reference id, FeedProfile) of the last stop posted
         self._obstacle_cache: tuple = (None, [])
-
-    @property
-    def loop(self):
-        return self.runtime.loop
 
     # ------------------------------------------------------------------ input (any thread)
     def steer(self, *, feed: float, yaw_rate: float = 0.0, pitch_rate: float = 0.0, owner: str) -> dict:
@@ -178,9 +168,7 @@ class FollowTeleop:
             # the last session's stop is still under way on this path: take it over where it is
             session.reference_id, session.profile = ended[0], ended[1]
         self._session = session
-        if self._thread is None or not self._thread.is_alive():
-            self._thread = threading.Thread(target=self._work, name="teleop-follow", daemon=True)
-            self._thread.start()
+        self._start_worker()
         return session
 
     def _continued_path(self, angles: np.ndarray, table: float) -> SteeredPath:
@@ -220,24 +208,8 @@ class FollowTeleop:
                         self.loop.hold(supersedes=session.reference_id)
                     except Exception:  # noqa: BLE001
                         pass
-        recorder = self.runtime.recorder
-        if recorder is not None:
-            try:
-                recorder.event("teleop", f"follow-the-leader ended: {reason}")
-            except Exception:  # noqa: BLE001
-                pass
+        self._log_end(reason)
         return True
-
-    def disconnected(self, owner: str) -> None:
-        self.end("the client disconnected", owner=owner)
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-        self.end("the service is stopping")
-        thread = self._thread
-        if thread is not None:
-            thread.join(timeout=2.0)
 
     # ------------------------------------------------------------------ status
     def _status(self, session: _Session | None) -> dict:
@@ -286,55 +258,13 @@ class FollowTeleop:
         session = self._session
         return None if session is None else session.path
 
-    @property
-    def active_owner(self) -> str | None:
-        session = self._session
-        return None if session is None else session.owner
-
     # ------------------------------------------------------------------ worker
-    def _work(self) -> None:
-        while True:
-            time.sleep(self.period / 4)
-            with self._lock:
-                session = self._session
-                if session is None:
-                    if self._thread is threading.current_thread():
-                        self._thread = None
-                    return
-            reason, stop = self._watch(session)
-            if reason is not None:
-                self.end(reason, owner=session.owner, stop=stop)
-                continue
-            moving = abs(session.feed) >= MIN_FEED
-            if (moving or session.dirty) and time.monotonic() - session.last_post >= self.period:
-                ended = None
-                with self._post_lock:
-                    if self._session is not session:
-                        continue
-                    try:
-                        self._post_motion(session, session.feed)
-                    except ReferenceSuperseded:
-                        ended = (TAKEN_OVER, False)
-                    except Exception as exc:  # noqa: BLE001 - a refused trajectory ends the session safely
-                        ended = (f"the loop refused the motion: {exc}", True)
-                if ended is not None:                       # (end takes the post lock itself)
-                    self.end(ended[0], owner=session.owner, stop=ended[1])
+    def _due(self, session: _Session) -> bool:
+        return ((abs(session.feed) >= MIN_FEED or session.dirty)
+                and time.monotonic() - session.last_post >= self.period)
 
-    def _watch(self, session: _Session) -> tuple[str | None, bool]:
-        if time.monotonic() - session.last_update > self.timeout:
-            return f"deadman: no update for {self.timeout:g} s", True
-        loop = self.loop
-        snap = None if loop is None else loop.snapshot
-        if snap is None:
-            return "the control loop stopped", False
-        if snap.state is not LoopState.RUNNING:
-            return f"the control loop is {snap.state.value}", False
-        busy = self.runtime.jobs.robot_busy() if self.runtime.jobs is not None else None
-        if busy is not None:
-            return f"job {busy} started on the robot", False
-        if session.reference_id is not None and loop.last_reference_id > session.reference_id:
-            return TAKEN_OVER, False
-        return None, False
+    def _post(self, session: _Session) -> None:
+        self._post_motion(session, session.feed)
 
     # ------------------------------------------------------------------ planning one trajectory
     def _post_motion(self, session: _Session, feed: float) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from backend.teleop import TeleopRefused
+from backend.deadman import TeleopRefused
 from model.kinematics import pose_from_angles
 
 

@@ -18,7 +18,7 @@ import pytest
 from backend.config import Settings
 from backend.control.snapshot import LoopState
 from backend.runtime import Runtime
-from backend.teleop import TeleopRefused
+from backend.deadman import TeleopRefused
 from serverproc import free_port
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")

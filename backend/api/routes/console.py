@@ -17,7 +17,8 @@ from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Authenticated, Operator, RuntimeDep
 from backend.api.schemas import Point3, Request, SphereObstacle
 from backend.console_state import MODES, ConsoleStateError, console_of, current_lease_id
-from backend.teleop import TeleopRefused, teleop_of
+from backend.deadman import TeleopRefused
+from backend.teleop import teleop_of
 from backend.courses import CourseError, course_names, load_course
 from backend.teleop_follow import follow_teleop_of
 
