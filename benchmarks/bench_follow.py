@@ -10,6 +10,10 @@ down, for ``--seconds``; then it retracts all the way. Prints, side by side:
 - the commanded joint centres' distance from it (the follow-the-leader solution itself), mm;
 - the retract's return error at the tip, commanded and true, mm; target <= 0.5 mm;
 - protective stops (none expected).
+
+With ``--course NAME`` (``backend/courses/``) the course's spheres are the obstacles and the
+tip is steered through its rings by pursuit of their centres (as an operator would), and the
+true link tubes' least clearance to the spheres is printed too.
 """
 
 from __future__ import annotations
@@ -57,6 +61,23 @@ def _wait_running(rt, timeout: float = 60.0) -> None:
     raise SystemExit("the loop did not start running")
 
 
+def _pursuit(rt, targets: list, feed: float) -> tuple[float, float]:
+    """Heading rates (yaw, pitch) rad/s that steer the tip towards the next ring centre ahead of
+    it (pure pursuit: the arc through the target tangent to the heading), as an operator would."""
+    path = rt.follow_teleop.current_path
+    snap = rt.loop.snapshot
+    tip = world_joint_centres(snap.desired_angles, snap.table_desired, rt.params)[-1]
+    frame = path.tip_frame if path is not None else np.eye(3)
+    ahead = [t for t in targets if (t - tip) @ frame[:, 0] > 0.01]
+    if not ahead:                                       # past the last ring: straighten
+        return 0.0, 0.0
+    d = ahead[0] - tip
+    dist2 = float(d @ d)
+    kappa = 2.0 * np.array([d @ frame[:, 1], d @ frame[:, 2]]) / dist2      # 1/m, tip frame (y, z)
+    rates = np.clip(kappa * feed, -1.0, 1.0)
+    return float(rates[0]), float(rates[1])
+
+
 def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
     params = rt.params
     phases = PHASES
@@ -68,7 +89,11 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
         _, spheres = load_course(course)
         rt.console.set_obstacles(spheres)
         obstacles = [Sphere(o["center"], o["radius"], o["name"]) for o in spheres]
-        phases = [(1.0, 0.0, 0.0)]
+        rings: dict[str, list] = {}
+        for o in spheres:                               # "ring k.j": the ring's centre is their mean
+            rings.setdefault(o["name"].rsplit(".", 1)[0], []).append(o["center"])
+        targets = [np.mean(c, axis=0) for c in rings.values()]
+        phases = [(1.0, None, None)]                    # steered by pursuit of the ring centres
     _wait_running(rt)
     rt.loop.set_joint_target(np.zeros((6, 2)), 0.05)
     time.sleep(0.2)                                # (the move starts at a later tick)
@@ -83,10 +108,14 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
     for fraction, yaw, pitch in phases:
         end = time.monotonic() + fraction * seconds
         while time.monotonic() < end:
+            if yaw is None:
+                yaw, pitch = _pursuit(rt, targets, feed)
             try:
                 in_status = follow.steer(feed=feed, yaw_rate=yaw, pitch_rate=pitch, owner="bench")
             except Exception as exc:
                 raise SystemExit(f"refused: {exc}; the last session ended: {follow.last_end}") from None
+            if course is not None:
+                yaw = pitch = None
             time.sleep(0.1)
             truth = rt.loop.truth()
             snap = rt.loop.snapshot
