@@ -109,6 +109,24 @@ def test_retract_job_runs_back_along_the_last_follow_path(server, op):
         assert job["state"] == "failed" and "nothing to retract" in job["error"], job
 
 
+def test_retract_job_runs_back_along_the_last_tip_path(server, op):
+    with server.client() as c:
+        wait_running(c, op)
+        assert c.post("/api/commands/joint-target", headers=op,
+                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.1}).status_code == 200
+        start = _at_rest(c, 15.0)
+        tip = _tip(start)
+        body = {"action": "execute", "waypoints": [[tip[0] + 0.03, 0.01, 0.0], [tip[0] + 0.06, 0.025, 0.005]]}
+        job = wait_job(c, c.post("/api/jobs/tip-path", headers=op, json=body).json()["id"], timeout=120)
+        assert job["state"] == "succeeded", job
+        there = _at_rest(c)
+        assert np.linalg.norm(_tip(there) - tip) > 0.05
+        job = wait_job(c, c.post("/api/jobs/retract", headers=op, json={}).json()["id"], timeout=120)
+        assert job["state"] == "succeeded" and job["result"]["route"] == "tip path", job
+        back = _at_rest(c)
+        assert np.linalg.norm(_tip(back) - tip) < 1e-6 and abs(back["table_desired"] - 0.1) < 1e-9
+
+
 def _clearance(snap, obstacles) -> float:
     """Least clearance (m) of the measured link tubes from the obstacles (spheres)."""
     from model.obstacles import Sphere, backbone_clearance
