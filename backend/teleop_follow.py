@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -108,8 +108,6 @@ class _Session:
     stopped_by: str | None = None
     dirty: bool = True
     last_post: float = 0.0
-    posted: int = 0
-    history: list = field(default_factory=list)
 
 
 class FollowTeleop(DeadmanStream):
@@ -308,7 +306,6 @@ class FollowTeleop(DeadmanStream):
         ref_id = loop.run_trajectory(times, angles, taus, supersedes=session.reference_id, start_at=t_apply)
         session.reference_id = ref_id if isinstance(ref_id, int) else None
         session.profile = profile
-        session.posted += 1
 
     def _extend_ahead(self, path: SteeredPath, kappa: np.ndarray, target: float, speed: float
                       ) -> tuple[float, str | None]:
@@ -378,12 +375,11 @@ class FollowTeleop(DeadmanStream):
         """The profile from (tau0, v0, a0) whose end lands on ``bound`` (m) or short of it: the
         commanded speed scaled down (the distance is linear in it), at most to a stop."""
         base = FeedProfile.make(t_apply, tau0, v0, a0, 0.0)
-        unit = FeedProfile.make(t_apply, tau0, v0, a0, 1.0)
-        per = unit.end - base.end                           # m of travel per m/s commanded
-        v = (bound - base.end) / per if per > 0 else 0.0
-        v = min(max(v, -abs(feed)), abs(feed)) if feed != 0 else 0.0
-        if feed > 0:
-            v = max(v, 0.0) if bound >= base.end else v
+        per = FeedProfile.make(t_apply, tau0, v0, a0, 1.0).end - base.end     # m per m/s: (blend + stop) / 2
+        # the speed that lands on the bound; never faster than commanded or than it moves now (a
+        # bound inside the stopping distance backs off to it rather than run past it)
+        limit = max(abs(feed), abs(v0))
+        v = min(max((bound - base.end) / per, -limit), limit)
         return FeedProfile.make(t_apply, tau0, v0, a0, v)
 
 
