@@ -127,6 +127,26 @@ def test_retract_job_runs_back_along_the_last_tip_path(server, op):
         assert np.linalg.norm(_tip(back) - tip) < 1e-6 and abs(back["table_desired"] - 0.1) < 1e-9
 
 
+def test_the_feed_stops_at_a_joint_limit_naming_it(server, op):
+    """From a sharply bent tip (beta_6 0.5 rad) the bend travels down the chain as it feeds in:
+    beta_5 reaches its limit after ~30 mm, and the feed stops short of it, naming the joint."""
+    with server.client() as c:
+        wait_running(c, op)
+        bent = [[0.0, 0.0]] * 4 + [[0.0, 0.4], [0.0, 0.5]]
+        assert c.post("/api/commands/joint-target", headers=op, json={"angles": bent, "table": 0.1}).status_code == 200
+        _at_rest(c, 15.0)
+        st = _drive(c, op, 3.0, feed=0.02)
+        assert st["stopped_by"] and "beta_5" in st["stopped_by"] and "limits" in st["stopped_by"], st
+        stopped = _at_rest(c)
+        assert stopped["state"] == "running" and not stopped["trips"]
+        assert 0.55 < np.abs(np.array(stopped["desired_angles"])).max() <= 0.6
+        assert 0.1 + 0.02 < stopped["table_desired"] < 0.1 + 0.04
+        st = _drive(c, op, 0.5, feed=-0.02)                   # retracting is always allowed
+        assert st["stopped_by"] is None, st
+        c.delete("/api/console/follow", headers=op)
+        _at_rest(c)
+
+
 def _clearance(snap, obstacles) -> float:
     """Least clearance (m) of the measured link tubes from the obstacles (spheres)."""
     from model.obstacles import Sphere, backbone_clearance
