@@ -48,6 +48,21 @@ def check_can_teleoperate(runtime):
     return snap
 
 
+_CREATE_LOCK = threading.Lock()
+
+
+def created_once(runtime, attribute: str, factory):
+    """``runtime.<attribute>``, made by ``factory(runtime)`` on first use (once, whichever thread asks)."""
+    value = getattr(runtime, attribute, None)
+    if value is None:
+        with _CREATE_LOCK:
+            value = getattr(runtime, attribute, None)
+            if value is None:
+                value = factory(runtime)
+                setattr(runtime, attribute, value)
+    return value
+
+
 class DeadmanStream:
     """See the module docstring. ``rate_hz``: how often the worker may post a motion."""
 

@@ -25,7 +25,6 @@ move during teleoperation. Targets are in the world frame (``x_arm + table * X``
 from __future__ import annotations
 
 import math
-import threading
 import time
 from dataclasses import dataclass
 
@@ -33,7 +32,8 @@ import numpy as np
 
 from backend.control.loop import ReferenceSuperseded
 from backend.control.reference import synchronised_duration
-from backend.deadman import DEADMAN_TIMEOUT, TAKEN_OVER, DeadmanStream, TeleopRefused, check_can_teleoperate
+from backend.deadman import (DEADMAN_TIMEOUT, TAKEN_OVER, DeadmanStream, TeleopRefused, check_can_teleoperate,
+                             created_once)
 from model.kinematics import cable_lengths, pose_from_angles
 from model.profiles import quintic_to_rest
 
@@ -301,16 +301,6 @@ class Teleop(DeadmanStream):
         session.segment = new
 
 
-_CREATE_LOCK = threading.Lock()
-
-
 def teleop_of(runtime) -> Teleop:
     """The runtime's :class:`Teleop` (created on first use)."""
-    teleop = getattr(runtime, "teleop", None)
-    if teleop is None:
-        with _CREATE_LOCK:
-            teleop = getattr(runtime, "teleop", None)
-            if teleop is None:
-                teleop = Teleop(runtime)
-                runtime.teleop = teleop
-    return teleop
+    return created_once(runtime, "teleop", Teleop)

@@ -30,14 +30,13 @@ path (a trajectory of the stop alone), the others leave the robot to what replac
 from __future__ import annotations
 
 import math
-import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from backend.control.loop import ReferenceSuperseded
-from backend.deadman import DEADMAN_TIMEOUT, DeadmanStream, TeleopRefused, check_can_teleoperate
+from backend.deadman import DEADMAN_TIMEOUT, DeadmanStream, TeleopRefused, check_can_teleoperate, created_once
 from model.dynamics import inverse_dynamics
 from model.kinematics import cable_lengths, world_joint_centres
 from model.obstacles import Sphere, backbone_clearance
@@ -213,17 +212,17 @@ class FollowTeleop(DeadmanStream):
     def _status(self, session: _Session | None) -> dict:
         if session is None:
             return {"active": False, "timeout_s": self.timeout, "last_end": self.last_end}
-        path = session.path
-        lo, hi = self.runtime.params.table_travel
+        steered = session.path
+        path = steered.path                                 # (a copy: read once)
+        hi = self.runtime.params.table_travel[1]
         return {"active": True, "owner": session.owner, "feed": session.feed, "yaw_rate": session.yaw_rate,
                 "pitch_rate": session.pitch_rate, "age_s": time.monotonic() - session.last_update,
                 "updates": session.updates, "timeout_s": self.timeout, "stopped_by": session.stopped_by,
-                "start_table": path.start_table, "fed": path.table - path.start_table,
-                "path_length": path.path.length, "table_travel_left": hi - path.table,
-                "min_bend_radius": path.min_radius, "curvature": path.curvature.tolist(),
-                **self._live_view(path), "last_end": self.last_end}
+                "start_table": steered.start_table, "fed": steered.fed, "path_length": path.length,
+                "table_travel_left": hi - steered.table, "min_bend_radius": steered.min_radius,
+                "curvature": steered.curvature.tolist(), **self._live_view(path), "last_end": self.last_end}
 
-    def _live_view(self, steered: SteeredPath) -> dict:
+    def _live_view(self, path) -> dict:
         """The body against its path and the obstacles now: the measured joint centres' (and, on
         the simulator, the true ones') largest distance from the path, and the least clearance of
         the measured link tubes to an obstacle (m; None when there is nothing to measure)."""
@@ -231,7 +230,6 @@ class FollowTeleop(DeadmanStream):
         snap = self.loop.snapshot if self.loop is not None else None
         if snap is None:
             return {}
-        path = steered.path
         measured = world_joint_centres(np.asarray(snap.measured_angles), float(snap.table_measured), params)
         out = {"deviation_measured": float(path.closest(measured[1:])[1].max()), "deviation_true": None,
                "clearance": None}
@@ -316,26 +314,24 @@ class FollowTeleop(DeadmanStream):
         params = self.runtime.params
         hi = params.table_travel[1]
         cable_limit = 0.9 * self.loop.config.max_cable_speed
-        last = path.angles
+        last = cable_lengths(path.angles, params)
         while path.table < target - 1e-12:
             ds = min(LOOKAHEAD_STEP, target - path.table)
             if path.table + ds > hi:
                 return path.table, f"the table's travel (at {hi * 1e3:.0f} mm)"
             try:
                 angles = path.advance(ds, kappa)
-            except PlanningError as exc:
-                return path.table, str(exc)
-            except ValueError as exc:
+            except ValueError as exc:                       # a PlanningError, or the table's travel
                 return path.table, str(exc)
             # cables must not need more than the drives' speed at this feed
-            need = np.abs(cable_lengths(angles, params) - cable_lengths(last, params))
-            if float(need.max()) / ds * speed > cable_limit:
+            lengths = cable_lengths(angles, params)
+            if float(np.abs(lengths - last).max()) / ds * speed > cable_limit:
                 return path.table - ds, (f"the cable speed this bend needs at {speed * 1e3:.0f} mm/s "
                                          f"(feed slower)")
             why = self._pose_problem(angles, path.table)
             if why is not None:
                 return path.table - ds, why
-            last = angles
+            last = lengths
         return path.table, None
 
     def _pose_problem(self, angles: np.ndarray, table: float) -> str | None:
@@ -383,16 +379,6 @@ class FollowTeleop(DeadmanStream):
         return FeedProfile.make(t_apply, tau0, v0, a0, v)
 
 
-_CREATE_LOCK = threading.Lock()
-
-
 def follow_teleop_of(runtime) -> FollowTeleop:
     """The runtime's :class:`FollowTeleop` (created on first use)."""
-    teleop = getattr(runtime, "follow_teleop", None)
-    if teleop is None:
-        with _CREATE_LOCK:
-            teleop = getattr(runtime, "follow_teleop", None)
-            if teleop is None:
-                teleop = FollowTeleop(runtime)
-                runtime.follow_teleop = teleop
-    return teleop
+    return created_once(runtime, "follow_teleop", FollowTeleop)

@@ -150,11 +150,7 @@ def _js_type(schema: dict[str, Any]) -> str:
         return "(" + "|".join(_js_type(s) for s in schema["anyOf"]) + ")"
     if schema.get("type") == "array":
         return _js_type(schema.get("items", {})) + "[]"
-    return _js_type_name(schema.get("type"))
-
-
-def _js_type_name(name) -> str:
-    return _JS_TYPES.get(name, "*")
+    return _JS_TYPES.get(schema.get("type"), "*")
 
 
 def javascript_module() -> str:

@@ -42,6 +42,16 @@ def _at_rest(c, timeout: float = 3.0) -> dict:
     raise AssertionError("the robot did not come to rest")
 
 
+STRAIGHT = [[0.0, 0.0]] * 6
+
+
+def _move(c, op, table: float, angles=STRAIGHT, timeout: float = 15.0) -> dict:
+    """Move to ``angles`` (rad) with the table at ``table`` (m); the snapshot at rest there."""
+    r = c.post("/api/commands/joint-target", headers=op, json={"angles": angles, "table": table})
+    assert r.status_code == 200, r.text
+    return _at_rest(c, timeout)
+
+
 def _tip(snap, key="desired") -> np.ndarray:
     table = snap["table_desired"] if key == "desired" else snap["table_measured"]
     return world_joint_centres(np.array(snap[f"{key}_angles"]), table, P)[-1]
@@ -50,9 +60,7 @@ def _tip(snap, key="desired") -> np.ndarray:
 def test_feed_steer_and_retract_to_the_start(server, op):
     with server.client() as c:
         wait_running(c, op)
-        assert c.post("/api/commands/joint-target", headers=op,
-                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.05}).status_code == 200
-        start = _at_rest(c, 10.0)
+        start = _move(c, op, 0.05, timeout=10.0)
         start_tip = _tip(start)
         # straight in: a pure table feed
         st = _drive(c, op, 1.0, feed=0.02)
@@ -92,9 +100,7 @@ def test_feed_steer_and_retract_to_the_start(server, op):
 def test_retract_job_runs_back_along_the_last_follow_path(server, op):
     with server.client() as c:
         wait_running(c, op)
-        assert c.post("/api/commands/joint-target", headers=op,
-                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.1}).status_code == 200
-        start = _at_rest(c, 15.0)
+        start = _move(c, op, 0.1)
         _drive(c, op, 2.0, feed=0.02, yaw_rate=-0.08)
         c.delete("/api/console/follow", headers=op)
         bent = _at_rest(c)
@@ -112,9 +118,7 @@ def test_retract_job_runs_back_along_the_last_follow_path(server, op):
 def test_retract_job_runs_back_along_the_last_tip_path(server, op):
     with server.client() as c:
         wait_running(c, op)
-        assert c.post("/api/commands/joint-target", headers=op,
-                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.1}).status_code == 200
-        start = _at_rest(c, 15.0)
+        start = _move(c, op, 0.1)
         tip = _tip(start)
         body = {"action": "execute", "waypoints": [[tip[0] + 0.03, 0.01, 0.0], [tip[0] + 0.06, 0.025, 0.005]]}
         job = wait_job(c, c.post("/api/jobs/tip-path", headers=op, json=body).json()["id"], timeout=120)
@@ -133,8 +137,7 @@ def test_the_feed_stops_at_a_joint_limit_naming_it(server, op):
     with server.client() as c:
         wait_running(c, op)
         bent = [[0.0, 0.0]] * 4 + [[0.0, 0.4], [0.0, 0.5]]
-        assert c.post("/api/commands/joint-target", headers=op, json={"angles": bent, "table": 0.1}).status_code == 200
-        _at_rest(c, 15.0)
+        _move(c, op, 0.1, bent)
         st = _drive(c, op, 3.0, feed=0.02)
         assert st["stopped_by"] and "beta_5" in st["stopped_by"] and "limits" in st["stopped_by"], st
         stopped = _at_rest(c)
@@ -160,9 +163,7 @@ def _clearance(snap, obstacles) -> float:
 def test_the_straight_course_is_entered_without_touching_and_an_obstacle_stops_the_feed(server, op):
     with server.client() as c:
         wait_running(c, op)
-        assert c.post("/api/commands/joint-target", headers=op,
-                      json={"angles": [[0.0, 0.0]] * 6, "table": 0.05}).status_code == 200
-        _at_rest(c, 15.0)
+        _move(c, op, 0.05)
         courses = {k["name"]: k for k in c.get("/api/console/courses").json()}
         assert courses["rings-straight"]["obstacles"] == 36
         r = c.put("/api/console/course", headers=op, json={"name": "rings-straight"})
@@ -201,9 +202,7 @@ def test_the_feed_stops_at_the_end_of_the_table_s_travel(server, op):
     with server.client() as c:
         wait_running(c, op)
         hi = P.table_travel[1]
-        assert c.post("/api/commands/joint-target", headers=op,
-                      json={"angles": [[0.0, 0.0]] * 6, "table": hi - 0.01}).status_code == 200
-        _at_rest(c, 40.0)                                   # (0.5 m at the table's top speed: ~20 s)
+        _move(c, op, hi - 0.01, timeout=40.0)               # (0.5 m at the table's top speed: ~20 s)
         st = _drive(c, op, 1.5, feed=0.02)
         assert st["stopped_by"] and "travel" in st["stopped_by"], st
         snap = _at_rest(c)

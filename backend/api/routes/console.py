@@ -173,6 +173,11 @@ def _unprocessable(exc: Exception, loc: str = "body") -> HTTPException:
                          [{"loc": [loc], "msg": str(exc), "type": "value_error"}])
 
 
+def _refused(exc: TeleopRefused) -> HTTPException:
+    """A refused teleoperation command as the HTTP error its status names (422 for the body)."""
+    return _unprocessable(exc, "body") if exc.status == 422 else HTTPException(exc.status, str(exc))
+
+
 def _scene(runtime) -> SceneState:
     return SceneState(**console_of(runtime).as_dict(current_lease_id(runtime)))
 
@@ -341,9 +346,7 @@ def teleop(body: TeleopBody, runtime: RuntimeDep, lease: Operator) -> TeleopStat
         else:
             out = t.nudge(body.delta, owner=owner, source="keyboard")
     except TeleopRefused as exc:
-        if exc.status == 422:
-            raise _unprocessable(exc, "body") from None
-        raise HTTPException(exc.status, str(exc)) from None
+        raise _refused(exc) from None
     return TeleopStatus(**out)
 
 
@@ -371,9 +374,7 @@ def follow(body: FollowBody, runtime: RuntimeDep, lease: Operator) -> FollowStat
         out = follow_teleop_of(runtime).steer(feed=body.feed, yaw_rate=body.yaw_rate, pitch_rate=body.pitch_rate,
                                               owner=f"http:{lease.operator}")
     except TeleopRefused as exc:
-        if exc.status == 422:
-            raise _unprocessable(exc, "body") from None
-        raise HTTPException(exc.status, str(exc)) from None
+        raise _refused(exc) from None
     return FollowStatus(**out)
 
 
