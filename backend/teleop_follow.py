@@ -220,7 +220,9 @@ class FollowTeleop(DeadmanStream):
                 "updates": session.updates, "timeout_s": self.timeout, "stopped_by": session.stopped_by,
                 "start_table": steered.start_table, "fed": steered.fed, "path_length": path.length,
                 "table_travel_left": hi - steered.table, "min_bend_radius": steered.min_radius,
-                "curvature": steered.curvature.tolist(), **self._live_view(path), "last_end": self.last_end}
+                "curvature": steered.curvature.tolist(), "heading": steered.tip_frame.T.tolist(),
+                "tip": world_joint_centres(steered.angles, steered.table, self.runtime.params)[-1].tolist(),
+                **self._live_view(path), "last_end": self.last_end}
 
     def _live_view(self, path) -> dict:
         """The body against its path and the obstacles now: the measured joint centres' (and, on

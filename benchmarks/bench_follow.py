@@ -28,6 +28,7 @@ import numpy as np
 from backend.config import Settings
 from backend.runtime import Runtime
 from model.kinematics import world_joint_centres
+from model.planning import pursuit_rates
 
 PHASES = [  # (fraction of the feed time, yaw rate, pitch rate) rad/s
     (0.15, 0.0, 0.0), (0.3, 0.08, 0.04), (0.3, -0.08, 0.0), (0.25, 0.0, -0.06)]
@@ -62,20 +63,11 @@ def _wait_running(rt, timeout: float = 60.0) -> None:
 
 
 def _pursuit(rt, targets: list, feed: float) -> tuple[float, float]:
-    """Heading rates (yaw, pitch) rad/s that steer the tip towards the next ring centre ahead of
-    it (pure pursuit: the arc through the target tangent to the heading), as an operator would."""
+    """Heading rates (yaw, pitch) rad/s towards the next ring centre ahead, as an operator steers."""
     path = rt.follow_teleop.current_path
     snap = rt.loop.snapshot
     tip = world_joint_centres(snap.desired_angles, snap.table_desired, rt.params)[-1]
-    frame = path.tip_frame if path is not None else np.eye(3)
-    ahead = [t for t in targets if (t - tip) @ frame[:, 0] > 0.01]
-    if not ahead:                                       # past the last ring: straighten
-        return 0.0, 0.0
-    d = ahead[0] - tip
-    dist2 = float(d @ d)
-    kappa = 2.0 * np.array([d @ frame[:, 1], d @ frame[:, 2]]) / dist2      # 1/m, tip frame (y, z)
-    rates = np.clip(kappa * feed, -1.0, 1.0)
-    return float(rates[0]), float(rates[1])
+    return pursuit_rates(tip, path.tip_frame if path is not None else np.eye(3), targets, feed)
 
 
 def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
@@ -86,13 +78,10 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
         from backend.courses import load_course
         from model.obstacles import Sphere
 
-        _, spheres = load_course(course)
-        rt.console.set_obstacles(spheres)
-        obstacles = [Sphere(o["center"], o["radius"], o["name"]) for o in spheres]
-        rings: dict[str, list] = {}
-        for o in spheres:                               # "ring k.j": the ring's centre is their mean
-            rings.setdefault(o["name"].rsplit(".", 1)[0], []).append(o["center"])
-        targets = [np.mean(c, axis=0) for c in rings.values()]
+        loaded = load_course(course)
+        rt.console.set_obstacles(loaded.obstacles)
+        obstacles = [Sphere(o["center"], o["radius"], o["name"]) for o in loaded.obstacles]
+        targets = loaded.gates
         phases = [(1.0, None, None)]                    # steered by pursuit of the ring centres
     _wait_running(rt)
     rt.loop.set_joint_target(np.zeros((6, 2)), 0.05)

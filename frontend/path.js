@@ -47,6 +47,8 @@ export class PathPanel {
     }
     if (await this.send("PUT", "/api/console/course", { name }, "load the course")) {
       this.app.log("info", `course ${name} loaded as the obstacles`);
+      // frame the arm and the course (the scene's "All" view)
+      await this.send("POST", "/api/console/camera", { view: "scene" }, "3D view");
     }
   }
 

@@ -5,7 +5,9 @@ A course is a TOML file in this folder (or anywhere, by path): a ``description``
 lie ``radius`` (m) from the ring's ``center`` (world frame, m), in the plane normal to its
 ``axis`` (by default the direction from the ring before to the ring after it; +X for the first
 of a lone ring), and ``[[sphere]]`` entries (``center``, ``radius``, ``name``). Loading one
-gives the console's obstacles (spheres): ``PUT /api/console/course``.
+gives the console's obstacles (spheres): ``PUT /api/console/course``; its rings' centres, in
+order, are the course's *gates*, the points to steer through (``GET /api/console/courses``,
+:func:`model.planning.pursuit_rates`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +24,15 @@ COURSES_DIR = Path(__file__).resolve().parent
 
 class CourseError(ValueError):
     """A course file that cannot be loaded; the message names the file and the entry."""
+
+
+class Course(NamedTuple):
+    """A loaded course: its description, its obstacles (spheres: ``{"center": [x, y, z],
+    "radius": r, "name": ...}``, m) and its gates (the rings' centres in order, (3,) m each)."""
+
+    description: str
+    obstacles: list[dict]
+    gates: list[list[float]]
 
 
 def course_names() -> list[str]:
@@ -41,9 +53,8 @@ def _positive(value, what: str) -> float:
     return float(value)
 
 
-def load_course(name: str | Path) -> tuple[str, list[dict]]:
-    """(description, obstacles) of the course ``name`` (one of :func:`course_names`, or a path to
-    a TOML file); each obstacle ``{"center": [x, y, z], "radius": r, "name": ...}`` in m."""
+def load_course(name: str | Path) -> Course:
+    """The course ``name`` (one of :func:`course_names`, or a path to a TOML file)."""
     path = Path(name)
     if path.suffix != ".toml":
         if str(name) not in course_names():
@@ -88,4 +99,4 @@ def load_course(name: str | Path) -> tuple[str, list[dict]]:
                     "name": str(sphere.get("name") or f"sphere {k + 1}")})
     if not out:
         raise CourseError(f"{path.name}: no [[ring]] or [[sphere]] entries")
-    return str(data.get("description", "")), out
+    return Course(str(data.get("description", "")), out, [c.tolist() for c in centres])

@@ -75,6 +75,8 @@ class SceneBuild:
                                               **line)
         self._follow_path = scene.add_line_segments("/follow/path", np.zeros((1, 2, 3)), FOLLOW_COLOUR,
                                                     thickness=4.0, **line)
+        self._follow_swept = scene.add_line_segments("/follow/swept", np.zeros((1, 2, 3)), SWEPT_COLOUR,
+                                                     thickness=1.2, **line)
         self._follow_drawn = None             # (path object, its furthest table) last drawn
         self._waypoints: list[dict] = []
         self._obstacles: list = []

@@ -1,7 +1,7 @@
 """The 3D scene's camera presets (a part of :class:`ConsoleScene`).
 
 A preset is a camera position and look-at point computed from the commanded pose (``arm``,
-``tip``, ``top``, ``side``, ``travel``); ``POST /api/console/camera`` moves every connected
+``tip``, ``top``, ``side``, ``travel``) and, for ``scene``, the obstacles (a loaded course); ``POST /api/console/camera`` moves every connected
 client's camera to one, and the scene's initial camera is the ``arm`` preset.
 :class:`SceneCameras` is a mixin of :class:`backend.scene.server.ConsoleScene` (it reads
 ``runtime``, ``params`` and ``server`` from it).
@@ -18,12 +18,13 @@ from model.kinematics import pose_from_angles
 class SceneCameras:
     """The camera presets; see the module docstring."""
 
-    CAMERA_PRESETS = ("arm", "tip", "top", "side", "travel")
+    CAMERA_PRESETS = ("arm", "tip", "top", "side", "travel", "scene")
 
     def camera_preset(self, name: str) -> tuple[tuple, tuple]:
         """Camera position and look-at point (world, m) of a preset, from the commanded pose:
         ``arm`` three-quarter view of the arm, ``tip`` close to the tip, ``top`` from above,
-        ``side`` from -Y, ``travel`` the whole table travel."""
+        ``side`` from -Y, ``travel`` the whole table travel, ``scene`` the arm and every obstacle
+        (the ``arm`` view's direction, far enough back for all of them)."""
         loop = self.runtime.loop
         snap = None if loop is None else loop.snapshot
         p = self.params
@@ -42,6 +43,17 @@ class SceneCameras:
             lo, hi = p.table_travel
             centre = np.array([0.5 * (lo - 0.2 + hi + float(p.link_length_array().sum())), 0.0, 0.0])
             position, look_at = centre + (0.25, -0.95, 0.45), centre + (-0.05, 0.0, -0.04)
+        elif name == "scene":
+            points = [np.vstack([[table, 0.0, 0.0], centres])]
+            points += [np.asarray(o.center) + o.radius * np.vstack([np.eye(3), -np.eye(3)]) for o in self.state.obstacles]
+            points = np.vstack(points)
+            lo, hi = points.min(axis=0), points.max(axis=0)
+            look_at = 0.5 * (lo + hi)
+            direction = np.array([0.3, -0.62, 0.32]) / np.linalg.norm([0.3, -0.62, 0.32])
+            # far enough back that the sphere around the box fits the view with a margin (viser's
+            # default field of view is 50 degrees vertical: the sphere is seen within 22 degrees)
+            radius = 0.5 * float(np.linalg.norm(hi - lo))
+            position = look_at + direction * max(0.35, radius / np.sin(np.radians(22)))
         elif name == "arm":
             position, look_at = mid + (0.3, -0.62, 0.32), mid + (0.0, 0.0, -0.04)
         else:

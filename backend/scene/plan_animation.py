@@ -3,9 +3,10 @@
 The newest ``tip_path`` preview job is drawn as the tip's path (green, red when infeasible) and
 the swept backbone; ``POST /api/console/preview/play`` animates it once (the backbone along
 the plan's times); while a path job executes, the measured tip leaves a trace, kept on screen
-after the job until it is cleared. :class:`PlanAnimation` is a mixin of
+after the job until it is cleared. A follow-the-leader session's path is drawn the same way, with
+the swept backbone of the body fed along it. :class:`PlanAnimation` is a mixin of
 :class:`backend.scene.server.ConsoleScene`: it draws on the line handles the scene's build
-made (``_path``, ``_swept``, ``_preview``, ``_trace``) and keeps its state on the scene.
+made (``_path``, ``_swept``, ``_preview``, ``_trace``, ``_follow_path``, ``_follow_swept``) and keeps its state on the scene.
 """
 
 from __future__ import annotations
@@ -15,6 +16,11 @@ import time
 import numpy as np
 
 from backend.scene.geometry import PATH_BAD_COLOUR, PATH_COLOUR, polyline_segments
+from model.kinematics import world_joint_centres
+from model.planning import follow_the_leader
+
+#: m of feed between two backbones of a follow-the-leader session's swept backbone
+FOLLOW_SWEPT_STEP = 0.01
 
 
 class PlanAnimation:
@@ -115,21 +121,36 @@ class PlanAnimation:
                     self._trace.points = polyline_segments(np.array(self._trace_points)).astype(np.float32)
         self._trace.visible = show and len(self._trace_points) > 1
 
-    def _draw_follow(self, show: bool) -> None:
+    def _draw_follow(self, view: dict) -> None:
         """The path of the current (or last) follow-the-leader session (from Link_0's proximal end
-        at its start to where it has been extended), redrawn when it grows or changes."""
+        at its start to where it has been extended) and its swept backbone (the chain on the path
+        every FOLLOW_SWEPT_STEP m of feed, as the body went in), redrawn when the path grows or
+        changes."""
         follow = getattr(self.runtime, "follow_teleop", None)
         steered = None if follow is None else (follow.current_path or follow.last_path)
         if steered is None:
-            self._follow_path.visible = False
+            self._follow_path.visible = self._follow_swept.visible = False
             return
         key = (id(steered), round(steered.fed_to, 4), steered.start_table)
         if key != self._follow_drawn:
             self._follow_drawn = key
-            path = steered.path
+            start, fed_to = steered.start_table, steered.fed_to
+            path = steered.path                          # (a copy: the session goes on extending it)
             s = np.linspace(0.0, path.length, max(2, int(path.length / 0.003)))
             self._follow_path.points = polyline_segments(path.point(s)).astype(np.float32)
-        self._follow_path.visible = show
+            self._follow_swept.points = self._swept_backbones(path, start, fed_to)
+        self._follow_path.visible = view["path"]
+        self._follow_swept.visible = view["swept"] and steered.fed_to > steered.start_table
+
+    def _swept_backbones(self, path, start: float, fed_to: float) -> np.ndarray:
+        """(M, 2, 3) float32 segments: the backbone (Link_0's proximal end, then the joint centres)
+        of the chain placed on ``path`` at table positions from ``start`` to ``fed_to`` m."""
+        params = self.runtime.params
+        tables = np.linspace(start, fed_to, max(2, min(40, int((fed_to - start) / FOLLOW_SWEPT_STEP) + 1)))
+        res = follow_the_leader(path, tables, params)
+        segs = [polyline_segments(np.vstack([[table, 0.0, 0.0], world_joint_centres(angles, table, params)]))
+                for table, angles, bad in zip(tables, res.angles, res.status) if not bad]
+        return (np.concatenate(segs) if segs else np.zeros((1, 2, 3))).astype(np.float32)
 
     def _sync_plan(self, view: dict) -> None:
         """The console's view flags and requests (clear the trace, play the plan) since the last frame."""

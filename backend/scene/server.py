@@ -163,7 +163,7 @@ class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras):
             self._frames.batched_wxyzs = wxyz_from_matrices(frames).astype(np.float32)
         self._draw_truth(view["truth"])
         self._draw_trace(tip, view["trace"])
-        self._draw_follow(view["path"])
+        self._draw_follow(view)
         # the teleoperation gizmo rests on the commanded tip unless it is being dragged
         teleop_on = self._mode == "teleop"
         self._gizmo.visible = teleop_on

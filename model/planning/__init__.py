@@ -18,7 +18,7 @@ The package, in dependency order (each module imports only those before it):
 - :mod:`~model.planning.continuous`: :func:`paper_continuous_path`, the paper's test path;
 - :mod:`~model.planning.steering`: :class:`SteeredPath`, the path that grows where the tip is
   steered (follow-the-leader teleoperation), :func:`min_bend_radius`,
-  :func:`curvature_from_steering`.
+  :func:`curvature_from_steering`, :func:`pursuit_rates`.
 
 The public names are all importable from ``model.planning``.
 """
@@ -31,7 +31,7 @@ from model.planning.follow_the_leader import FollowTheLeader, follow_the_leader,
 from model.planning.joint_moves import JointTrajectory, plan_joint_move
 from model.planning.path import TipPath, tip_path
 from model.planning.report import FeasibilityReport, Problem
-from model.planning.steering import SteeredPath, curvature_from_steering, min_bend_radius
+from model.planning.steering import SteeredPath, curvature_from_steering, min_bend_radius, pursuit_rates
 from model.planning.tip_plan import Plan, plan_tip_path
 
 __all__ = [
@@ -51,5 +51,6 @@ __all__ = [
     "paper_continuous_path",
     "plan_joint_move",
     "plan_tip_path",
+    "pursuit_rates",
     "tip_path",
 ]

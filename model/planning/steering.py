@@ -20,7 +20,8 @@ The tip frame: its x axis is the path's tangent at the tip; its y and z axes sta
 link's (``Link_6``: on the straight arm, world y and z) and are carried along the path without
 twist (parallel transport). ``kappa = (k_y, k_z)`` turns the heading towards the tip frame's +y
 (yaw, left on the straight arm) and +z (pitch, up): :func:`curvature_from_steering` makes it
-from heading rates (rad/s) and the feed speed (m/s).
+from heading rates (rad/s) and the feed speed (m/s); :func:`pursuit_rates` gives the rates that
+steer towards a point ahead (as an operator steers through a ring, or a script does).
 
 A step that would put a joint outside its limits or the table outside its travel is refused
 (:class:`~model.planning.PlanningError` naming it) and changes nothing. SI units throughout.
@@ -155,6 +156,23 @@ def curvature_from_steering(yaw_rate: float, pitch_rate: float, feed_speed: floa
     if not feed_speed > 0.0:
         raise ValueError(f"feed_speed must be positive to steer by (m/s); got {feed_speed!r}")
     return np.array([yaw_rate, pitch_rate], dtype=float) / feed_speed
+
+
+def pursuit_rates(tip, frame, targets, feed_speed: float, *, max_rate: float = 1.0) -> tuple[float, float]:
+    """Heading rates (yaw, pitch) rad/s that steer the tip at ``tip`` (3,) m with tip frame
+    ``frame`` (3, 3: tangent, y, z as columns) towards the first of ``targets`` (K, 3) m at
+    least 10 mm ahead of it, feeding at ``feed_speed`` m/s: pure pursuit, the arc through the
+    target tangent to the heading (curvature ``2 d_perp / |d|^2``), each rate clipped to
+    ``max_rate``. (0, 0) once no target is ahead: straight on. World frame, SI units."""
+    tip = np.asarray(tip, dtype=float)
+    frame = np.asarray(frame, dtype=float)
+    for target in np.atleast_2d(np.asarray(targets, dtype=float)):
+        d = target - tip
+        if d @ frame[:, 0] > 0.01:
+            kappa = 2.0 * np.array([d @ frame[:, 1], d @ frame[:, 2]]) / float(d @ d)
+            rates = np.clip(kappa * feed_speed, -max_rate, max_rate)
+            return float(rates[0]), float(rates[1])
+    return 0.0, 0.0
 
 
 class SteeredPath:

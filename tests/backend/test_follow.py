@@ -10,6 +10,7 @@ import pytest
 
 from model.kinematics import world_joint_centres
 from model.params import RobotParams
+from model.planning import pursuit_rates
 from serverproc import wait_job, wait_running
 
 P = RobotParams()
@@ -196,6 +197,59 @@ def test_the_straight_course_is_entered_without_touching_and_an_obstacle_stops_t
         assert c.put("/api/console/obstacles", headers=op, json={"obstacles": []}).status_code == 200
         bad = c.put("/api/console/course", headers=op, json={"name": "nope"})
         assert bad.status_code == 422 and "no course" in bad.text
+
+
+def test_the_bent_course_is_steered_through_and_left_by_retracting(server, op):
+    """Steered by pursuit of the gates from the status alone (as a script would), the tip goes
+    through the four rings of a left-hand arc, the body following; retracting brings the arm back
+    out along the same path to its start. No contact, no slack trip, the true body on the path."""
+    with server.client() as c:
+        wait_running(c, op)
+        start = _move(c, op, 0.05)
+        course = {k["name"]: k for k in c.get("/api/console/courses").json()}["rings-bent"]
+        gates = np.array(course["gates"])
+        assert gates.shape == (4, 3)
+        obstacles = c.put("/api/console/course", headers=op, json={"name": "rings-bent"}).json()["obstacles"]
+        assert len(obstacles) == course["obstacles"] == 48
+        yaw = pitch = 0.0
+        least, worst_true, fed_through = np.inf, 0.0, False
+        end = time.monotonic() + 20.0
+        while time.monotonic() < end and not fed_through:
+            r = c.post("/api/console/follow", headers=op, json={"feed": 0.02, "yaw_rate": yaw, "pitch_rate": pitch})
+            assert r.status_code == 200, r.text
+            st = r.json()
+            assert st["stopped_by"] is None, st
+            tip, frame = np.array(st["tip"]), np.array(st["heading"]).T
+            yaw, pitch = pursuit_rates(tip, frame, gates, 0.02)
+            least = min(least, _clearance(_snap(c), obstacles))
+            worst_true = max(worst_true, st["deviation_true"])
+            fed_through = (tip - gates[-1]) @ frame[:, 0] > 0.03
+            time.sleep(SEND)
+        assert fed_through, f"the tip did not get past the last ring in 20 s: {st}"
+        assert abs(np.array(st["curvature"])).max() < 1.0 / st["min_bend_radius"] + 1e-9
+        c.delete("/api/console/follow", headers=op)
+        through = _at_rest(c)
+        assert through["state"] == "running" and not through["trips"]
+        bent = np.abs(np.array(through["desired_angles"]))
+        assert bent[:, 0].max() > 0.05 and bent[:, 1].max() > 0.01          # turned left and up, radians
+        assert least > 0.005, least
+        assert worst_true < 1e-3, worst_true
+        # out again along the same path, down to the start
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:
+            st = c.post("/api/console/follow", headers=op, json={"feed": -0.02}).json()
+            least = min(least, _clearance(_snap(c), obstacles))
+            if st["stopped_by"] and "start" in st["stopped_by"] and _snap(c)["reference_done"]:
+                break
+            time.sleep(SEND)
+        assert st["stopped_by"] and "start" in st["stopped_by"], st
+        c.delete("/api/console/follow", headers=op)
+        back = _at_rest(c)
+        assert back["state"] == "running" and not back["trips"] and least > 0.005
+        assert abs(back["table_desired"] - start["table_desired"]) < 1e-6
+        assert np.linalg.norm(_tip(back) - _tip(start)) < 1e-6
+        assert np.linalg.norm(_tip(back, "measured") - _tip(start, "measured")) < 5e-4
+        assert c.put("/api/console/obstacles", headers=op, json={"obstacles": []}).status_code == 200
 
 
 def test_the_feed_stops_at_the_end_of_the_table_s_travel(server, op):

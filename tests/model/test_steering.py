@@ -11,7 +11,7 @@ import pytest
 from model.kinematics import pose_from_angles, world_joint_centres
 from model.params import RobotParams
 from model.planning import PlanningError, follow_the_leader
-from model.planning.steering import SteeredPath, curvature_from_steering, min_bend_radius
+from model.planning.steering import SteeredPath, curvature_from_steering, min_bend_radius, pursuit_rates
 
 P = RobotParams()
 STEP = 0.0005                     # m per update: 20 mm/s at 40 updates a second
@@ -172,3 +172,19 @@ def test_move_to_and_pose_at_stay_on_the_recorded_path():
     with pytest.raises(ValueError, match="recorded path"):
         sp.pose_at([0.0])
     assert np.array_equal(sp.pose_at([0.02])[0], np.zeros((6, 2)))
+
+
+def test_pursuit_steers_on_the_arc_through_the_next_target_ahead():
+    frame = np.eye(3)                                   # heading +x, y left, z up
+    tip = np.zeros(3)
+    behind, left_up = [-0.05, 0.0, 0.0], [0.1, 0.02, -0.01]
+    yaw, pitch = pursuit_rates(tip, frame, [behind, left_up], 0.02)
+    d2 = 0.1 ** 2 + 0.02 ** 2 + 0.01 ** 2
+    assert yaw == pytest.approx(2 * 0.02 / d2 * 0.02) and pitch == pytest.approx(-2 * 0.01 / d2 * 0.02)
+    # the circle of that curvature tangent to the heading at the tip passes through the target
+    k = np.array([0.0, yaw, pitch]) / 0.02
+    centre = k / (k @ k)                                # 1/kappa along the normal it turns towards
+    assert np.linalg.norm(np.array(left_up) - centre) == pytest.approx(1 / np.linalg.norm(k), rel=1e-9)
+    assert pursuit_rates(tip, frame, [[0.2, 0.0, 0.0]], 0.02) == (0.0, 0.0)        # dead ahead: straight on
+    assert pursuit_rates(tip, frame, [behind, [0.005, 0.01, 0.0]], 0.02) == (0.0, 0.0)   # none 10 mm ahead
+    assert pursuit_rates(tip, frame, [[0.01001, 0.05, 0.0]], 0.02, max_rate=0.3) == (0.3, 0.0)   # clipped

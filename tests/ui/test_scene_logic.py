@@ -322,6 +322,70 @@ def test_a_preview_job_is_drawn_and_an_execution_traced(runtime):
     assert trace[-1][0] - trace[0][0] > 0.02, "the trace does not follow the tip"
 
 
+def test_a_follow_session_draws_its_path_and_swept_backbone(runtime):
+    """Fed in while steering left, the scene draws the traced path and the backbone of the chain
+    every centimetre of feed: every drawn joint centre lies on the path, the first backbone is the
+    start pose and the last one the pose at the furthest point fed."""
+    from model.kinematics import world_joint_centres
+
+    rt = runtime
+    settle(rt)
+    follow = rt.follow_teleop
+    start = rt.loop.snapshot.table_desired
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        follow.steer(feed=0.02, yaw_rate=0.15, pitch_rate=0.0, owner="tester")
+        time.sleep(0.1)
+    follow.end("test: fed in")
+    steered = follow.last_path
+    assert steered.fed_to - start > 0.03
+    wait_for(lambda: rt.scene._follow_drawn == (id(steered), round(steered.fed_to, 4), steered.start_table),
+             3, "the scene to draw the session's path")
+    assert rt.scene._follow_path.visible and rt.scene._follow_swept.visible
+    segments = np.asarray(rt.scene._follow_swept.points, dtype=float)        # (M, 2, 3): 7 a backbone
+    backbones = segments.reshape(-1, 7, 2, 3)
+    assert len(backbones) >= 4                                   # one a centimetre of the feed
+    centres = backbones[:, :, 1].reshape(-1, 3)                  # each segment's distal end: a joint centre
+    assert steered.path.closest(centres)[1].max() < 1e-4         # float32 in the scene
+    p = rt.params
+    first = world_joint_centres(steered.start_angles, steered.start_table, p)
+    assert np.abs(backbones[0, :, 1] - first).max() < 1e-5
+    assert backbones[-1, 0, 0, 0] == pytest.approx(steered.fed_to, abs=1e-6)     # the furthest fed
+    wait_for(lambda: rt.loop.snapshot.reference_done, 3, "the hold to come to rest")
+    last = world_joint_centres(rt.loop.snapshot.desired_angles, rt.loop.snapshot.table_desired, p)
+    assert steered.path.closest(last)[1].max() < 1e-6 and last[0, 0] <= backbones[-1, 0, 1, 0] + 1e-6
+    assert backbones[-1, -1, 1, 1] > 0.001                       # the tip went left
+    rt.console.set_view(swept=False)
+    wait_for(lambda: not rt.scene._follow_swept.visible, 2, "the swept backbone to hide")
+    rt.console.set_view(swept=True)
+    settle(rt)
+
+
+def test_the_scene_camera_frames_the_arm_and_a_loaded_course(runtime):
+    """The ``scene`` preset (the console's "All" view, taken when a course is loaded) has the
+    arm's base, its tip and every sphere of the course inside a 44 degree cone of view."""
+    from backend.courses import load_course
+    from model.kinematics import world_joint_centres
+
+    rt = runtime
+    settle(rt)
+    rt.console.set_obstacles(load_course("rings-bent").obstacles)
+    try:
+        position, look_at = map(np.array, rt.scene.camera_preset("scene"))
+        axis = (look_at - position) / np.linalg.norm(look_at - position)
+        snap = rt.loop.snapshot
+        points = np.vstack([[[snap.table_desired, 0, 0]], world_joint_centres(snap.desired_angles, snap.table_desired,
+                                                                               rt.params),
+                            [o.center for o in rt.console.obstacles]])
+        rays = (points - position) / np.linalg.norm(points - position, axis=1)[:, None]
+        assert np.degrees(np.arccos(rays @ axis)).max() < 22.0
+        far = max(np.linalg.norm(np.array(o.center) - look_at) for o in rt.console.obstacles)
+        assert far > 0.2                                          # (the course is not where the arm is)
+        assert rt.scene.set_camera("scene") == 0                  # (no browser connected here)
+    finally:
+        rt.console.set_obstacles([])
+
+
 def test_drawing_helpers():
     """Quaternions against SciPy, the cable segments hole to hole, the tension colour classes."""
     from scipy.spatial.transform import Rotation

@@ -93,9 +93,9 @@ class ObstaclesBody(Request):
 
 
 class CameraBody(Request):
-    view: Literal["arm", "tip", "top", "side", "travel"] = Field(
+    view: Literal["arm", "tip", "top", "side", "travel", "scene"] = Field(
         description="arm: three-quarter view of the arm; tip: close to the tip; top; side; travel: the whole "
-                    "table travel")
+                    "table travel; scene: the arm and every obstacle (a loaded course)")
 
 
 class CameraResult(BaseModel):
@@ -159,6 +159,11 @@ class FollowStatus(BaseModel):
     min_bend_radius: float | None = Field(None, description="the sharpest curve the chain can follow, m")
     curvature: list[float] | None = Field(None, description="the path's curvature where it ends (ahead of the "
                                           "tip), tip frame [y, z], 1/m: positive y turns left, positive z up")
+    heading: list[list[float]] | None = Field(None, description="the tip frame where the path ends (at the tip "
+                                              "while feeding in): its tangent, y and z axes, unit vectors in "
+                                              "the world frame; steering turns the tangent towards y (yaw) and "
+                                              "z (pitch)")
+    tip: list[float] | None = Field(None, description="the commanded tip (Link_6's distal end), world frame, m")
     deviation_measured: float | None = Field(None, description="largest distance of the measured joint centres "
                                              "from the path, m")
     deviation_true: float | None = Field(None, description="the same of the true ones (the simulator's ground "
@@ -278,6 +283,8 @@ class CourseOut(BaseModel):
     name: str
     description: str
     obstacles: int = Field(description="spheres in it")
+    gates: list[list[float]] = Field(description="the centres of its rings in order, world frame, m: the points "
+                                     "to steer the tip through")
 
 
 class CourseBody(Request):
@@ -289,8 +296,9 @@ class CourseBody(Request):
 def list_courses() -> list[CourseOut]:
     out = []
     for name in course_names():
-        description, obstacles = load_course(name)
-        out.append(CourseOut(name=name, description=description, obstacles=len(obstacles)))
+        course = load_course(name)
+        out.append(CourseOut(name=name, description=course.description, obstacles=len(course.obstacles),
+                             gates=course.gates))
     return out
 
 
@@ -299,8 +307,7 @@ def list_courses() -> list[CourseOut]:
 def put_course(body: CourseBody, runtime: RuntimeDep, lease: Operator) -> SceneState:
     """Replaces the obstacles by the course's spheres (``backend/courses/<name>.toml``)."""
     try:
-        _, obstacles = load_course(body.name)
-        console_of(runtime).set_obstacles(obstacles)
+        console_of(runtime).set_obstacles(load_course(body.name).obstacles)
     except (CourseError, ConsoleStateError) as exc:
         raise _unprocessable(exc, "name") from None
     return _scene(runtime)
