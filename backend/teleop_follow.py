@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from backend.control.loop import ReferenceSuperseded
 from backend.deadman import DEADMAN_TIMEOUT, DeadmanStream, TeleopRefused, check_can_teleoperate, created_once
 from model.dynamics import inverse_dynamics
 from model.kinematics import cable_lengths, world_joint_centres
-from model.obstacles import Sphere, backbone_clearance
+from model.obstacles import sphere_clearances
 from model.planning import PlanningError
 from model.planning.steering import SteeredPath, curvature_from_steering
 
@@ -107,6 +108,20 @@ class _Session:
     stopped_by: str | None = None
     dirty: bool = True
     last_post: float = 0.0
+    plan_times: deque = field(default_factory=lambda: deque(maxlen=100))   # s each post took to plan
+
+
+@dataclass(frozen=True)
+class _Spheres:
+    """The console's obstacles as arrays: ``centres`` (K, 3) m, ``radii`` (K,) m, their names."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    names: list[str]
+
+    def clearances(self, joint_centres: np.ndarray, base: np.ndarray, link_radius: float) -> np.ndarray:
+        """(K, 7) m: each link tube's exact clearance from each sphere (:func:`sphere_clearances`)."""
+        return sphere_clearances(self.centres, self.radii, joint_centres, base, link_radius)
 
 
 class FollowTeleop(DeadmanStream):
@@ -119,7 +134,7 @@ class FollowTeleop(DeadmanStream):
         super().__init__(runtime, timeout, rate_hz)
         self.last_path: SteeredPath | None = None       # the last session's path (for a retract job)
         self._ended: tuple | None = None                # (reference id, FeedProfile) of the last stop posted
-        self._obstacle_cache: tuple = (None, [])
+        self._obstacle_cache: tuple = (None, None)
 
     # ------------------------------------------------------------------ input (any thread)
     def steer(self, *, feed: float, yaw_rate: float = 0.0, pitch_rate: float = 0.0, owner: str) -> dict:
@@ -214,6 +229,7 @@ class FollowTeleop(DeadmanStream):
             return {"active": False, "timeout_s": self.timeout, "last_end": self.last_end}
         steered = session.path
         path = steered.path                                 # (a copy: read once)
+        plans = list(session.plan_times)                    # (a copy: the worker appends)
         hi = self.runtime.params.table_travel[1]
         return {"active": True, "owner": session.owner, "feed": session.feed, "yaw_rate": session.yaw_rate,
                 "pitch_rate": session.pitch_rate, "age_s": time.monotonic() - session.last_update,
@@ -221,6 +237,8 @@ class FollowTeleop(DeadmanStream):
                 "start_table": steered.start_table, "fed": steered.fed, "path_length": path.length,
                 "table_travel_left": hi - steered.table, "min_bend_radius": steered.min_radius,
                 "curvature": steered.curvature.tolist(), "heading": steered.tip_frame.T.tolist(),
+                "plan_time": ({"median": float(np.median(plans)), "max": max(plans), "period": self.period}
+                              if plans else None),
                 "tip": world_joint_centres(steered.angles, steered.table, self.runtime.params)[-1].tolist(),
                 **self._live_view(path), "last_end": self.last_end}
 
@@ -240,10 +258,9 @@ class FollowTeleop(DeadmanStream):
             true = world_joint_centres(np.asarray(truth.angles), float(truth.table_position), params)
             out["deviation_true"] = float(path.closest(true[1:])[1].max())
         obstacles = self._obstacles()
-        if obstacles:
+        if obstacles is not None:
             base = np.array([float(snap.table_measured), 0.0, 0.0])
-            out["clearance"] = min(float(backbone_clearance(ob, measured, base, params.disc_radius).min())
-                                   for ob in obstacles)
+            out["clearance"] = float(obstacles.clearances(measured, base, params.disc_radius).min())
         return out
 
     def status(self) -> dict:
@@ -262,7 +279,9 @@ class FollowTeleop(DeadmanStream):
                 and time.monotonic() - session.last_post >= self.period)
 
     def _post(self, session: _Session) -> None:
+        started = time.perf_counter()
         self._post_motion(session, session.feed)
+        session.plan_times.append(time.perf_counter() - started)
 
     # ------------------------------------------------------------------ planning one trajectory
     def _post_motion(self, session: _Session, feed: float) -> None:
@@ -330,15 +349,16 @@ class FollowTeleop(DeadmanStream):
             if float(np.abs(lengths - last).max()) / ds * speed > cable_limit:
                 return path.table - ds, (f"the cable speed this bend needs at {speed * 1e3:.0f} mm/s "
                                          f"(feed slower)")
-            why = self._pose_problem(angles, path.table)
+            why = self._pose_problem(angles, path.table, path.centres)
             if why is not None:
                 return path.table - ds, why
             last = lengths
         return path.table, None
 
-    def _pose_problem(self, angles: np.ndarray, table: float) -> str | None:
-        """What forbids the chain at ``angles`` (6, 2) rad, table ``table`` m: a cable tension
-        outside [T_min, T_max] by the model (at rest), or a link touching an obstacle."""
+    def _pose_problem(self, angles: np.ndarray, table: float, centres: np.ndarray) -> str | None:
+        """What forbids the chain at ``angles`` (6, 2) rad, table ``table`` m, joint centres
+        ``centres`` (7, 3) m world: a cable tension outside [T_min, T_max] by the model (at rest),
+        or a link touching an obstacle."""
         params = self.runtime.params
         inv = inverse_dynamics(angles, np.zeros((6, 2)), np.zeros((6, 2)), params)
         t_min, t_max = self.runtime.tension_window()
@@ -350,22 +370,23 @@ class FollowTeleop(DeadmanStream):
         if inv.tensions[j] < t_min:
             return f"cable C{j + 1} would go slack there ({inv.tensions[j]:.1f} N, T_min {t_min:.1f} N)"
         obstacles = self._obstacles()
-        if obstacles:
-            centres = world_joint_centres(angles, table, params)
-            base = np.array([table, 0.0, 0.0])
-            for ob in obstacles:
-                clear = backbone_clearance(ob, centres, base, params.disc_radius)
-                k = int(np.argmin(clear))
-                if clear[k] < MIN_CLEARANCE:
-                    return (f"obstacle {ob.name}: link {k} would come within {max(clear[k], 0.0) * 1e3:.1f} mm "
-                            f"of it (the feed stops {MIN_CLEARANCE * 1e3:.0f} mm short)")
+        if obstacles is not None:
+            clear = obstacles.clearances(centres, np.array([table, 0.0, 0.0]), params.disc_radius)   # (K, 7)
+            k, link = np.unravel_index(int(np.argmin(clear)), clear.shape)
+            if clear[k, link] < MIN_CLEARANCE:
+                return (f"obstacle {obstacles.names[k]}: link {link} would come within "
+                        f"{max(clear[k, link], 0.0) * 1e3:.1f} mm of it (the feed stops {MIN_CLEARANCE * 1e3:.0f} mm short)")
         return None
 
-    def _obstacles(self) -> list[Sphere]:
-        """The console's obstacles (spheres, world frame) as the planner's, rebuilt when they change."""
+    def _obstacles(self) -> "_Spheres | None":
+        """The console's obstacles (spheres, world frame) as arrays, rebuilt when they change; None
+        without any."""
         console = self.runtime.console
         if self._obstacle_cache[0] != console.version:
-            self._obstacle_cache = (console.version, [Sphere(o.center, o.radius, o.name) for o in console.obstacles])
+            spheres = list(console.obstacles)
+            self._obstacle_cache = (console.version, _Spheres(
+                np.array([o.center for o in spheres], dtype=float).reshape(-1, 3),
+                np.array([o.radius for o in spheres], dtype=float), [o.name for o in spheres]) if spheres else None)
         return self._obstacle_cache[1]
 
     @staticmethod

@@ -114,6 +114,7 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
             if truth is not None:
                 samples.append((world_joint_centres(truth.angles, truth.table_position, params),
                                 world_joint_centres(snap.desired_angles, snap.table_desired, params)))
+    plan = in_status.get("plan_time") or {}
     follow.end("bench: fed in")
     time.sleep(1.0)
     path = follow.last_path.path
@@ -152,6 +153,9 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
     if obstacles:
         print(f"course {course}: least clearance of the true link tubes {least * 1e3:.1f} mm "
               f"(the feed stops 2 mm short of an obstacle); feed stopped by: {in_status.get('stopped_by')}")
+    if plan:
+        print(f"planning one trajectory (look-ahead with every limit check), the last 100: median "
+              f"{plan['median'] * 1e3:.1f} ms, max {plan['max'] * 1e3:.1f} ms, posted every {plan['period'] * 1e3:.0f} ms")
     print(f"protective stops: {stops}; state at the end: {back.state.value}")
 
 

@@ -11,7 +11,10 @@ Run: ``.venv/bin/python -m benchmarks.bench_planning``. Prints median and p99 of
   jump to a random reachable target; target <= 1000 us;
 - one steered follow-the-leader update (``SteeredPath.advance``: the path's C2 extension at the
   tip, the chain solved on it, the joint-limit and table checks), 0.5 mm a step with changing
-  steering, and one retract step; target <= 200 us.
+  steering, and one retract step; target <= 200 us; and the same update with every limit the
+  console's follow-the-leader checks at each look-ahead step (the cables' lengths for their
+  speed, the tensions by inverse dynamics within [T_min, T_max], the exact clearance of the link
+  tubes to the 48 spheres of the ``rings-bent`` course).
 """
 
 from __future__ import annotations
@@ -23,7 +26,9 @@ import numpy as np
 from benchmarks._timing import per_call, row
 from model import planning as pl
 from model._path_kernels import _follow_batch
-from model.kinematics import pose_from_angles
+from model.dynamics import inverse_dynamics
+from model.kinematics import cable_lengths, pose_from_angles
+from model.obstacles import sphere_clearances
 from model.params import RobotParams
 from model.planning import feasibility
 from model.planning.steering import SteeredPath
@@ -131,6 +136,26 @@ def main() -> None:
               target_us=200))
     print(row("steered follow-the-leader retract (0.5 mm)", per_call(lambda: steered.retract(0.0005), repeat=800),
               target_us=200))
+
+    # the same update with the console's look-ahead checks, among the rings-bent course's spheres
+    from backend.courses import load_course
+
+    spheres = load_course("rings-bent").obstacles
+    centres = np.array([o["center"] for o in spheres])
+    radii = np.array([o["radius"] for o in spheres])
+    checked = SteeredPath(straight, 0.02, params)
+    zero = np.zeros((6, 2))
+
+    def checked_update():
+        k = step[0]
+        step[0] += 1
+        angles = checked.advance(0.0005, [2.0 * np.sin(k / 80.0), 1.0 * np.cos(k / 50.0)])
+        cable_lengths(angles, params)
+        inverse_dynamics(angles, zero, zero, params)
+        sphere_clearances(centres, radii, checked.centres, np.array([checked.table, 0.0, 0.0]), params.disc_radius)
+
+    print(row(f"steered update with every look-ahead check ({len(spheres)} spheres)",
+              per_call(checked_update, repeat=600, warmup=20), target_us=200))
 
 
 if __name__ == "__main__":

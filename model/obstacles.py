@@ -17,6 +17,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from model._obstacle_kernels import _sphere_clearances
 from model.params import N_LINKS
 
 
@@ -153,3 +154,24 @@ def backbone_clearance(obstacle: Obstacle, joint_centers, base, link_radius: flo
         pts = starts[..., k, None, :] + f[:, None] * (ends[..., k, None, :] - starts[..., k, None, :])
         out[..., k] = obstacle.distance(pts).min(axis=-1)
     return out - link_radius - 0.5 * spacing
+
+
+def sphere_clearances(centres, radii, joint_centers, base, link_radius: float) -> np.ndarray:
+    """Exact clearance (K, 7) m of each link tube from each of K spheres at once.
+
+    ``centres`` (K, 3) m and ``radii`` (K,) m are the spheres; ``joint_centers`` (7, 3) are
+    O_m1..O_m7 and ``base`` (3,) the proximal end of Link_0, as for :func:`backbone_clearance`.
+    Entry (k, i) is the distance from sphere k's centre to link i's segment, less the sphere's
+    radius and ``link_radius``: the tube's true clearance (negative when they overlap). One
+    compiled pass (a few microseconds for a course's 48 spheres), as the feed checks it at every
+    look-ahead step.
+    """
+    c = np.ascontiguousarray(joint_centers, dtype=float)
+    centres = np.ascontiguousarray(centres, dtype=float).reshape(-1, 3)
+    radii = np.ascontiguousarray(radii, dtype=float).reshape(-1)
+    if c.shape != (N_LINKS, 3) or len(radii) != len(centres):
+        raise ValueError(f"joint_centers must be ({N_LINKS}, 3) and radii one per centre; got {c.shape}, "
+                         f"{len(radii)} radii for {len(centres)} centres")
+    out = np.empty((len(centres), N_LINKS))
+    _sphere_clearances(centres, radii, np.ascontiguousarray(base, dtype=float), c, float(link_radius), out)
+    return out

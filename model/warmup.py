@@ -19,6 +19,7 @@ from model.params import RobotParams
 def compile_kernels(params: RobotParams | None = None) -> float:
     """Run every kernel family once on a small problem; the seconds it took."""
     from model import dynamics, kinematics
+    from model.obstacles import sphere_clearances
     from model.planning import SteeredPath, plan_tip_path
     from model.tip_ik import solve_tip_ik
 
@@ -36,7 +37,9 @@ def compile_kernels(params: RobotParams | None = None) -> float:
         dynamics.inverse_dynamics(angles, angles, angles, p)
         solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), angles, p)
         plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], angles, table, p)
-    SteeredPath(straight, table, p).advance(0.001, [1.0, 0.0])          # follow-the-leader teleoperation
+    steered = SteeredPath(straight, table, p)                         # follow-the-leader teleoperation
+    steered.advance(0.001, [1.0, 0.0])
+    sphere_clearances(np.ones((1, 3)), np.ones(1), steered.centres, np.zeros(3), p.disc_radius)
     return time.perf_counter() - start
 
 

@@ -65,7 +65,14 @@ class SceneCameras:
         position, look_at = self.camera_preset(name)
         clients = list(self.server.get_clients().values())
         for client in clients:
-            with client.atomic():
-                client.camera.look_at = look_at
-                client.camera.position = position
+            point_camera(client, position, look_at)
         return len(clients)
+
+
+def point_camera(client, position, look_at) -> None:
+    """Put a viser client's camera at ``position`` looking at ``look_at`` (world, m). The order
+    matters: viser moves the look-at point with the position (to keep the orientation), so the
+    position goes first and the look-at point after it."""
+    with client.atomic():
+        client.camera.position = position
+        client.camera.look_at = look_at

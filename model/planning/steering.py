@@ -34,7 +34,8 @@ import math
 import numpy as np
 
 from model._path_kernels import _carry, _piece_arcs, _steer_piece
-from model.kinematics import KinematicsError, check_table_within_travel, check_within_limits, pose_from_angles
+from model.kinematics import (KinematicsError, check_table_within_travel, check_within_limits, pose_from_angles,
+                              world_joint_centres)
 from model.params import N_JOINTS, RobotParams
 from model.planning.errors import PlanningError
 from model.planning.follow_the_leader import follow_the_leader
@@ -196,6 +197,9 @@ class SteeredPath:
         self.table = table
         self._fed_to = table                 # the furthest table position fed to on this path
         self.angles = a.copy()
+        #: O_m1..O_m7 (7, 3) m, world frame: the joint centres and the tip where the chain is now
+        self.centres = world_joint_centres(a, table, params)
+        self._start_centres = self.centres.copy()
 
     # ------------------------------------------------------------------ the start
     def _build_start(self, angles: np.ndarray, table: float) -> None:
@@ -276,13 +280,13 @@ class SteeredPath:
         # further if the tip would still run past it
         self._extend(max(ds + LEAD - self._lead, 0.1 * ds), target)
         try:
-            angles, u_tip = self._solve(table)
+            angles, u_tip, centres = self._solve(table)
             for _ in range(3):
                 overrun = u_tip - float(self._pieces.breaks[self._pieces.n])
                 if overrun <= 0.0:
                     break
                 self._extend(overrun + LEAD, target)
-                angles, u_tip = self._solve(table)
+                angles, u_tip, centres = self._solve(table)
         except PlanningError:
             pieces, self._p, self._d, self._dd, self._normals = saved
             if isinstance(pieces, _Pieces):
@@ -290,7 +294,7 @@ class SteeredPath:
             else:
                 self._pieces.n = pieces
             raise
-        self.table, self.angles, self._retracted, self._fed_to = table, angles, False, table
+        self.table, self.angles, self.centres, self._retracted, self._fed_to = table, angles, centres, False, table
         self._lead = float(self._pieces.breaks[self._pieces.n]) - u_tip
         return angles
 
@@ -329,13 +333,15 @@ class SteeredPath:
             return self.angles
         if table == self.start_table:
             angles = self.start_angles.copy()       # exactly the start: no round-off left behind
+            centres = self._start_centres.copy()
         else:
-            angles, _ = self._solve(table)
-        self.table, self.angles, self._retracted = table, angles, True
+            angles, _, centres = self._solve(table)
+        self.table, self.angles, self.centres, self._retracted = table, angles, centres, True
         return angles
 
-    def _solve(self, table: float) -> tuple[np.ndarray, float]:
-        """The chain on the path at ``table`` m: joint angles (6, 2) rad and the tip's parameter."""
+    def _solve(self, table: float) -> tuple[np.ndarray, float, np.ndarray]:
+        """The chain on the path at ``table`` m: joint angles (6, 2) rad, the tip's parameter and
+        the joint centres (7, 3) m, world frame."""
         res = follow_the_leader(self._pieces.tip_path(self.line_start, self.straight, self._run, copy=False),
                                 [table], self.params)
         if res.status[0]:
@@ -345,7 +351,7 @@ class SteeredPath:
             angles = check_within_limits(res.angles[0], self.params, name="the chain on the path")
         except KinematicsError as exc:
             raise PlanningError(str(exc), reason="joint limit") from None
-        return angles, float(res.centre_params[0, -1])
+        return angles, float(res.centre_params[0, -1]), res.centres[0]
 
     def _cut_at_tip(self) -> None:
         """After a retract the path runs ahead of the tip: cut it at the tip's parameter."""

@@ -226,6 +226,7 @@ def test_the_bent_course_is_steered_through_and_left_by_retracting(server, op):
             fed_through = (tip - gates[-1]) @ frame[:, 0] > 0.03
             time.sleep(SEND)
         assert fed_through, f"the tip did not get past the last ring in 20 s: {st}"
+        assert 0 < st["plan_time"]["median"] <= st["plan_time"]["max"] and st["plan_time"]["period"] == 0.04
         assert abs(np.array(st["curvature"])).max() < 1.0 / st["min_bend_radius"] + 1e-9
         c.delete("/api/console/follow", headers=op)
         through = _at_rest(c)

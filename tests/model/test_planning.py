@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from model import kinematics as kin
 from model import planning as pl
-from model.obstacles import Box, Cylinder, Sphere, backbone_clearance
+from model.obstacles import Box, Cylinder, Sphere, backbone_clearance, sphere_clearances
 
 STRAIGHT = np.zeros((6, 2))
 
@@ -341,6 +341,28 @@ def test_backbone_clearance_is_conservative(params, rng):
     fast = backbone_clearance(ob, centres, base, params.disc_radius, spacing=0.004)
     fine = backbone_clearance(ob, centres, base, params.disc_radius, spacing=0.0001) + 0.00005
     assert np.all(fast <= fine + 1e-12) and np.all(fine - fast <= 0.004)
+
+
+def test_sphere_clearances_are_exact_and_agree_with_the_sampled_clearance(params, rng):
+    angles = rng.uniform(-0.5, 0.5, size=(6, 2))
+    centres = kin.pose_from_angles(angles, params).joint_centers
+    base = np.zeros(3)
+    spheres = [Sphere(tuple(rng.uniform([0.0, -0.2, -0.2], [0.8, 0.2, 0.2])), float(rng.uniform(0.005, 0.05)),
+                      f"s{k}") for k in range(12)]
+    exact = sphere_clearances([s.center for s in spheres], [s.radius for s in spheres], centres, base,
+                              params.disc_radius)
+    assert exact.shape == (12, 7)
+    for k, s in enumerate(spheres):
+        fine = backbone_clearance(s, centres, base, params.disc_radius, spacing=1e-5) + 0.5e-5
+        # the sampled clearance approaches the exact one from above within the sampling's reach
+        assert np.all(fine >= exact[k] - 1e-12) and np.all(fine - exact[k] <= 1e-6), (k, fine - exact[k])
+    # a sphere touching a link's middle: clearance zero there
+    mid, along = 0.5 * (centres[2] + centres[3]), centres[3] - centres[2]
+    normal = np.cross(along, [0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal)
+    touching = sphere_clearances([mid + (0.03 + params.disc_radius) * normal], [0.03], centres, base,
+                                 params.disc_radius)
+    assert abs(touching[0, 3]) < 1e-12 and touching.min() > -1e-12
 
 
 def test_the_deviation_oracle_sees_a_small_angle_error(params, fast_limits):

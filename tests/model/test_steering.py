@@ -188,3 +188,15 @@ def test_pursuit_steers_on_the_arc_through_the_next_target_ahead():
     assert pursuit_rates(tip, frame, [[0.2, 0.0, 0.0]], 0.02) == (0.0, 0.0)        # dead ahead: straight on
     assert pursuit_rates(tip, frame, [behind, [0.005, 0.01, 0.0]], 0.02) == (0.0, 0.0)   # none 10 mm ahead
     assert pursuit_rates(tip, frame, [[0.01001, 0.05, 0.0]], 0.02, max_rate=0.3) == (0.3, 0.0)   # clipped
+
+
+def test_the_path_keeps_the_chain_s_joint_centres_where_its_angles_put_them():
+    params = RobotParams()
+    path = SteeredPath(np.zeros((6, 2)), 0.05, params)
+    for k in range(40):
+        path.advance(0.002, [3.0 * math.sin(k / 7.0), 1.5])
+        assert np.abs(path.centres - world_joint_centres(path.angles, path.table, params)).max() < 1e-9
+    path.retract(0.03)
+    assert np.abs(path.centres - world_joint_centres(path.angles, path.table, params)).max() < 1e-9
+    path.move_to(path.start_table)
+    assert np.array_equal(path.centres, world_joint_centres(np.zeros((6, 2)), 0.05, params))

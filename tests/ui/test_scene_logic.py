@@ -386,6 +386,46 @@ def test_the_scene_camera_frames_the_arm_and_a_loaded_course(runtime):
         rt.console.set_obstacles([])
 
 
+def test_a_camera_preset_puts_a_connected_client_where_it_says():
+    """A real viser server and a client on its WebSocket (as a browser's viser client speaks):
+    pointing the client's camera from one preset to another leaves it at the preset's position
+    looking at the preset's point (viser shifts the look-at point with a new position)."""
+    import asyncio
+
+    import viser
+    import websockets
+
+    from backend.scene.cameras import point_camera
+    from viserwire import PROTOCOL, camera_message
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    done = threading.Event()
+
+    async def browser():
+        async with websockets.connect(f"ws://127.0.0.1:{server.get_port()}", subprotocols=[PROTOCOL],
+                                      max_size=None) as ws:
+            await ws.send(camera_message())                 # a browser reports its camera first
+            while not done.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.1)
+                except asyncio.TimeoutError:
+                    pass
+
+    thread = threading.Thread(target=asyncio.run, args=(browser(),), daemon=True)
+    thread.start()
+    try:
+        wait_for(lambda: any(c.camera._state.update_timestamp for c in server.get_clients().values()), 10,
+                 "the client to connect and report its camera")
+        client = next(iter(server.get_clients().values()))
+        for position, look_at in [((0.5, -0.9, 0.4), (0.3, 0.0, 0.0)), ((0.35, -0.06, 1.05), (0.35, 0.0, 0.0))]:
+            point_camera(client, position, look_at)
+            assert np.allclose(client.camera.position, position) and np.allclose(client.camera.look_at, look_at)
+    finally:
+        done.set()
+        thread.join(5)
+        server.stop()
+
+
 def test_drawing_helpers():
     """Quaternions against SciPy, the cable segments hole to hole, the tension colour classes."""
     from scipy.spatial.transform import Rotation

@@ -164,6 +164,9 @@ class FollowStatus(BaseModel):
                                               "the world frame; steering turns the tangent towards y (yaw) and "
                                               "z (pitch)")
     tip: list[float] | None = Field(None, description="the commanded tip (Link_6's distal end), world frame, m")
+    plan_time: dict[str, float] | None = Field(None, description="s the last 100 trajectories took to plan (look-"
+                                               "ahead with every limit check): median and max, against the "
+                                               "period they are posted at")
     deviation_measured: float | None = Field(None, description="largest distance of the measured joint centres "
                                              "from the path, m")
     deviation_true: float | None = Field(None, description="the same of the true ones (the simulator's ground "
