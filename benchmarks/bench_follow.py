@@ -90,6 +90,7 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
         time.sleep(0.1)
     time.sleep(0.5)
     start = rt.loop.snapshot
+    start_truth = rt.loop.truth()
     start_tip = world_joint_centres(start.desired_angles, start.table_desired, params)[-1]
     follow = rt.follow_teleop
     samples = []                                   # (true centres, commanded centres)
@@ -139,9 +140,9 @@ def run(rt, seconds: float, feed: float, course: str | None = None) -> None:
     back = rt.loop.snapshot
     truth = rt.loop.truth()
     cmd_err = np.linalg.norm(world_joint_centres(back.desired_angles, back.table_desired, params)[-1] - start_tip)
-    true_err = (np.nan if truth is None else
+    true_err = (np.nan if truth is None or start_truth is None else
                 np.linalg.norm(world_joint_centres(truth.angles, truth.table_position, params)[-1]
-                               - world_joint_centres(start.measured_angles, start.table_measured, params)[-1]))
+                               - world_joint_centres(start_truth.angles, start_truth.table_position, params)[-1]))
     print(f"follow-the-leader benchmark: prototype robot, dual loop, {feed * 1e3:.0f} mm/s, "
           f"{fed * 1e3:.0f} mm fed, largest joint angle {bent:.1f} deg, path {path.length * 1e3:.0f} mm")
     print(f"true joint centres off the traced path       median {np.median(true_dev) * 1e3:6.3f} mm   "

@@ -112,17 +112,20 @@ export class JobsPanel {
     return box;
   }
 
-  /** Per joint angle and mode: the largest steady |feedback - reference| (deg), or the ISE. */
+  /** Per joint angle and mode: the largest steady |reached - reference| (deg), or the ISE; of
+   * the plant's true angles when the run has them (the simulator), else of the sensed ones. */
   experimentPlot(protocol, data) {
     const series = {};
     let label;
     if (data.ise) {
-      label = `${protocol}: ISE per angle (deg² s)`;
-      for (const [mode, v] of Object.entries(data.ise)) series[mode] = v.flat();
+      const truth = data.ise_true && Object.keys(data.ise_true).length ? data.ise_true : null;
+      label = `${protocol}: ISE per angle (deg² s, ${truth ? "true" : "sensed"} angles)`;
+      for (const [mode, v] of Object.entries(truth || data.ise)) series[mode] = v.flat();
     } else {
-      label = `${protocol}: max steady |error| per angle (deg)`;
+      const truth = (data.cases || []).every((c) => c.truth_deg && Object.keys(c.truth_deg).length);
+      label = `${protocol}: max steady |error| per angle (deg, ${truth ? "true" : "sensed"} angles)`;
       for (const c of data.cases || []) {
-        for (const [mode, fb] of Object.entries(c.feedback_deg)) {
+        for (const [mode, fb] of Object.entries(truth ? c.truth_deg : c.feedback_deg)) {
           const err = fb.flat().map((v, k) => (v === null ? null : Math.abs(v - c.reference_deg.flat()[k])));
           series[mode] = (series[mode] || err.map(() => 0)).map((x, k) => Math.max(x, err[k] ?? 0));
         }

@@ -16,10 +16,23 @@ def _fmt(v: float) -> str:
     return "   n/a  " if not np.isfinite(v) else f"{v:8.3f}"
 
 
+def _plant_angles(res: CaseResult, mode: str) -> np.ndarray:
+    """The angles (6, 2) deg the table shows for ``mode``: the plant's true ones when the run
+    had them (the simulator), else the sensed ones."""
+    truth = res.truth_deg.get(mode)
+    return truth if truth is not None and np.isfinite(truth).any() else res.feedback_deg[mode]
+
+
 def steady_table(protocol: str, results: list[CaseResult], modes: tuple[str, ...]) -> str:
-    """Reference against feedback angles (deg) per mode, the paper's prototype beside each."""
-    lines = [f"{caption(protocol)} -- angles in degrees [alpha, beta]; sim = this simulation, "
-             f"paper = the authors' prototype"]
+    """Reference against the reached angles (deg) per mode, the paper's prototype beside each.
+
+    The simulation's columns are the plant's **true** angles (what the robot really does), and
+    each case's error line gives the sensed error beside the true one: the loops null the
+    error of the angle sensors, which have calibration errors of their own. The paper's
+    columns are its feedback (its sensors'), the only angles it reports.
+    """
+    lines = [f"{caption(protocol)} -- angles in degrees [alpha, beta]; sim = this simulation's true plant "
+             f"angles, paper = the authors' prototype (its sensors)"]
     for k, res in enumerate(results):
         lines.append(f"\ncase {k + 1}")
         head = f"{'':8} {'reference':>18}"
@@ -29,7 +42,7 @@ def steady_table(protocol: str, results: list[CaseResult], modes: tuple[str, ...
         for i in range(6):
             row = f"{ROW_NAMES[i]:8} {_fmt(res.reference_deg[i, 0])} {_fmt(res.reference_deg[i, 1])}  "
             for m in modes:
-                sim = res.feedback_deg[m][i]
+                sim = _plant_angles(res, m)[i]
                 paper = res.paper_feedback_deg.get(m, np.full((6, 2), np.nan))[i]
                 row += f" | {_fmt(sim[0])} {_fmt(sim[1])}  {_fmt(paper[0])} {_fmt(paper[1])}  "
             lines.append(row)
@@ -42,26 +55,33 @@ def steady_table(protocol: str, results: list[CaseResult], modes: tuple[str, ...
             lines.append("  smallest true tension during the move and settle: " + ", ".join(slack))
         err = "  max |error| deg:"
         for m in modes:
-            sim_err = np.abs(res.feedback_deg[m] - res.reference_deg).max()
+            true_err = np.abs(_plant_angles(res, m) - res.reference_deg).max()
+            sensed_err = np.abs(res.feedback_deg[m] - res.reference_deg).max()
             paper_fb = res.paper_feedback_deg.get(m)
             paper_err = np.nanmax(np.abs(paper_fb - res.reference_deg)) if paper_fb is not None else np.nan
-            err += f"  {m}: sim {sim_err:.3f}, paper {paper_err:.3f};"
+            err += f"  {m}: sim {true_err:.3f} true ({sensed_err:.3f} sensed), paper {paper_err:.3f};"
         lines.append(err)
     return "\n".join(lines)
 
 
 def ise_table(result: ContinuousResult, modes: tuple[str, ...]) -> str:
+    """ISE per angle of the true plant angles (the sensed ones' totals beside), the paper's beside."""
     paper = paper_ise()
-    lines = ["ISE of every joint angle over the continuous tip-following motion (eqs 35-36), deg^2 s",
+    ise = result.ise_true or result.ise
+    which = "true plant angles" if result.ise_true else "sensed angles"
+    lines = [f"ISE of every joint angle over the continuous tip-following motion (eqs 35-36), deg^2 s, "
+             f"sim = the {which}",
              f"{'':8}" + "".join(f" | {m + ' sim':>19} {m + ' paper':>19}" for m in modes)]
     for i in range(6):
         row = f"{ROW_NAMES[i]:8}"
         for m in modes:
-            sim = result.ise[m][i]
+            sim = ise[m][i]
             p = paper.get(m, np.full((6, 2), np.nan))[i]
             row += f" | {_fmt(sim[0])} {_fmt(sim[1])}  {_fmt(p[0])} {_fmt(p[1])} "
         lines.append(row)
-    lines.append("  total: " + ", ".join(f"{m} {result.ise[m].sum():.4f}" for m in modes)
+    lines.append("  total: " + ", ".join(f"{m} {ise[m].sum():.4f}" for m in modes)
+                 + (" (sensed: " + ", ".join(f"{m} {result.ise[m].sum():.4f}" for m in modes) + ")"
+                    if result.ise_true else "")
                  + "  (paper: " + ", ".join(f"{m} {paper[m].sum():.3f}" for m in paper) + "; the paper's"
                  " prototype, its units and motion differ: compare the ratio between modes)")
     return "\n".join(lines)
@@ -80,6 +100,7 @@ def steady_json(results: list[CaseResult]) -> dict:
 
 def continuous_json(result: ContinuousResult) -> dict:
     return {"cases": [], "ise": {m: v.tolist() for m, v in result.ise.items()},
+            "ise_true": {m: v.tolist() for m, v in result.ise_true.items()},
             "duration_s": float(result.times[-1]) if len(result.times) else 0.0}
 
 
@@ -150,10 +171,10 @@ def plot_steady(protocol: str, results: list[CaseResult], directory: Path) -> Pa
         modes = list(res.feedback_deg)
         w = 0.8 / len(modes)
         for k, m in enumerate(modes):
-            err = (res.feedback_deg[m] - res.reference_deg).ravel()
-            ax.bar(x + k * w, err, w, label=f"{m} sim")
+            err = (_plant_angles(res, m) - res.reference_deg).ravel()
+            ax.bar(x + k * w, err, w, label=f"{m} sim (true)")
         ax.set_xticks(x + 0.4 - w / 2, labels, fontsize=7)
-        ax.set_ylabel("feedback - reference (deg)")
+        ax.set_ylabel("reached - reference (deg)")
         ax.set_title(f"case {k_case + 1}", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)

@@ -153,8 +153,10 @@ def run_steady_protocol(protocol: str, modes: tuple[str, ...], settings: Experim
 class ContinuousResult:
     times: np.ndarray                    # (N,) s
     desired_deg: np.ndarray              # (N, 6, 2)
-    measured_deg: dict[str, np.ndarray]  # mode -> (N, 6, 2)
-    ise: dict[str, np.ndarray]           # mode -> (6, 2) deg^2 s
+    measured_deg: dict[str, np.ndarray]  # mode -> (N, 6, 2), the angle sensors
+    ise: dict[str, np.ndarray]           # mode -> (6, 2) deg^2 s, of the sensed angles
+    true_deg: dict[str, np.ndarray] = field(default_factory=dict)        # mode -> (N, 6, 2), the plant's
+    ise_true: dict[str, np.ndarray] = field(default_factory=dict)        # mode -> (6, 2) deg^2 s, of the true angles
     tension_spread: dict[str, np.ndarray] = field(default_factory=dict)   # mode -> (N, 6) N
 
 
@@ -180,6 +182,8 @@ def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
     times, angles, table = continuous_trajectory(params)
     measured: dict[str, np.ndarray] = {}
     ise: dict[str, np.ndarray] = {}
+    true: dict[str, np.ndarray] = {}
+    ise_true: dict[str, np.ndarray] = {}
     desired_rec = None
     t_rec = None
     for mode in modes:
@@ -191,12 +195,13 @@ def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
             move_and_wait(loop, angles[0], table=float(table[0]))
             check_running(loop.run_for(0.5))
             loop.run_trajectory(times, angles, table)
-            rec_t, rec_d, rec_m = [], [], []
+            rec_t, rec_d, rec_m, rec_q = [], [], [], []
 
             def collect(snap):
                 rec_t.append(snap.time)
                 rec_d.append(snap.desired_angles)
                 rec_m.append(snap.measured_angles)
+                rec_q.append(driver.truth().angles)
 
             loop.run_for(loop.period, on_tick=None)
             loop.run_for(float(times[-1]) + 1.0, on_tick=collect)
@@ -206,10 +211,11 @@ def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
         t = np.asarray(rec_t) - rec_t[0]
         d = np.degrees(np.asarray(rec_d))
         m = np.degrees(np.asarray(rec_m))
-        measured[mode] = m
-        ise[mode] = integral_square_error(t, d, m)
+        q = np.degrees(np.asarray(rec_q))
+        measured[mode], true[mode] = m, q
+        ise[mode], ise_true[mode] = integral_square_error(t, d, m), integral_square_error(t, d, q)
         desired_rec, t_rec = d, t
-    return ContinuousResult(t_rec, desired_rec, measured, ise)
+    return ContinuousResult(t_rec, desired_rec, measured, ise, true_deg=true, ise_true=ise_true)
 
 
 def integral_square_error(times: np.ndarray, desired: np.ndarray, measured: np.ndarray) -> np.ndarray:

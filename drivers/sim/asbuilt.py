@@ -21,7 +21,7 @@ from drivers.sim.config import SimConfig
 # Fixed ids of the random streams (never renumber: that would change every seeded robot).
 _STREAMS = {"link_length": 1, "disc_offset": 2, "hole_angle": 3, "hole_radius": 4, "disc_circle": 5,
             "disc_clocking": 6, "mass": 7, "axial_stiffness": 8, "hole_diameter": 9, "zero_offset": 10,
-            "force_offset": 11, "sensor_noise": 12}
+            "force_offset": 11, "sensor_noise": 12, "angle_offset": 13, "angle_scale": 14, "force_gain": 15}
 
 
 def rng_for(seed: int, stream: str) -> np.random.Generator:

@@ -109,8 +109,11 @@ class SensorConfig(FrozenSection):
     angle_resolution: NonNegative = 0.0    # rad per count (0: no quantisation)
     angle_noise: NonNegative = 0.0         # rad, standard deviation
     angle_delay: NonNegative = 0.0         # s
+    angle_offset_sigma: NonNegative = 0.0  # rad, seeded zero error of each angle sensor (after its calibration)
+    angle_scale_sigma: NonNegative = 0.0   # relative, seeded scale (gain) error of each angle sensor
     force_noise: NonNegative = 0.0         # N, standard deviation
     force_offset_sigma: NonNegative = 0.0  # N, seeded zero offset of each transducer
+    force_gain_sigma: NonNegative = 0.0    # relative, seeded gain (sensitivity) error of each transducer
     force_delay: NonNegative = 0.0         # s
     encoder_resolution: NonNegative = 0.0  # m of cable per count
     table_resolution: NonNegative = 0.0    # m per count

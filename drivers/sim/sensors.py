@@ -1,11 +1,14 @@
 """Sensor models of the simulated robot: what the control loop gets to see of the truth.
 
 - Angle sensors (two per joint: alpha_i, beta_i): the true angle ``angle_delay`` ago (the
-  plant keeps a per-step history), plus white noise of ``angle_noise``, quantised to
-  ``angle_resolution`` (the paper's tables look quantised at 0.011 deg = 2 pi / 2^15).
+  plant keeps a per-step history) as a sensor with a calibration error reads it, ``(1 +
+  scale) q + offset`` with a fixed seeded scale and offset per channel, plus white noise of
+  ``angle_noise``, quantised to ``angle_resolution`` (the paper's tables look quantised at
+  0.011 deg = 2 pi / 2^15). Nulling the sensed error therefore leaves the true angle off by the
+  sensor's calibration error, as on a real robot.
 - Force transducers (in the base box, motor side of each cable): the true motor-side tension
-  ``force_delay`` ago, plus a fixed seeded offset per transducer and white noise. A slack
-  cable therefore reads its offset and noise, about zero.
+  ``force_delay`` ago times a fixed seeded gain ``1 + gain``, plus a fixed seeded offset per
+  transducer and white noise. A slack cable therefore reads its offset and noise, about zero.
 - Absolute encoders of the motors and the table: the present position quantised to the
   encoder resolution, no delay.
 
@@ -45,6 +48,11 @@ class SensorModel:
         self.dt = dt
         self._rng = rng_for(seed, "sensor_noise")
         self.force_offsets = rng_for(seed, "force_offset").normal(0.0, 1.0, 18) * config.force_offset_sigma
+        #: the calibration errors (hidden from the controller): angle offsets (6, 2) rad and scale
+        #: errors (6, 2), transducer gain errors (18,), all relative to the exact reading
+        self.angle_offsets = rng_for(seed, "angle_offset").normal(0.0, 1.0, (6, 2)) * config.angle_offset_sigma
+        self.angle_scales = rng_for(seed, "angle_scale").normal(0.0, 1.0, (6, 2)) * config.angle_scale_sigma
+        self.force_gains = rng_for(seed, "force_gain").normal(0.0, 1.0, 18) * config.force_gain_sigma
         self.angle_delay_steps = int(round(config.angle_delay / dt))
         self.force_delay_steps = int(round(config.force_delay / dt))
         for name, steps in (("angle_delay", self.angle_delay_steps), ("force_delay", self.force_delay_steps)):
@@ -75,11 +83,11 @@ class SensorModel:
         cfg = self.config
         q_delayed, _ = plant.history(self.angle_delay_steps)
         _, t_delayed = plant.history(self.force_delay_steps)
-        angles = q_delayed.reshape(6, 2)
+        angles = q_delayed.reshape(6, 2) * (1.0 + self.angle_scales) + self.angle_offsets
         if cfg.angle_noise > 0.0:
             angles = angles + self._rng.normal(0.0, cfg.angle_noise, (6, 2))
         angles = _quantise(angles, cfg.angle_resolution)
-        forces = t_delayed + self.force_offsets
+        forces = t_delayed * (1.0 + self.force_gains) + self.force_offsets
         if cfg.force_noise > 0.0:
             forces = forces + self._rng.normal(0.0, cfg.force_noise, 18)
         motors = _quantise(plant.motor_positions, cfg.encoder_resolution)

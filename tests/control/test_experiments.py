@@ -11,22 +11,30 @@ import pytest
 from backend.cli import main
 from backend.experiments import runner
 from backend.experiments.protocols import STEADY_PROTOCOLS, steady_cases
+from drivers.sim.driver import SimDriver
 from model.params import JOINT_CABLES
 
 SETTINGS = runner.ExperimentSettings()
 
 
 @pytest.mark.parametrize("protocol", STEADY_PROTOCOLS)
-def test_dual_loop_holds_every_joint_within_0_05_deg_and_open_loop_is_clearly_worse(protocol):
+def test_dual_loop_nulls_the_sensed_error_and_the_true_one_down_to_the_sensors_calibration(protocol):
+    """The dual loop drives the sensed error to within 0.05 deg; the plant's true angles are then
+    off by what the angle sensors' calibration errors say they must be, and the open loop is
+    clearly worse in true angles."""
+    sensors = SimDriver.from_preset(SETTINGS.preset, seed=SETTINGS.seed).sensors
     for case in steady_cases(protocol):
         dual = runner.run_steady_case(case, "dual", SETTINGS)
         opened = runner.run_steady_case(case, "open", SETTINGS)
-        dual_err = np.abs(dual.feedback_deg - case.reference_deg)
-        open_err = np.abs(opened.feedback_deg - case.reference_deg)
-        assert dual_err.max() <= 0.05, (protocol, case.index, dual_err.round(3))
-        assert open_err.max() >= 0.15 and open_err.max() >= 5 * dual_err.max(), (protocol, case.index)
-        # the sensors report the truth to within their resolution and noise
-        assert np.abs(dual.truth_deg - dual.feedback_deg).max() < 0.02
+        sensed_err = np.abs(dual.feedback_deg - case.reference_deg)
+        true_err = np.abs(dual.truth_deg - case.reference_deg)
+        open_err = np.abs(opened.truth_deg - case.reference_deg)
+        assert sensed_err.max() <= 0.05, (protocol, case.index, sensed_err.round(3))
+        # sensed = (1 + scale) true + offset: what the sensors misread is what the loop leaves
+        misread = np.degrees(sensors.angle_scales * np.radians(dual.truth_deg) + sensors.angle_offsets)
+        assert np.abs((dual.feedback_deg - dual.truth_deg) - misread).max() < 0.01, (protocol, case.index)
+        assert true_err.max() >= 0.02 and true_err.max() <= 0.05 + np.abs(misread).max(), (protocol, case.index)
+        assert open_err.max() >= 0.15 and open_err.max() >= 2 * true_err.max(), (protocol, case.index)
         # and the force loop keeps every cable tensioned
         assert dual.min_tension.min() > 1.0
 
@@ -35,6 +43,9 @@ def test_dual_loop_ise_is_below_open_loop_on_the_continuous_tip_following_motion
     result = runner.run_continuous(("open", "dual"), SETTINGS)
     assert result.times[-1] > 5.0
     assert result.ise["dual"].sum() < 0.2 * result.ise["open"].sum()
+    # in true angles too (the sensors' calibration errors add to the dual loop's, not the open's)
+    assert result.ise_true["dual"].sum() < 0.5 * result.ise_true["open"].sum()
+    assert result.true_deg["dual"].shape == result.measured_deg["dual"].shape
     # joint by joint, where the open loop has a noticeable error
     big = result.ise["open"] > 0.05
     assert big.any() and np.all(result.ise["dual"][big] < result.ise["open"][big])
@@ -74,6 +85,7 @@ def test_cli_writes_the_json_and_plots(tmp_path, capsys):
     assert main(["experiment", "single-joint", "--mode", "dual", "--json", str(out), "--plots", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
     assert "Table 2. Single joint test of Joint 6" in printed and "dual-loop paper" in printed
+    assert "true plant angles" in printed and "true (" in printed and "sensed)" in printed
     data = json.loads(out.read_text())
     cases = data["protocols"]["single-joint"]["cases"]
     assert len(cases) == 3

@@ -77,12 +77,15 @@ def test_dual_loop_move_over_can_reaches_the_target_as_the_simulator_does(rig):
     sim.connect("tests")
     try:
         err_sim = move_and_settle(sim, sim.truth)
+        # the loop nulls the sensed error: the true one is left at the angle sensors' calibration error
+        sensors = sim.sensors
+        misread = float(np.degrees(np.abs(sensors.angle_scales * TARGET + sensors.angle_offsets)).max())
     finally:
         sim.close()
     drv = rig(seed=0)
     err_can = move_and_settle(drv, drv.emulator.truth)
-    assert err_sim <= TOLERANCE_DEG
-    assert err_can <= TOLERANCE_DEG, f"over CAN {err_can:.4f} deg, direct {err_sim:.4f} deg"
+    assert err_sim <= TOLERANCE_DEG + misread
+    assert abs(err_can - err_sim) <= 0.02, f"over CAN {err_can:.4f} deg, direct {err_sim:.4f} deg"
     # disabled: the driver inactive, every emulated drive switched off, the plant's brakes on
     assert drv.state is DriverState.INACTIVE
     assert {d.state for d in drv.emulator.drives} == {"READY TO SWITCH ON"}
@@ -104,7 +107,9 @@ def test_boot_configures_every_node_and_the_first_read_is_complete(rig):
     # the sensors arrive in SI units as the plant's own sensor model gives them
     truth = emu.truth()
     np.testing.assert_allclose(frame.motor_positions, truth.motor_positions, atol=1.5e-6)
-    np.testing.assert_allclose(frame.joint_angles, truth.angles, atol=1e-3)
+    sensors = emu.sim.sensors                             # (their calibration errors included)
+    np.testing.assert_allclose(frame.joint_angles, truth.angles * (1 + sensors.angle_scales) + sensors.angle_offsets,
+                               atol=1e-3)
     np.testing.assert_allclose(frame.cable_forces, truth.tensions, atol=1.0)
     assert frame.table_position == pytest.approx(truth.table_position, abs=2e-6)
     drv.advance(0.05)

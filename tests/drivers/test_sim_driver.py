@@ -162,11 +162,18 @@ def test_sensors_report_delayed_noisy_quantised_truth(prototype):
     np.testing.assert_allclose(frame.joint_angles_age, cfg.angle_delay)
     np.testing.assert_allclose(frame.cable_forces_age, cfg.force_delay)
     assert np.allclose(frame.joint_angles / res, np.round(frame.joint_angles / res))        # quantised
-    assert np.abs(frame.joint_angles.ravel() - truth_past).max() <= res / 2 + 6 * cfg.angle_noise
+    sensors = prototype.sensors
+    # a calibration error per channel: (1 + scale) q + offset, of the configured sizes
+    read_as = truth_past.reshape(6, 2) * (1 + sensors.angle_scales) + sensors.angle_offsets
+    assert np.abs(frame.joint_angles - read_as).max() <= res / 2 + 6 * cfg.angle_noise
+    assert np.abs(frame.joint_angles.ravel() - truth_past).max() > 2 * res     # not the truth
+    assert 0.4 < np.std(sensors.angle_offsets) / cfg.angle_offset_sigma < 1.8
+    assert 0.4 < np.std(sensors.angle_scales) / cfg.angle_scale_sigma < 1.8
     assert np.abs(frame.joint_angles - truth.angles).max() > res                            # it lags
-    # force transducers: true motor-side tension + seeded offset + noise
-    offsets = frame.cable_forces - tension_past
-    assert np.abs(offsets - prototype.sensors.force_offsets).max() < 6 * cfg.force_noise
+    # force transducers: true motor-side tension x seeded gain + seeded offset + noise
+    offsets = frame.cable_forces - tension_past * (1 + sensors.force_gains)
+    assert np.abs(offsets - sensors.force_offsets).max() < 6 * cfg.force_noise
+    assert 0.4 < np.std(sensors.force_gains) / cfg.force_gain_sigma < 1.8
     # encoders: 1 um counts, no delay
     np.testing.assert_allclose(frame.motor_positions, truth.motor_positions, atol=cfg.encoder_resolution / 2 + 1e-12)
     assert np.allclose(frame.motor_positions / 1e-6, np.round(frame.motor_positions / 1e-6))
