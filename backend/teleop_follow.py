@@ -239,7 +239,7 @@ class FollowTeleop(DeadmanStream):
                 "curvature": steered.curvature.tolist(), "heading": steered.tip_frame.T.tolist(),
                 "plan_time": ({"median": float(np.median(plans)), "max": max(plans), "period": self.period}
                               if plans else None),
-                "tip": world_joint_centres(steered.angles, steered.table, self.runtime.params)[-1].tolist(),
+                "tip": steered.centres[-1].tolist(),
                 **self._live_view(path), "last_end": self.last_end}
 
     def _live_view(self, path) -> dict:
@@ -378,7 +378,7 @@ class FollowTeleop(DeadmanStream):
                         f"{max(clear[k, link], 0.0) * 1e3:.1f} mm of it (the feed stops {MIN_CLEARANCE * 1e3:.0f} mm short)")
         return None
 
-    def _obstacles(self) -> "_Spheres | None":
+    def _obstacles(self) -> _Spheres | None:
         """The console's obstacles (spheres, world frame) as arrays, rebuilt when they change; None
         without any."""
         console = self.runtime.console

@@ -24,6 +24,7 @@ from functools import lru_cache
 import numpy as np
 
 from model import _cable_kernels
+from model._kinematics_kernels import _world_centres
 from model.params import (
     ANGLE_NAMES,
     CABLE_JOINT,
@@ -161,7 +162,12 @@ def link_rotations(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def world_joint_centres(angles, table, params: RobotParams) -> np.ndarray:
     """O_m1..O_m7 (..., 7, 3) m in the world frame, the tip last: ``pose_from_angles(angles)
     .joint_centers`` moved by the sliding table's position ``table`` (m, per batch entry) along X."""
-    links, _ = link_rotations(np.asarray(angles, dtype=float))
+    a = np.asarray(angles, dtype=float)
+    if a.shape == (N_JOINTS, 2) and np.ndim(table) == 0:       # one pose: the compiled kernel
+        out = np.empty((N_JOINTS + 1, 3))
+        _world_centres(a, params.link_length_array(), float(table), out)
+        return out
+    links, _ = link_rotations(a)
     centres = np.cumsum(params.link_length_array()[:, None] * links[..., :, :, 0], axis=-2)
     centres[..., 0] += np.asarray(table, dtype=float)[..., None]
     return centres

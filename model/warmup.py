@@ -34,6 +34,7 @@ def compile_kernels(params: RobotParams | None = None) -> float:
     frozen.setflags(write=False)
     for angles in (straight, frozen):
         kinematics.cable_lengths(angles, p)
+        kinematics.world_joint_centres(angles, table, p)
         dynamics.inverse_dynamics(angles, angles, angles, p)
         solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), angles, p)
         plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], angles, table, p)

@@ -201,3 +201,20 @@ def test_batch_dimensions_are_carried_and_match_one_by_one(params, a):
     pose = kin.pose_from_angles(a, params)
     assert pose.holes_p.shape == a.shape[:-2] + (7, 18, 3)
     assert kin.cable_jacobian(a, params).shape == a.shape[:-2] + (18, 12)
+
+
+def test_one_pose_joint_centres_by_the_kernel_equal_the_batch_ones(params, rng):
+    """world_joint_centres of one pose (the compiled kernel) against the batch NumPy path,
+    on random poses, read-only and non-contiguous arrays among them."""
+    angles = rng.uniform(-0.6, 0.6, size=(40, 6, 2))
+    tables = rng.uniform(0.0, 0.6, size=40)
+    batch = kin.world_joint_centres(angles, tables, params)
+    for k in range(40):
+        one = angles[k].copy()
+        if k % 3 == 0:
+            one.setflags(write=False)
+        assert np.abs(kin.world_joint_centres(one, tables[k], params) - batch[k]).max() < 1e-14
+    strided = np.asfortranarray(angles[7])
+    assert np.abs(kin.world_joint_centres(strided, float(tables[7]), params) - batch[7]).max() < 1e-14
+    assert np.allclose(kin.world_joint_centres(np.zeros((6, 2)), 0.1, params)[-1],
+                       [0.1 + params.link_length_array().sum(), 0.0, 0.0])
