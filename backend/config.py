@@ -118,6 +118,15 @@ class Settings(BaseSettings):
             raise ValueError(f"unknown gain preset {value!r}; use one of {', '.join(GAIN_PRESETS)}")
         return value
 
+    @field_validator("robot_params")
+    @classmethod
+    def _loadable_robot_params(cls, value: Path | None) -> Path | None:
+        if value is not None:
+            from model.params import RobotParams
+
+            RobotParams.from_toml(value)          # a ValueError naming the file and the field
+        return value
+
     @field_validator("token")
     @classmethod
     def _usable_token(cls, value: SecretStr | None) -> SecretStr | None:

@@ -185,7 +185,7 @@ def solve(q, qd, qdd, lengths, link_mass, link_com, link_inertia, ring_mass, rin
         cacb, sb, sacb = f[0], f[3], f[5]
         casb = f[1]
         for j in range(N_CABLES):
-            sl, ds[i, j, 0], ds[i, j, 1] = hole_distance_and_gradient(k0, g, j, f, fa, fb)
+            sl, ds[i, j, 0], ds[i, j, 1] = hole_distance_and_gradient(k0[i], g[i], j, f, fa, fb)
             s[i, j] = sl
             c, sn = _COS[j], _SIN[j]
             wx = d * (cacb + 1.0) + r * (sn * sa - c * casb)

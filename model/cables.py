@@ -19,11 +19,12 @@ def cable_free_lengths(params: RobotParams) -> np.ndarray:
 
 
 def cable_stiffnesses(params: RobotParams) -> np.ndarray:
-    """Axial stiffness EA/l (18,) N/m of each cable over its free length (the straight arm)."""
-    return params.cable_axial_stiffness / cable_free_lengths(params)
+    """Axial stiffness EA/l (18,) N/m of each cable over its free length (the straight arm); EA
+    as built when the robot is calibrated."""
+    return params.axial_stiffness_array() / cable_free_lengths(params)
 
 
 def preload(tensions: np.ndarray, params: RobotParams, free_lengths: np.ndarray | None = None) -> np.ndarray:
     """Elastic stretch (18,) m of each cable under ``tensions`` (18,) N: T l / EA."""
     lengths = cable_free_lengths(params) if free_lengths is None else free_lengths
-    return np.asarray(tensions) * lengths / params.cable_axial_stiffness
+    return np.asarray(tensions) * lengths / params.axial_stiffness_array()

@@ -48,8 +48,9 @@ class ControlMode(str, Enum):
 
 def open_loop_command(theory_lengths: np.ndarray, desired_tensions: np.ndarray, params: RobotParams,
                       free_lengths: np.ndarray | None = None) -> np.ndarray:
-    """Open-loop motor displacements: L_s = L_T - T_T l / EA, all (18,), m."""
-    return np.asarray(theory_lengths) - preload(desired_tensions, params, free_lengths)
+    """Open-loop motor displacements: L_s = L_T - T_T l / EA - z, all (18,), m; ``z`` the cables'
+    encoder-zero errors (zero unless the robot is calibrated)."""
+    return np.asarray(theory_lengths) - preload(desired_tensions, params, free_lengths) - params.zero_offset_array()
 
 
 class CableController:

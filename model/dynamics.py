@@ -19,6 +19,11 @@ Method (docs/architecture.md has the derivation):
    lambda keeps all three at or above T_pre: the joint is reported as not holdable.
 4. The joint reaction forces follow from the same cut: at each revolute pair, the wrench the
    proximal side applies to everything distal of it.
+
+On an as-built robot (``params.disc_geometry``) the hole distances and their gradients, hence
+the moment arms of step 2, are the as-built discs'; the capstan turning angles of step 2 keep
+the nominal disc offset and hole circle (sub-millimetre errors change exp(mu theta) by a part in
+10^4).
 """
 
 from __future__ import annotations
@@ -27,8 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model import _cable_kernels, _dynamics_kernel
-from model.kinematics import KinematicsError, check_angles
+from model import _dynamics_kernel
+from model.kinematics import KinematicsError, _coefficients, check_angles
 from model.params import GRAVITY, N_CABLES, N_JOINTS, RobotParams
 
 #: Sliding speed (m/s) below which the capstan direction is smoothed (tanh(v / eps)).
@@ -95,7 +100,7 @@ def _param_arrays(params: RobotParams) -> dict:
 
 def _build_param_arrays(params: RobotParams) -> dict:
     links, rings = params.links[1:], params.rings
-    k0, g = _cable_kernels.hole_coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, g = _coefficients(params)             # the discs' hole distances (as built, when calibrated)
     return dict(
         lengths=params.link_length_array(),
         link_mass=np.array([b.mass for b in links]),

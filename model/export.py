@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.params import CABLE_JOINT, HOLE_ANGLES, N_CABLES, N_JOINTS, BodyInertia, RobotParams
+from model.params import CABLE_JOINT, HOLE_ANGLES, N_CABLES, N_JOINTS, BodyInertia, DiscGeometry, RobotParams
 
 
 def _f(x: float) -> str:
@@ -85,18 +85,21 @@ def _mjcf_inertial(body: BodyInertia, indent: str) -> str:
 
 
 def hole_site_positions(params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
-    """Nominal hole positions in their link's body frame.
+    """Hole positions in their link's body frame: the robot's ``disc_geometry`` (as built) or the
+    nominal design.
 
     Returns ``(p, d)``: ``p`` (7, 18, 3) holds P_ij on Link_i (i = 0..6) and ``d`` (6, 18, 3)
-    holds D_(i+1)j on Link_i (i = 0..5), m.
+    holds D_(i+1)j on Link_i (i = 0..5), m. Link_0's P holes are the base plate's (nominal).
     """
     lengths = params.link_length_array()
-    dd, r = params.disc_offset, params.hole_circle_radius
-    ring = np.stack([np.zeros(N_CABLES), r * np.cos(HOLE_ANGLES), r * np.sin(HOLE_ANGLES)], -1)
-    p = np.repeat(ring[None], N_JOINTS + 1, axis=0)
-    p[1:, :, 0] = dd                                  # P_ij = O_bi + ..., O_bi = O_mi + d u_ix
-    d = np.repeat(ring[None], N_JOINTS, axis=0)
-    d[:, :, 0] = (lengths[:-1] - dd)[:, None]         # D_(i+1)j on Link_i, at O_m(i+1) - d u_ix
+    r = params.hole_circle_radius
+    geometry = params.disc_geometry or DiscGeometry.nominal(params)
+    a, b = geometry.holes()                           # joint i's D-side and P-side holes, from O_mi
+    p = np.empty((N_JOINTS + 1, N_CABLES, 3))
+    p[0] = np.stack([np.zeros(N_CABLES), r * np.cos(HOLE_ANGLES), r * np.sin(HOLE_ANGLES)], -1)
+    p[1:] = b                                         # P_ij = O_bi + ..., O_bi = O_mi + d u_ix
+    d = a.copy()
+    d[:, :, 0] += lengths[:-1, None]                  # D_(i+1)j on Link_i, at O_m(i+1) - d u_ix
     return p, d
 
 
@@ -183,11 +186,11 @@ def to_mjcf(params: RobotParams, name: str = "csr", *, table: bool = True, segme
 
 
 def cable_length_offsets(params: RobotParams) -> np.ndarray:
-    """MJCF tendon length minus C_s for each cable: the straight runs inside the links, (18,), m."""
-    lengths = params.link_length_array()
-    dd = params.disc_offset
-    inside = np.concatenate([[lengths[0] - dd], lengths[1:-1] - 2.0 * dd])   # runs in Link_0..Link_5
-    return np.array([inside[: int(CABLE_JOINT[j])].sum() for j in range(N_CABLES)])
+    """MJCF tendon length minus C_s for each cable: the straight runs inside the links, from each
+    link's P hole to its D hole (as built when the robot has a ``disc_geometry``), (18,), m."""
+    p_sites, d_sites = hole_site_positions(params)
+    inside = np.linalg.norm(d_sites - p_sites[:-1], axis=-1)                # (6, 18): runs in Link_0..Link_5
+    return np.array([inside[: int(CABLE_JOINT[j]), j].sum() for j in range(N_CABLES)])
 
 
 JOINT_NAMES = tuple(f"{n}_{i}" for i in range(1, N_JOINTS + 1) for n in ("alpha", "beta"))

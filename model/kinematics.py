@@ -213,6 +213,15 @@ def pose_from_angles(angles, params: RobotParams) -> Pose:
     offsets = r * (_COS_PSI[:, None] * links[..., :, None, :, 1] + _SIN_PSI[:, None] * links[..., :, None, :, 2])
     holes_p = disc_b[..., :, None, :] + offsets             # (..., 7, 18, 3)
     holes_d = disc_a[..., :, None, :] + offsets[..., :-1, :, :]
+    if params.disc_geometry is not None:                    # as built: each disc its own offset and holes
+        geometry = params.disc_geometry
+        a, b = geometry.holes()                             # (6, 18, 3) from O_mi, parent / child frame
+        off = np.asarray(geometry.offsets, dtype=float)
+        disc_a = centers[..., :-1, :] - off[:, 0, None] * u_x[..., :-1, :]
+        disc_b[..., 1:, :] = centers[..., :-1, :] + off[:, 1, None] * u_x[..., 1:, :]
+        holes_d = centers[..., :-1, None, :] + np.einsum("...kmn,kjn->...kjm", links[..., :-1, :, :], a)
+        holes_p = holes_p.copy()
+        holes_p[..., 1:, :, :] = centers[..., :-1, None, :] + np.einsum("...kmn,kjn->...kjm", links[..., 1:, :, :], b)
     return Pose(links, rings, centers, disc_a, disc_b, holes_p, holes_d)
 
 
@@ -226,9 +235,21 @@ def angles_from_pose(pose: Pose) -> np.ndarray:
     return np.stack([alpha, beta], axis=-1)
 
 
+def _coefficients(params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
+    """The hole-distance coefficients (K (6, 18), G (6, 18, 8)) of the robot's discs: the
+    nominal design's, or its as-built ``disc_geometry``'s (:mod:`model._cable_kernels`)."""
+    return _hole_coefficients(params.disc_offset, params.hole_circle_radius, params.disc_geometry)
+
+
 @lru_cache(maxsize=64)
-def _coefficients(d: float, r: float) -> tuple[float, np.ndarray]:
-    return _cable_kernels.hole_coefficients(d, r)
+def _hole_coefficients(d: float, r: float, geometry) -> tuple[np.ndarray, np.ndarray]:
+    if geometry is None:
+        k0, g = _cable_kernels.hole_coefficients(d, r)
+    else:
+        k0, g = _cable_kernels.hole_coefficients_from_holes(*geometry.holes())
+    k0.setflags(write=False)
+    g.setflags(write=False)
+    return k0, g
 
 
 def _as_batch(a: np.ndarray) -> np.ndarray:
@@ -242,7 +263,7 @@ def segment_lengths(angles, params: RobotParams) -> np.ndarray:
     ``CABLE_IN_JOINT[i, j]`` (joint i+1 <= t_j). The straight arm gives 2d everywhere.
     """
     a = check_angles(angles)
-    k0, g = _coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, g = _coefficients(params)
     flat = _as_batch(a)
     out = np.empty((flat.shape[0], N_JOINTS, N_CABLES))
     _cable_kernels.segment_lengths_batch(flat, k0, g, out)
@@ -252,7 +273,7 @@ def segment_lengths(angles, params: RobotParams) -> np.ndarray:
 def cable_lengths(angles, params: RobotParams) -> np.ndarray:
     """Pseudo total cable lengths C_sj of eq 7, shape (..., 18), m."""
     a = check_angles(angles)
-    k0, g = _coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, g = _coefficients(params)
     flat = _as_batch(a)
     out = np.empty((flat.shape[0], N_CABLES))
     _cable_kernels.cable_lengths_batch(flat, k0, g, out)
@@ -267,7 +288,7 @@ def cable_zero_lengths(params: RobotParams) -> np.ndarray:
 def segment_derivatives(angles, params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """Segment lengths s (..., 6, 18) and ds_ij/d(alpha_i, beta_i), shape (..., 6, 18, 2)."""
     a = check_angles(angles)
-    k0, g = _coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, g = _coefficients(params)
     flat = _as_batch(a)
     s = np.empty((flat.shape[0], N_JOINTS, N_CABLES))
     ds = np.empty((flat.shape[0], N_JOINTS, N_CABLES, 2))
@@ -341,7 +362,7 @@ def solve_cable_lengths(lengths, params: RobotParams, guess=None, slack=None, *,
     slack_set = set() if slack is None else {int(j) for j in slack}
     if any(not 0 <= j < N_CABLES for j in slack_set):
         raise KinematicsError(f"slack must hold 0-based cable indices 0..17; got {sorted(slack_set)}")
-    k0, gc = _coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, gc = _coefficients(params)
     x0 = np.zeros((N_JOINTS, 2)) if g is None else np.ascontiguousarray(g)
     angles = np.empty((N_JOINTS, 2))
     residuals = np.empty(N_JOINTS)
@@ -364,12 +385,12 @@ def solve_cable_lengths(lengths, params: RobotParams, guess=None, slack=None, *,
                 joint=i + 1, residual=float("nan"))
         if known:
             keep = np.array([k for k, j in enumerate(cables) if j not in slack_set])
-            x, res, it = _joint_newton(target[keep], cables[keep], x0[i], k0, gc, angle_tol, max_iter)
+            x, res, it = _joint_newton(target[keep], cables[keep], x0[i], k0[i], gc[i], angle_tol, max_iter)
             found_slack.extend(known)
         else:
-            x, res, it = _joint_newton(target, cables, x0[i], k0, gc, angle_tol, max_iter)
+            x, res, it = _joint_newton(target, cables, x0[i], k0[i], gc[i], angle_tol, max_iter)
             if res > consistency_tol and g is not None:
-                best = _nearest_one_slack(target, cables, g[i], k0, gc, angle_tol, max_iter, consistency_tol)
+                best = _nearest_one_slack(target, cables, g[i], k0[i], gc[i], angle_tol, max_iter, consistency_tol)
                 if best is not None:
                     x, res, it, omitted = best
                     found_slack.append(omitted)
@@ -383,7 +404,7 @@ def solve_cable_lengths(lengths, params: RobotParams, guess=None, slack=None, *,
         residuals[i] = res
         iterations[i] = it
         # This joint's segments of every cable that passes it, for the next joints' eq 8.
-        used += _joint_segment_lengths(x, k0, gc) * (CABLE_JOINT > i + 1)
+        used += _joint_segment_lengths(x, k0[i], gc[i]) * (CABLE_JOINT > i + 1)
     return CableSolution(angles, tuple(sorted(found_slack)), residuals, iterations)
 
 

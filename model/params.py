@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from model.fields import Finite, NonNegative, Positive
 
@@ -104,6 +104,117 @@ def _default_rings() -> tuple[BodyInertia, ...]:
     return (ring_inertia(0.012, 0.010, 0.008),) * N_JOINTS
 
 
+Pair = tuple[Finite, Finite]
+
+
+class DiscGeometry(BaseModel):
+    """The as-built geometry of the discs the cables cross each joint between (SI units).
+
+    Each field holds 6 pairs, one per joint i (1..6): (the parent link's distal disc, D side;
+    the child link's proximal disc, P side). ``offsets``: the disc centre's distance from the
+    joint centre along its link's x axis (the nominal ``disc_offset`` d), m; ``radii``: its hole
+    circle's radius (the nominal r_d), m; ``clockings``: the rotation of its hole pattern about
+    the link's x axis (hole j sits at psi_j + clocking), rad. A calibration identifies them; the
+    nominal design is ``DiscGeometry.nominal(params)``.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    offsets: tuple[Pair, ...]
+    radii: tuple[Pair, ...]
+    clockings: tuple[Pair, ...]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "DiscGeometry":
+        for name in ("offsets", "radii", "clockings"):
+            value = getattr(self, name)
+            if len(value) != N_JOINTS:
+                raise ValueError(f"disc_geometry.{name}: expected {N_JOINTS} (D side, P side) pairs, one per "
+                                 f"joint; got {len(value)}")
+        for name in ("offsets", "radii"):
+            a = np.asarray(getattr(self, name), dtype=float)
+            if a.min() <= 0.0:
+                i, k = np.unravel_index(int(a.argmin()), a.shape)
+                raise ValueError(f"disc_geometry.{name}[{i}][{k}] (joint {i + 1}, {'DP'[k]} side) must be positive, "
+                                 f"m; got {a[i, k]!r}")
+        return self
+
+    @classmethod
+    def nominal(cls, params: "RobotParams") -> "DiscGeometry":
+        """The design: every disc at ``disc_offset``, its holes on ``hole_circle_radius``, unclocked."""
+        d, r = params.disc_offset, params.hole_circle_radius
+        return cls(offsets=((d, d),) * N_JOINTS, radii=((r, r),) * N_JOINTS, clockings=((0.0, 0.0),) * N_JOINTS)
+
+    def holes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Hole positions relative to each joint centre: (a, b), each (6, 18, 3) m; a: on the D-side
+        disc in the parent link's frame, b: on the P-side disc in the child link's frame."""
+        off, rad, clk = (np.asarray(getattr(self, n), dtype=float) for n in ("offsets", "radii", "clockings"))
+        out = []
+        for k, sign in ((0, -1.0), (1, 1.0)):
+            psi = HOLE_ANGLES[None, :] + clk[:, k, None]                     # (6, 18)
+            pts = np.empty((N_JOINTS, N_CABLES, 3))
+            pts[..., 0] = sign * off[:, k, None]
+            pts[..., 1] = rad[:, k, None] * np.cos(psi)
+            pts[..., 2] = rad[:, k, None] * np.sin(psi)
+            out.append(pts)
+        return out[0], out[1]
+
+
+class CableCalibration(BaseModel):
+    """The cables as built (SI units), 18 values each, C1 first: ``axial_stiffness`` EA, N (the
+    nominal ``cable_axial_stiffness`` for all); ``zero_offsets``, m: each cable's free length with
+    its motor at zero, less the model's (an encoder-zero error; the open-loop command hauls it in)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    axial_stiffness: tuple[Positive, ...]
+    zero_offsets: tuple[Finite, ...]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "CableCalibration":
+        for name in ("axial_stiffness", "zero_offsets"):
+            if len(getattr(self, name)) != N_CABLES:
+                raise ValueError(f"cable_calibration.{name}: expected {N_CABLES} values (C1..C18), "
+                                 f"got {len(getattr(self, name))}")
+        return self
+
+
+class SensorCalibration(BaseModel):
+    """What the angle sensors and force transducers read wrong, as a calibration found it: a
+    sensor reads ``(1 + scale) x + offset`` for the true ``x``; the loop inverts it. Angles:
+    ``angle_offsets`` rad and ``angle_scales`` (relative), 6 (alpha, beta) pairs; forces:
+    ``force_offsets`` N and ``force_gains`` (relative), 18 values, C1 first."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    angle_offsets: tuple[Pair, ...] = ((0.0, 0.0),) * N_JOINTS
+    angle_scales: tuple[Pair, ...] = ((0.0, 0.0),) * N_JOINTS
+    force_offsets: tuple[Finite, ...] = (0.0,) * N_CABLES
+    force_gains: tuple[Finite, ...] = (0.0,) * N_CABLES
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "SensorCalibration":
+        for name, n, what in (("angle_offsets", N_JOINTS, "(alpha, beta) pairs"),
+                              ("angle_scales", N_JOINTS, "(alpha, beta) pairs"),
+                              ("force_offsets", N_CABLES, "values (C1..C18)"),
+                              ("force_gains", N_CABLES, "values (C1..C18)")):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"sensor_calibration.{name}: expected {n} {what}, got {len(getattr(self, name))}")
+        gains = np.concatenate([np.ravel(self.angle_scales), np.ravel(self.force_gains)])
+        if gains.min() <= -0.5:
+            raise ValueError(f"sensor_calibration: a scale or gain error of {gains.min():g} (below -50 %) is "
+                             f"not a calibration error")
+        return self
+
+    def true_angles(self, sensed: np.ndarray) -> np.ndarray:
+        """The angles (6, 2) rad the sensors' readings ``sensed`` (6, 2) rad stand for."""
+        return (np.asarray(sensed) - np.asarray(self.angle_offsets)) / (1.0 + np.asarray(self.angle_scales))
+
+    def true_forces(self, sensed: np.ndarray) -> np.ndarray:
+        """The tensions (18,) N the transducers' readings ``sensed`` (18,) N stand for."""
+        return (np.asarray(sensed) - np.asarray(self.force_offsets)) / (1.0 + np.asarray(self.force_gains))
+
+
 class RobotParams(BaseModel):
     """Nominal parameters of the cable-driven snake-like robot (SI units).
 
@@ -134,6 +245,13 @@ class RobotParams(BaseModel):
     table_travel: tuple[Finite, Finite] = (0.0, 0.60)  # m, sliding-table position range
     table_mass: Positive = 4.0  # kg, base box and carriage
     table_max_speed: Positive = 0.05  # m/s
+    #: the as-built discs (a calibration's estimate); None: the nominal design (disc_offset,
+    #: hole_circle_radius, no clocking) everywhere
+    disc_geometry: DiscGeometry | None = None
+    #: the cables as built (per-cable EA, encoder zeros); None: nominal
+    cable_calibration: CableCalibration | None = None
+    #: the angle sensors' and transducers' calibration errors; None: read as exact
+    sensor_calibration: SensorCalibration | None = None
 
     @model_validator(mode="after")
     def _geometry_consistent(self) -> "RobotParams":
@@ -171,6 +289,12 @@ class RobotParams(BaseModel):
             raise ValueError(
                 f"joint_limits: joint {j} may tilt {math.degrees(worst.max()):.1f} deg, but its discs "
                 f"(radius {R} m, {d} m from the centre) collide at {math.degrees(max_tilt):.1f} deg")
+        if self.disc_geometry is not None:
+            radii = np.asarray(self.disc_geometry.radii)
+            if radii.max() + 0.5 * self.cable_diameter >= R:
+                i, k = np.unravel_index(int(radii.argmax()), radii.shape)
+                raise ValueError(f"disc_geometry.radii[{i}][{k}]: holes at {radii[i, k]} m do not fit inside discs "
+                                 f"of radius {R} m")
         lo_t, hi_t = self.table_travel
         if not lo_t < hi_t:
             raise ValueError(f"table_travel: lower {lo_t} must be below upper {hi_t}")
@@ -179,6 +303,18 @@ class RobotParams(BaseModel):
         return self
 
     # ------------------------------------------------------------------ derived arrays
+    def axial_stiffness_array(self) -> np.ndarray:
+        """EA (18,) N of each cable: as built when calibrated, else the nominal one for all."""
+        if self.cable_calibration is not None:
+            return np.asarray(self.cable_calibration.axial_stiffness, dtype=float)
+        return np.full(N_CABLES, float(self.cable_axial_stiffness))
+
+    def zero_offset_array(self) -> np.ndarray:
+        """Encoder-zero errors (18,) m of the cables (zero when not calibrated)."""
+        if self.cable_calibration is not None:
+            return np.asarray(self.cable_calibration.zero_offsets, dtype=float)
+        return np.zeros(N_CABLES)
+
     def link_length_array(self) -> np.ndarray:
         """l_0..l_6, shape (7,), m."""
         return np.asarray(self.link_lengths, dtype=float)
@@ -190,14 +326,30 @@ class RobotParams(BaseModel):
     # ------------------------------------------------------------------ TOML
     @classmethod
     def from_toml(cls, path: str | Path) -> "RobotParams":
-        """Load parameters from a TOML file; absent fields take their defaults."""
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-        return cls.model_validate(data.get("robot", data))
+        """Load parameters from a TOML file; absent fields take their defaults. A file that cannot
+        be read or parsed, or whose values are invalid, raises ValueError naming the file (and
+        the field)."""
+        try:
+            with open(path, "rb") as f:
+                data = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ValueError(f"robot parameters {path}: {exc}") from None
+        try:
+            return cls.model_validate(data.get("robot", data))
+        except ValidationError as exc:
+            raise ValueError(f"robot parameters {path}: {exc}") from None
+
+    def describe(self) -> str:
+        """In a few words, which model this is: ``nominal``, or ``as built (...)`` naming the
+        calibrated parts."""
+        parts = [name for name, present in (("disc geometry", self.disc_geometry is not None),
+                                             ("cables", self.cable_calibration is not None),
+                                             ("sensors", self.sensor_calibration is not None)) if present]
+        return "nominal" if not parts else f"as built ({', '.join(parts)})"
 
     def to_toml(self, path: str | Path | None = None) -> str:
         """The parameters as TOML text (under a ``[robot]`` table); write it if ``path``."""
-        text = tomli_w.dumps({"robot": self.model_dump(mode="json")})
+        text = tomli_w.dumps({"robot": self.model_dump(mode="json", exclude_none=True)})
         if path is not None:
             Path(path).write_text(text)
         return text

@@ -23,12 +23,17 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--seed", type=int, default=0, help="seed of the as-built robot and its sensors")
     parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
     parser.add_argument("--gains", default="tuned", help="controller gain preset (tuned, paper)")
+    parser.add_argument("--robot-params", metavar="FILE",
+                        help="the controller's robot model (RobotParams TOML, e.g. a calibration's); default nominal")
 
     def run(args: argparse.Namespace) -> int:
         from backend.experiments import report, runner
         from backend.experiments.protocols import STEADY_PROTOCOLS
 
-        settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed, gains=args.gains)
+        from model.params import RobotParams
+
+        robot = RobotParams.from_toml(args.robot_params) if args.robot_params else None
+        settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed, gains=args.gains, robot=robot)
         modes = runner.modes_for(args.mode)
         protocols = PROTOCOLS if args.protocol == "all" else (args.protocol,)
         started = time.monotonic()
@@ -37,7 +42,9 @@ def configure(parser: argparse.ArgumentParser):
         def progress(text: str) -> None:
             print(f"[{time.monotonic() - started:6.1f} s] {text}", file=sys.stderr, flush=True)
 
-        out: dict = {"preset": args.preset, "seed": args.seed, "gains": args.gains, "protocols": {}}
+        out: dict = {"preset": args.preset, "seed": args.seed, "gains": args.gains,
+                     "robot_model": (robot or RobotParams()).describe(), "robot_params": args.robot_params,
+                     "protocols": {}}
         plots = Path(args.plots) if args.plots else None
         for protocol in protocols:
             if protocol in STEADY_PROTOCOLS:

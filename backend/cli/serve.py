@@ -20,6 +20,8 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--rate", dest="loop_rate_hz", type=float, help="control loop rate, Hz (default 500)")
     parser.add_argument("--preset", dest="sim_preset", help="simulator preset (prototype, ideal)")
     parser.add_argument("--seed", dest="sim_seed", type=int, help="simulator seed")
+    parser.add_argument("--robot-params", dest="robot_params", metavar="FILE",
+                        help="the controller's robot model (RobotParams TOML, e.g. a calibration's); default nominal")
     parser.add_argument("--data-dir", dest="data_dir", help="jobs database, recordings and token (default var/)")
     parser.add_argument("--viser-port", dest="viser_port", type=int,
                         help="loopback port of the viser server behind /scene/ (default: any free one)")
@@ -41,7 +43,7 @@ def configure(parser: argparse.ArgumentParser):
             return 0
         overrides = {k: getattr(args, k) for k in ("host", "port", "driver", "sim_preset", "sim_seed", "data_dir",
                                                      "viser_port", "viser", "foxglove_port", "can_emulate",
-                                                     "can_config", "loop_rate_hz")
+                                                     "can_config", "loop_rate_hz", "robot_params")
                      if getattr(args, k) is not None}
         if args.config:
             overrides["config_file"] = args.config
@@ -75,6 +77,7 @@ def banner(runtime) -> None:
     lines = [f"CSR console: http://{host}:{s.port}/",
              f"  API docs:  http://{host}:{s.port}/docs",
              f"  driver:    {s.driver}" + (f" (preset {s.sim_preset}, seed {s.sim_seed})" if s.driver == "sim" else ""),
+             f"  model:     {runtime.params.describe()}" + (f" ({s.robot_params})" if s.robot_params else ""),
              f"  data:      {s.data_dir}"]
     if runtime.scene is None:
         lines.append("  3D scene:  off")

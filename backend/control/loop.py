@@ -23,6 +23,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from dataclasses import replace
 from typing import Callable
 
 import numpy as np
@@ -92,6 +93,10 @@ class ControlLoop:
         self.controller = CableController(params, GAIN_PRESETS[self.config.gains], self.config.mode)
         self.supervisor = Supervisor(params, self.config.supervisor, period=self.period)
         self._zero_lengths = kinematics.cable_zero_lengths(params)
+        cal = params.sensor_calibration               # the sensors' known errors, inverted on every read
+        self._sensor_fix = None if cal is None else (
+            np.asarray(cal.angle_offsets, dtype=float), 1.0 + np.asarray(cal.angle_scales, dtype=float),
+            np.asarray(cal.force_offsets, dtype=float), 1.0 + np.asarray(cal.force_gains, dtype=float))
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._reference = None
         self._state = LoopState.IDLE
@@ -193,7 +198,7 @@ class ControlLoop:
         reads at least T_min (or trips ``tension_up_timeout`` after the ramp).
         """
         self.driver.enable()
-        self._begin_tension_up(self.driver.read())
+        self._begin_tension_up(self._read())
         self._state = LoopState.RUNNING
 
     def _begin_tension_up(self, frame) -> None:
@@ -452,9 +457,19 @@ class ControlLoop:
             return
         self.controller.set_mode(mode, snap.motor_command, snap.theory_lengths, snap.desired_tensions)
 
+    def _read(self):
+        """The driver's sensor frame, its angles and forces as the robot's sensor calibration
+        says they truly are (``params.sensor_calibration``; the frame unchanged without one)."""
+        frame = self.driver.read()
+        if self._sensor_fix is None:
+            return frame
+        a_off, a_gain, f_off, f_gain = self._sensor_fix
+        return replace(frame, joint_angles=(frame.joint_angles - a_off) / a_gain,
+                       cable_forces=(frame.cable_forces - f_off) / f_gain)
+
     def _current_reference_point(self) -> tuple[np.ndarray, float]:
         if self._reference is None:
-            frame = self.driver.read()
+            frame = self._read()
             return np.array(frame.joint_angles), float(frame.table_position)
         sample = self._reference.sample(self._ref_clock)
         return sample.angles, sample.table
@@ -517,7 +532,7 @@ class ControlLoop:
         self.supervisor.reset()
         # the drives were off (e-stop) or holding a stopped pose: the cables may have gone slack,
         # so re-tension them as at start-up before the configured mode takes over again
-        self._begin_tension_up(self.driver.read())
+        self._begin_tension_up(self._read())
         self._trips = ()
         self._state = LoopState.RUNNING
 
@@ -543,7 +558,7 @@ class ControlLoop:
         if self._state is LoopState.RUNNING:
             self._state = LoopState.PROTECTIVE_STOP
             try:
-                frame = self.driver.read()
+                frame = self._read()
                 motors = self._last_good("motors", frame.motor_positions, frame.motor_positions_valid)
                 angles = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
                 table = frame.table_position if np.isfinite(frame.table_position) else self._table_hold()
@@ -566,7 +581,7 @@ class ControlLoop:
             except queue.Empty:
                 break
         # sense
-        frame = self.driver.read()
+        frame = self._read()
         self._advance_clocks(float(frame.time))
         measured = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         forces = self._last_good("forces", frame.cable_forces, frame.cable_forces_valid)

@@ -38,6 +38,8 @@ class ExperimentSettings:
     # The slack trip is off: on the simulated robot a slack cable harms nothing, and the open
     # and single loops' slack cables are one of the findings. Overload and the rest stay armed.
     slack_trip: bool = False
+    #: the controller's robot model (a calibrated one); None: the nominal model
+    robot: RobotParams | None = None
 
 
 @dataclass
@@ -54,7 +56,7 @@ def make_loop(mode: str, settings: ExperimentSettings, params: RobotParams | Non
     """A fresh simulated robot of the preset, connected, and a lockstep loop around it."""
     from drivers.sim.driver import SimDriver
 
-    params = params or RobotParams()
+    params = params or settings.robot or RobotParams()
     driver = SimDriver.from_preset(settings.preset, seed=settings.seed)
     driver.connect(owner="experiment")
     config = LoopConfig(rate_hz=settings.rate_hz, mode=ControlMode(mode), gains=settings.gains,
@@ -98,12 +100,14 @@ class SteadyOutcome:
     min_tension: np.ndarray       # (18,) N, smallest true tension during the move and settle
 
 
-def run_steady_case(case: SteadyCase, mode: str, settings: ExperimentSettings) -> SteadyOutcome:
-    """Steady-state angles of one case in one mode, and the smallest tension of each cable.
+def run_steady_case(case: SteadyCase, mode: str, settings: ExperimentSettings,
+                    params: RobotParams | None = None) -> SteadyOutcome:
+    """Steady-state angles of one case in one mode, and the smallest tension of each cable; the
+    controller's robot model ``params`` (nominal by default; a calibrated one).
 
     Raises :class:`ExperimentAborted` when the supervisor stops the robot.
     """
-    driver, loop = make_loop(mode, settings)
+    driver, loop = make_loop(mode, settings, params)
     low = np.full(18, np.inf)
 
     def track(_snap):
@@ -178,7 +182,7 @@ def _continuous_setup(params, paper_continuous_path):
 
 def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
                    progress: Callable[[str], None] | None = None) -> ContinuousResult:
-    params = RobotParams()
+    params = settings.robot or RobotParams()
     times, angles, table = continuous_trajectory(params)
     measured: dict[str, np.ndarray] = {}
     ise: dict[str, np.ndarray] = {}

@@ -300,6 +300,8 @@ def experiment(ctx: JobContext):
     cmd = [sys.executable, "-m", "backend.cli", "experiment", p["protocol"], "--mode", p.get("mode", "all"),
            "--seed", str(p.get("seed", 0)), "--preset", p.get("preset", "prototype"),
            "--gains", p.get("gains", "tuned"), "--json", str(out)]
+    if rt.settings.robot_params is not None:            # the service's robot model, calibrated or not
+        cmd += ["--robot-params", str(rt.settings.robot_params)]
     total = max(1, _experiment_steps(p["protocol"], p.get("mode", "all")))
     timeout = float(p.get("timeout_s") or 6 * 3600)
     log = out_dir / f"{ctx.job.id}.log"

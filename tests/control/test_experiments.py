@@ -39,6 +39,25 @@ def test_dual_loop_nulls_the_sensed_error_and_the_true_one_down_to_the_sensors_c
         assert dual.min_tension.min() > 1.0
 
 
+def test_a_sensor_calibration_in_the_model_brings_the_true_angles_to_the_target():
+    """With the angle sensors' errors known to the controller (``RobotParams.sensor_calibration``,
+    here the simulator's own), the dual loop nulls the true error instead of the sensed one."""
+    from model.params import RobotParams, SensorCalibration
+
+    sensors = SimDriver.from_preset(SETTINGS.preset, seed=SETTINGS.seed).sensors
+    calibrated = RobotParams(sensor_calibration=SensorCalibration(
+        angle_offsets=sensors.angle_offsets.tolist(), angle_scales=sensors.angle_scales.tolist(),
+        force_offsets=sensors.force_offsets.tolist(), force_gains=sensors.force_gains.tolist()))
+    case = steady_cases("composite")[1]
+    nominal = runner.run_steady_case(case, "dual", SETTINGS)
+    fixed = runner.run_steady_case(case, "dual", SETTINGS, calibrated)
+    before = np.abs(nominal.truth_deg - case.reference_deg).max()
+    after = np.abs(fixed.truth_deg - case.reference_deg).max()
+    assert before >= 0.03 and after <= 0.01 and after <= before / 4, (before, after)
+    # the snapshot's angles are the corrected ones: they read the truth, not the raw sensors
+    assert np.abs(fixed.feedback_deg - fixed.truth_deg).max() < 0.01
+
+
 def test_dual_loop_ise_is_below_open_loop_on_the_continuous_tip_following_motion():
     result = runner.run_continuous(("open", "dual"), SETTINGS)
     assert result.times[-1] > 5.0

@@ -47,6 +47,10 @@ class ConsoleConfig(BaseModel):
                                    "POST /api/console/scene-session for one that acts); null: no scene")
     teleop_timeout_s: float = Field(description="the deadman: teleoperation holds after this long without an update")
     driver: str
+    robot_model: str = Field(description="the controller's robot model: nominal, or as built naming its "
+                                         "calibrated parts (disc geometry, cables, sensors)")
+    robot_params_file: str | None = Field(None, description="the TOML file it was loaded from (csr serve "
+                                                            "--robot-params); null: the built-in nominal model")
 
 
 class ObstacleOut(BaseModel):
@@ -206,7 +210,9 @@ def get_config(runtime: RuntimeDep) -> ConsoleConfig:
         telemetry_rate_hz=runtime.settings.telemetry_rate_hz, max_joint_rate=loop.config.max_joint_rate,
         modes=[m.value for m in ControlMode], gain_presets=list(GAIN_PRESETS), scene_modes=list(MODES),
         scene_path=None if runtime.scene is None else "/scene/",
-        teleop_timeout_s=teleop_of(runtime).timeout, driver=runtime.settings.driver)
+        teleop_timeout_s=teleop_of(runtime).timeout, driver=runtime.settings.driver,
+        robot_model=p.describe(),
+        robot_params_file=None if runtime.settings.robot_params is None else str(runtime.settings.robot_params))
 
 
 # ============================================================================ scene state
