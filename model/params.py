@@ -148,16 +148,21 @@ class DiscGeometry(BaseModel):
     def holes(self) -> tuple[np.ndarray, np.ndarray]:
         """Hole positions relative to each joint centre: (a, b), each (6, 18, 3) m; a: on the D-side
         disc in the parent link's frame, b: on the P-side disc in the child link's frame."""
-        off, rad, clk = (np.asarray(getattr(self, n), dtype=float) for n in ("offsets", "radii", "clockings"))
-        out = []
-        for k, sign in ((0, -1.0), (1, 1.0)):
-            psi = HOLE_ANGLES[None, :] + clk[:, k, None]                     # (6, 18)
-            pts = np.empty((N_JOINTS, N_CABLES, 3))
-            pts[..., 0] = sign * off[:, k, None]
-            pts[..., 1] = rad[:, k, None] * np.cos(psi)
-            pts[..., 2] = rad[:, k, None] * np.sin(psi)
-            out.append(pts)
-        return out[0], out[1]
+        return disc_holes(*(np.asarray(getattr(self, n), dtype=float) for n in ("offsets", "radii", "clockings")))
+
+
+def disc_holes(offsets: np.ndarray, radii: np.ndarray, clockings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The holes (a, b), each (6, 18, 3) m, of discs with ``offsets``, ``radii`` (m) and
+    ``clockings`` (rad), each (6, 2) [joint, (D side, P side)]: see :meth:`DiscGeometry.holes`."""
+    out = []
+    for k, sign in ((0, -1.0), (1, 1.0)):
+        psi = HOLE_ANGLES[None, :] + clockings[:, k, None]                    # (6, 18)
+        pts = np.empty((N_JOINTS, N_CABLES, 3))
+        pts[..., 0] = sign * offsets[:, k, None]
+        pts[..., 1] = radii[:, k, None] * np.cos(psi)
+        pts[..., 2] = radii[:, k, None] * np.sin(psi)
+        out.append(pts)
+    return out[0], out[1]
 
 
 class CableCalibration(BaseModel):

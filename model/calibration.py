@@ -1,0 +1,239 @@
+"""Identification of an as-built robot from data taken at rest: the calibration of issue 15.
+
+The data are static poses, each held with every cable taut (dual loop), averaged: the angle
+sensors' readings ``angles`` (N, 6, 2) rad, the transducers' ``forces`` (N, 18) N and the
+motors' positions ``motors`` (N, 18) m. At rest a taut cable's motor position is
+
+    L_s = [C_s(q; discs) - C_s(0; discs)] - T l / EA - z,    q = (q_sensed - o) / (1 + s)
+
+(the path's change from the straight arm, less the cable's stretch, less its encoder-zero
+error: :func:`model.control.open_loop_command` inverted). The parameters, 96 in seven groups
+(:data:`GROUPS`), are the discs' offsets, hole-circle radii and clockings, each cable's EA and
+encoder zero, and each angle sensor's offset and scale. :func:`identify` fits them by nonlinear
+least squares (``scipy.optimize.least_squares``, a robust loss on the data), each parameter in
+units of its typical as-built error and with that error as a prior (a Gaussian around
+nominal): a maximum a posteriori estimate, and the standard uncertainty of each from the
+Jacobian at the solution.
+
+Not every parameter is separable from this data. The discs' axial offsets are not at all
+(another set of offsets fits the same data exactly: :data:`STRUCTURALLY_UNIDENTIFIED`), and a
+transducer's gain error is an EA error of its cable (only ``T / EA`` enters; the EA
+identified is the effective one). Any other parameter the data leave uncertain by more than
+half its typical error is reported as not identified and left at nominal. The rank and
+condition number of the data's Jacobian are reported too. On data simulated from a perturbed
+model (80 poses within +-0.4 rad, ``tests/model/test_calibration.py``) the other 84 are all
+identified, to 3.5 % of their typical errors (median), the errors within their reported
+uncertainties (RMS of error / uncertainty 1.0). Known simplifications: the hole play's path
+shortening (E_fir), joint compliance and friction are not modelled here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from model._cable_kernels import cable_lengths_batch, hole_coefficients_from_holes
+from model.cables import cable_free_lengths
+from model.params import (ANGLE_NAMES, N_CABLES, N_JOINTS, CableCalibration, DiscGeometry, RobotParams,
+                          SensorCalibration, disc_holes)
+
+#: (name, shape, unit, typical as-built error): the parameters, in the order of the vector
+GROUPS = (("disc_offsets", (N_JOINTS, 2), "m", 1e-4),
+          ("disc_radii", (N_JOINTS, 2), "m", 4.5e-4),
+          ("disc_clockings", (N_JOINTS, 2), "rad", 0.01),
+          ("axial_stiffness", (N_CABLES,), "N", 1.2e3),
+          ("zero_offsets", (N_CABLES,), "m", 2.5e-5),
+          ("angle_offsets", (N_JOINTS, 2), "rad", 5e-4),
+          ("angle_scales", (N_JOINTS, 2), "", 2e-3))
+
+#: groups that static cable data cannot determine at all, and why: they stay at nominal
+STRUCTURALLY_UNIDENTIFIED = {
+    "disc_offsets": ("the cable lengths at rest do not determine a disc's axial offset: another set of "
+                     "offsets (a joint's two trading against each other and the cables' zeros) fits the "
+                     "same data exactly"),
+}
+
+#: a parameter counts as identified when the data leave its standard uncertainty below this
+#: share of its typical error (the prior's)
+IDENTIFIED_BELOW = 0.5
+
+
+def parameter_names() -> list[str]:
+    """One name per parameter of the vector, e.g. ``disc_radii[joint 3, P]``, ``zero_offsets[C5]``,
+    ``angle_scales[beta_2]``."""
+    out = []
+    for name, shape, _, _ in GROUPS:
+        if shape == (N_CABLES,):
+            out += [f"{name}[C{j + 1}]" for j in range(N_CABLES)]
+        elif name.startswith("disc"):
+            out += [f"{name}[joint {i + 1}, {side}]" for i in range(N_JOINTS) for side in "DP"]
+        else:
+            out += [f"{name}[{a}]" for a in ANGLE_NAMES]
+    return out
+
+
+def _sizes() -> np.ndarray:
+    return np.concatenate([np.full(int(np.prod(shape)), typical) for _, shape, _, typical in GROUPS])
+
+
+@dataclass(frozen=True)
+class CalibrationData:
+    """Static poses at rest: ``angles`` (N, 6, 2) rad as sensed, ``forces`` (N, 18) N as sensed,
+    ``motors`` (N, 18) m."""
+
+    angles: np.ndarray
+    forces: np.ndarray
+    motors: np.ndarray
+
+    def __post_init__(self):
+        a, f, m = (np.asarray(getattr(self, k), dtype=float) for k in ("angles", "forces", "motors"))
+        n = len(a)
+        for name, value, shape in (("angles", a, (n, N_JOINTS, 2)), ("forces", f, (n, N_CABLES)),
+                                   ("motors", m, (n, N_CABLES))):
+            if value.shape != shape:
+                raise ValueError(f"calibration data: {name} must have shape {shape}; got {value.shape}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"calibration data: {name} has a non-finite value")
+        if n < 8:
+            raise ValueError(f"calibration data: {n} poses are too few (at least 8)")
+        object.__setattr__(self, "angles", a)
+        object.__setattr__(self, "forces", f)
+        object.__setattr__(self, "motors", m)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One parameter's estimate: ``value`` and ``nominal`` in ``unit``, its standard uncertainty
+    ``std`` (None when not identified), and why not when it was not."""
+
+    name: str
+    value: float
+    nominal: float
+    std: float | None
+    unit: str
+    not_identified: str | None = None
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What :func:`identify` found: the calibrated ``params``, every parameter's :class:`Estimate`,
+    the rank and condition number of the (scaled) Jacobian with every parameter free, and the
+    residual RMS (m of motor position) of the nominal model and of the calibrated one."""
+
+    params: RobotParams
+    estimates: list[Estimate]
+    rank: int
+    condition: float
+    residual_rms_nominal: float
+    residual_rms: float
+    samples: int
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def not_identified(self) -> list[Estimate]:
+        return [e for e in self.estimates if e.not_identified is not None]
+
+
+class _Model:
+    """The motor positions the parameter vector predicts for the data (scaled deviations from
+    nominal, :data:`GROUPS` order)."""
+
+    def __init__(self, data: CalibrationData, params: RobotParams):
+        self.data = data
+        self.params = params
+        d, r = params.disc_offset, params.hole_circle_radius
+        self.nominal = np.concatenate([np.full(12, d), np.full(12, r), np.zeros(12),
+                                       np.full(N_CABLES, params.cable_axial_stiffness), np.zeros(N_CABLES),
+                                       np.zeros(12), np.zeros(12)])
+        self.sizes = _sizes()
+        self.free = cable_free_lengths(params)
+        self.zero_angles = np.zeros((1, N_JOINTS, 2))
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        return self.nominal + x * self.sizes
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        v = self.values(x)
+        off, rad, clk = v[:12].reshape(6, 2), v[12:24].reshape(6, 2), v[24:36].reshape(6, 2)
+        ea, zero = v[36:54], v[54:72]
+        a_off, a_scale = v[72:84].reshape(6, 2), v[84:96].reshape(6, 2)
+        k0, g = hole_coefficients_from_holes(*disc_holes(off, rad, clk))
+        q = np.ascontiguousarray((self.data.angles - a_off) / (1.0 + a_scale))
+        c = np.empty((len(q), N_CABLES))
+        c0 = np.empty((1, N_CABLES))
+        cable_lengths_batch(q, k0, g, c)
+        cable_lengths_batch(self.zero_angles, k0, g, c0)
+        return c - c0 - self.data.forces * self.free / ea - zero
+
+
+def identify(data: CalibrationData, params: RobotParams | None = None) -> Calibration:
+    """Identify the as-built robot from ``data``, starting from ``params`` (nominal by default);
+    see the module docstring."""
+    params = params or RobotParams()
+    model = _Model(data, params)
+    names = parameter_names()
+    n = len(names)
+
+    group = np.concatenate([[g] * int(np.prod(shape)) for g, shape, _, _ in GROUPS])
+    free = np.flatnonzero([g not in STRUCTURALLY_UNIDENTIFIED for g in group])
+
+    def residuals(x_free):
+        x = np.zeros(n)
+        x[free] = x_free
+        return (model.predict(x) - data.motors).ravel()
+
+    rms0 = float(np.sqrt(np.mean(residuals(np.zeros(len(free))) ** 2)))
+    # 1. the data alone: their noise level, and the Jacobian's rank and condition
+    plain = least_squares(residuals, np.zeros(len(free)), method="trf", x_scale=1.0, max_nfev=200)
+    noise = max(float(np.sqrt(np.mean(plain.fun ** 2))), 1e-9)
+    sv = np.linalg.svd(plain.jac, compute_uv=False)
+    rank = int((sv > sv[0] * 1e-9).sum())
+    condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+
+    # 2. the data (in units of their noise) with the prior: each parameter ~ N(nominal, its
+    #    typical error); a robust loss on the data's rows
+    def weighted(x_free):
+        return np.concatenate([residuals(x_free) / noise, x_free])
+
+    fit = least_squares(weighted, plain.x, method="trf", loss="soft_l1", f_scale=3.0, x_scale=1.0, max_nfev=200)
+    std = np.full(n, np.inf)
+    std[free] = _posterior_std(fit.jac)
+    x = np.zeros(n)
+    x[free] = fit.x
+    x = np.where(std <= IDENTIFIED_BELOW, x, 0.0)                # the data-less stay at nominal
+    values = model.values(x)
+    sizes = model.sizes
+    units = np.concatenate([[unit] * int(np.prod(shape)) for _, shape, unit, _ in GROUPS])
+    estimates = []
+    for k in range(n):
+        if std[k] <= IDENTIFIED_BELOW:
+            estimates.append(Estimate(names[k], float(values[k]), float(model.nominal[k]), float(std[k] * sizes[k]),
+                                      units[k]))
+            continue
+        why = STRUCTURALLY_UNIDENTIFIED.get(group[k]) or (
+            f"the data cannot separate it from the others (they leave {std[k]:.0%} of its typical error "
+            f"uncertain)")
+        estimates.append(Estimate(names[k], float(model.nominal[k]), float(model.nominal[k]), None, units[k],
+                                  why + "; left at nominal"))
+    rms = float(np.sqrt(np.mean(residuals(x[free]) ** 2)))
+    return Calibration(_calibrated(params, values), estimates, rank, condition, rms0, rms, len(data.motors),
+                       notes=["transducer gains are not identified: only T / EA enters, the EA found is the "
+                              "effective one", "hole play (E_fir), joint compliance and friction are not modelled"])
+
+
+def _posterior_std(jac: np.ndarray) -> np.ndarray:
+    """Standard uncertainty of each (scaled) parameter from the Jacobian of the normalised data
+    and prior rows: sqrt(diag((J^T J)^-1)); the prior's rows keep J^T J invertible."""
+    return np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
+
+
+def _calibrated(params: RobotParams, v: np.ndarray) -> RobotParams:
+    """``params`` carrying the estimates ``v`` (:data:`GROUPS` order, SI)."""
+    pairs = lambda a: a.reshape(N_JOINTS, 2).tolist()   # noqa: E731
+    geometry = DiscGeometry(offsets=pairs(v[:12]), radii=pairs(v[12:24]), clockings=pairs(v[24:36]))
+    cables = CableCalibration(axial_stiffness=v[36:54].tolist(), zero_offsets=v[54:72].tolist())
+    sensors = SensorCalibration(angle_offsets=pairs(v[72:84]), angle_scales=pairs(v[84:96]))
+    return params.model_copy(update={"disc_geometry": geometry, "cable_calibration": cables,
+                                     "sensor_calibration": sensors})

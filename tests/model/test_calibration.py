@@ -1,0 +1,111 @@
+"""Identification of an as-built robot (model.calibration) on data simulated from a known
+perturbed model: it recovers what the data determine, within the reported uncertainties, and
+reports (and leaves at nominal) what they do not."""
+
+import numpy as np
+import pytest
+
+from model import calibration as cal
+from model.calibration import CalibrationData, identify
+from model.params import RobotParams
+
+
+def truth_vector(rng) -> np.ndarray:
+    """A seeded as-built robot: each parameter one typical error (GROUPS) at random."""
+    return rng.normal(0.0, 1.0, len(cal.parameter_names()))
+
+
+def simulate(x_true, params, rng, n=80, motor_noise=1e-6, angle_noise=5e-6):
+    """Static poses within +-0.4 rad, tensions 8-40 N; the readings of the perturbed robot, each
+    averaged at rest (the angle sensors' 5e-5 rad noise over 0.5 s of 2 ms samples: 5e-6 rad)."""
+    q = rng.uniform(-0.4, 0.4, (n, 6, 2))
+    tensions = rng.uniform(8.0, 40.0, (n, 18))
+    sizes = cal._sizes()
+    model = cal._Model(CalibrationData(q, tensions, np.zeros((n, 18))), params)
+    v = model.nominal + x_true * sizes
+    a_off, a_scale = v[72:84].reshape(6, 2), v[84:96].reshape(6, 2)
+    sensed = q * (1 + a_scale) + a_off + rng.normal(0, angle_noise, q.shape)
+    # the motors of the true robot at the true angles: the model's prediction from the exact sensing
+    exact = cal._Model(CalibrationData(q * (1 + a_scale) + a_off, tensions, np.zeros((n, 18))), params)
+    motors = exact.predict(x_true) + rng.normal(0, motor_noise, (n, 18))
+    return CalibrationData(sensed, tensions, motors)
+
+
+@pytest.fixture(scope="module")
+def case():
+    """A robot perturbed in every parameter by its typical error, identified from 80 poses."""
+    rng = np.random.default_rng(11)
+    params = RobotParams()
+    x_true = truth_vector(rng)
+    x_true[:12] = 0.0          # the disc offsets: static data cannot determine them (reported below)
+    data = simulate(x_true, params, rng)
+    return params, x_true, data, identify(data, params)
+
+
+def test_it_recovers_what_the_data_determine_within_the_uncertainties(case):
+    params, x_true, data, result = case
+    true_values = cal._Model(data, params).nominal + x_true * cal._sizes()
+    found = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
+    assert len(found) >= 70, [e.name for e in result.not_identified]
+    z = np.array([(result.estimates[k].value - true_values[k]) / result.estimates[k].std for k in found])
+    assert np.abs(z).max() < 4.5 and 0.4 < np.sqrt(np.mean(z ** 2)) < 1.8, np.round(z, 1)
+    # the identified ones are known far better than before: most to a tenth of their typical error
+    rel = np.array([result.estimates[k].std for k in found]) / cal._sizes()[found]
+    assert np.median(rel) < 0.15
+    # the residual falls from the as-built errors' size to the noise's
+    assert result.residual_rms_nominal > 20 * result.residual_rms and result.residual_rms < 3e-6
+    assert result.rank == len(cal.parameter_names()) - 12 and 10 < result.condition < 1e5
+
+
+def test_what_it_cannot_separate_is_reported_and_left_at_nominal(case):
+    params, _, _, result = case
+    missing = {e.name: e for e in result.not_identified}
+    offsets = [n for n in cal.parameter_names() if n.startswith("disc_offsets")]
+    assert set(offsets) <= set(missing)
+    for e in missing.values():
+        assert e.value == e.nominal and e.std is None and "left at nominal" in e.not_identified
+    assert "fits the same data exactly" in missing[offsets[0]].not_identified
+    assert np.all(np.asarray(result.params.disc_geometry.offsets) == params.disc_offset)
+
+
+def test_a_second_set_of_disc_offsets_fits_the_same_data_exactly(params):
+    """Why the offsets are not identified: from noiseless data of a robot with disc offset
+    errors, a free fit reaches zero residual at other offsets."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(11)
+    x_true = truth_vector(rng)
+    data = simulate(x_true, params, rng, motor_noise=0.0, angle_noise=0.0)
+    model = cal._Model(data, params)
+    fit = least_squares(lambda x: (model.predict(x) - data.motors).ravel(), np.zeros(len(x_true)), method="trf",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    assert np.sqrt(np.mean(fit.fun ** 2)) < 1e-12                  # an exact fit...
+    assert np.abs(fit.x[:12] - x_true[:12]).max() > 0.5              # ... at other disc offsets
+
+
+def test_the_calibrated_model_predicts_poses_it_never_saw(case):
+    params, x_true, _, result = case
+    rng = np.random.default_rng(99)
+    fresh = simulate(x_true, params, rng, n=30)
+    from model.control import open_loop_command
+    from model.kinematics import cable_lengths
+
+    def predicted(p):
+        q = p.sensor_calibration.true_angles(fresh.angles) if p.sensor_calibration else fresh.angles
+        return np.array([open_loop_command(cable_lengths(qk, p) - cable_lengths(np.zeros((6, 2)), p), t, p)
+                         for qk, t in zip(q, fresh.forces)])
+
+    err_nominal = np.abs(predicted(params) - fresh.motors).max()
+    err_calibrated = np.abs(predicted(result.params) - fresh.motors).max()
+    assert err_calibrated < 1e-5 and err_calibrated < err_nominal / 10, (err_nominal, err_calibrated)
+
+
+def test_bad_data_are_refused_naming_the_array():
+    with pytest.raises(ValueError, match="angles must have shape"):
+        CalibrationData(np.zeros((10, 6)), np.zeros((10, 18)), np.zeros((10, 18)))
+    with pytest.raises(ValueError, match="too few"):
+        CalibrationData(np.zeros((3, 6, 2)), np.zeros((3, 18)), np.zeros((3, 18)))
+    bad = np.zeros((10, 18))
+    bad[2, 4] = np.nan
+    with pytest.raises(ValueError, match="forces has a non-finite"):
+        CalibrationData(np.zeros((10, 6, 2)), bad, np.zeros((10, 18)))
