@@ -4,12 +4,13 @@ The data are static poses, each held with every cable taut (dual loop), averaged
 sensors' readings ``angles`` (N, 6, 2) rad, the transducers' ``forces`` (N, 18) N and the
 motors' positions ``motors`` (N, 18) m. At rest a taut cable's motor position is
 
-    L_s = [C_s(q; discs) - C_s(0; discs)] - T l / EA - z,    q = (q_sensed - o) / (1 + s)
+    L_s = [C_s(q; discs) - C_s(0; discs)] - E_fir(q; play) - T l / EA - z,    q = (q_sensed - o) / (1 + s)
 
 (the path's change from the straight arm, less the cable's stretch, less its encoder-zero
-error: :func:`model.control.open_loop_command` inverted). The parameters, 96 in seven groups
+error: :func:`model.control.open_loop_command` inverted). The parameters, 102 in eight groups
 (:data:`GROUPS`), are the discs' offsets, hole-circle radii and clockings, each cable's EA and
-encoder zero, and each angle sensor's offset and scale. :func:`identify` fits them by nonlinear
+encoder zero, each angle sensor's offset and scale, and each joint's hole play (the D and P
+holes' together: only their sum shortens the path, E_fir). :func:`identify` fits them by nonlinear
 least squares (``scipy.optimize.least_squares``, a robust loss on the data), each parameter in
 units of its typical as-built error and with that error as a prior (a Gaussian around
 nominal): a maximum a posteriori estimate, and the standard uncertainty of each from the
@@ -36,6 +37,7 @@ from scipy.optimize import least_squares
 
 from model._cable_kernels import cable_lengths_batch, hole_coefficients_from_holes
 from model.cables import cable_free_lengths
+from model.kinematics import BEND_SMOOTHING, CABLE_IN_JOINT
 from model.params import (ANGLE_NAMES, N_CABLES, N_JOINTS, CableCalibration, DiscGeometry, RobotParams,
                           SensorCalibration, disc_holes)
 
@@ -46,7 +48,8 @@ GROUPS = (("disc_offsets", (N_JOINTS, 2), "m", 1e-4),
           ("axial_stiffness", (N_CABLES,), "N", 1.2e3),
           ("zero_offsets", (N_CABLES,), "m", 2.5e-5),
           ("angle_offsets", (N_JOINTS, 2), "rad", 5e-4),
-          ("angle_scales", (N_JOINTS, 2), "", 2e-3))
+          ("angle_scales", (N_JOINTS, 2), "", 2e-3),
+          ("hole_plays", (N_JOINTS,), "m", 5e-4))
 
 #: groups that static cable data cannot determine at all, and why: they stay at nominal
 STRUCTURALLY_UNIDENTIFIED = {
@@ -67,6 +70,8 @@ def parameter_names() -> list[str]:
     for name, shape, _, _ in GROUPS:
         if shape == (N_CABLES,):
             out += [f"{name}[C{j + 1}]" for j in range(N_CABLES)]
+        elif shape == (N_JOINTS,):
+            out += [f"{name}[joint {i + 1}]" for i in range(N_JOINTS)]
         elif name.startswith("disc"):
             out += [f"{name}[joint {i + 1}, {side}]" for i in range(N_JOINTS) for side in "DP"]
         else:
@@ -146,10 +151,11 @@ class _Model:
         d, r = params.disc_offset, params.hole_circle_radius
         self.nominal = np.concatenate([np.full(12, d), np.full(12, r), np.zeros(12),
                                        np.full(N_CABLES, params.cable_axial_stiffness), np.zeros(N_CABLES),
-                                       np.zeros(12), np.zeros(12)])
+                                       np.zeros(12), np.zeros(12), np.zeros(N_JOINTS)])
         self.sizes = _sizes()
         self.free = cable_free_lengths(params)
         self.zero_angles = np.zeros((1, N_JOINTS, 2))
+        self.in_joint = CABLE_IN_JOINT.astype(float)
 
     def values(self, x: np.ndarray) -> np.ndarray:
         return self.nominal + x * self.sizes
@@ -159,13 +165,18 @@ class _Model:
         off, rad, clk = v[:12].reshape(6, 2), v[12:24].reshape(6, 2), v[24:36].reshape(6, 2)
         ea, zero = v[36:54], v[54:72]
         a_off, a_scale = v[72:84].reshape(6, 2), v[84:96].reshape(6, 2)
+        play = v[96:102]
         k0, g = hole_coefficients_from_holes(*disc_holes(off, rad, clk))
         q = np.ascontiguousarray((self.data.angles - a_off) / (1.0 + a_scale))
         c = np.empty((len(q), N_CABLES))
         c0 = np.empty((1, N_CABLES))
         cable_lengths_batch(q, k0, g, c)
         cable_lengths_batch(self.zero_angles, k0, g, c0)
-        return c - c0 - self.data.forces * self.free / ea - zero
+        # E_fir: each bent gap shortens every cable through it (kinematics.hole_play_shortening)
+        gamma = np.arccos(np.clip(np.cos(q[..., 0]) * np.cos(q[..., 1]), -1.0, 1.0))
+        smooth = np.sqrt(gamma ** 2 + BEND_SMOOTHING ** 2) - BEND_SMOOTHING
+        shortening = (2.0 * play * np.sin(0.25 * smooth)) @ self.in_joint
+        return c - c0 - shortening - self.data.forces * self.free / ea - zero
 
 
 def identify(data: CalibrationData, params: RobotParams | None = None) -> Calibration:
@@ -232,7 +243,9 @@ def _posterior_std(jac: np.ndarray) -> np.ndarray:
 def _calibrated(params: RobotParams, v: np.ndarray) -> RobotParams:
     """``params`` carrying the estimates ``v`` (:data:`GROUPS` order, SI)."""
     pairs = lambda a: a.reshape(N_JOINTS, 2).tolist()   # noqa: E731
-    geometry = DiscGeometry(offsets=pairs(v[:12]), radii=pairs(v[12:24]), clockings=pairs(v[24:36]))
+    play = np.maximum(v[96:102], 0.0) / 2.0                 # the joint's play, half on each disc
+    geometry = DiscGeometry(offsets=pairs(v[:12]), radii=pairs(v[12:24]), clockings=pairs(v[24:36]),
+                            plays=np.stack([play, play], axis=1).tolist())
     cables = CableCalibration(axial_stiffness=v[36:54].tolist(), zero_offsets=v[54:72].tolist())
     sensors = SensorCalibration(angle_offsets=pairs(v[72:84]), angle_scales=pairs(v[84:96]))
     return params.model_copy(update={"disc_geometry": geometry, "cable_calibration": cables,

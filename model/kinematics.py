@@ -280,6 +280,40 @@ def cable_lengths(angles, params: RobotParams) -> np.ndarray:
     return out.reshape(a.shape[:-2] + (N_CABLES,))
 
 
+#: rad: the joint bend below which a cable cannot choose a side of its holes to hug (the bend is
+#: smoothed there, as the simulator's E_fir is)
+BEND_SMOOTHING = 0.01
+
+
+def hole_play_shortening(angles, params: RobotParams) -> np.ndarray:
+    """E_fir: how much shorter (..., 18) m each cable's path is than its hole distances say, from
+    the radial play of the holes (``params.disc_geometry.plays``; zero without). A cable turned
+    by theta in a hole of play delta hugs the inside of the bend and shortens by 2 delta
+    sin(theta / 2); each hole of joint i's gap turns it by about gamma_i / 2, gamma_i =
+    arccos(cos alpha_i cos beta_i), so gap i shortens every cable through it by 2 (delta_D +
+    delta_P) sin(gamma_s / 4), gamma_s smoothed below :data:`BEND_SMOOTHING`."""
+    a = check_angles(angles)
+    geometry = params.disc_geometry
+    out = np.zeros(a.shape[:-2] + (N_CABLES,))
+    if geometry is None or not any(p for pair in geometry.plays for p in pair):
+        return out
+    cos_g = np.clip(np.cos(a[..., 0]) * np.cos(a[..., 1]), -1.0, 1.0)
+    gamma = np.arccos(cos_g)                                            # (..., 6)
+    smooth = np.sqrt(gamma ** 2 + BEND_SMOOTHING ** 2) - BEND_SMOOTHING
+    per_gap = 2.0 * np.asarray(geometry.plays).sum(axis=1) * np.sin(0.25 * smooth)     # (..., 6)
+    return per_gap @ CABLE_IN_JOINT.astype(float)
+
+
+def cable_path_lengths(angles, params: RobotParams) -> np.ndarray:
+    """The cables' pseudo total lengths (..., 18) m as their paths run: :func:`cable_lengths`
+    less the hole play's shortening (:func:`hole_play_shortening`, E_fir); equal to
+    :func:`cable_lengths` on a robot without play."""
+    lengths = cable_lengths(angles, params)
+    if params.disc_geometry is None:
+        return lengths
+    return lengths - hole_play_shortening(angles, params)
+
+
 def cable_zero_lengths(params: RobotParams) -> np.ndarray:
     """C_s of the straight arm (2d t_j per cable), shape (18,), m."""
     return 2.0 * params.disc_offset * CABLE_JOINT.astype(float)

@@ -123,14 +123,22 @@ class DiscGeometry(BaseModel):
     offsets: tuple[Pair, ...]
     radii: tuple[Pair, ...]
     clockings: tuple[Pair, ...]
+    #: radial play of the disc's holes, m (hole radius less cable radius): a cable turned in a
+    #: hole hugs the inside of the bend and its path shortens (E_fir); zero in the design
+    plays: tuple[Pair, ...] = ((0.0, 0.0),) * N_JOINTS
 
     @model_validator(mode="after")
     def _shapes(self) -> "DiscGeometry":
-        for name in ("offsets", "radii", "clockings"):
+        for name in ("offsets", "radii", "clockings", "plays"):
             value = getattr(self, name)
             if len(value) != N_JOINTS:
                 raise ValueError(f"disc_geometry.{name}: expected {N_JOINTS} (D side, P side) pairs, one per "
                                  f"joint; got {len(value)}")
+        plays = np.asarray(self.plays, dtype=float)
+        if plays.min() < 0.0:
+            i, k = np.unravel_index(int(plays.argmin()), plays.shape)
+            raise ValueError(f"disc_geometry.plays[{i}][{k}] (joint {i + 1}, {'DP'[k]} side) must not be negative, "
+                             f"m; got {plays[i, k]!r}")
         for name in ("offsets", "radii"):
             a = np.asarray(getattr(self, name), dtype=float)
             if a.min() <= 0.0:

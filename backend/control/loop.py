@@ -544,7 +544,7 @@ class ControlLoop:
         self._ref_clock = self._time
         self._reference = HoldReference(angles, table)
         self._hold_command = None
-        theory = kinematics.cable_lengths(angles, self.params) - self._zero_lengths
+        theory = kinematics.cable_path_lengths(angles, self.params) - self._zero_lengths
         tensions = dynamics.static_tensions(angles, self.params).tensions
         self.controller.reset_from(np.array(frame.motor_positions, dtype=float), theory, tensions)
         self._last_command = np.array(frame.motor_positions, dtype=float)
@@ -586,7 +586,7 @@ class ControlLoop:
         measured = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         forces = self._last_good("forces", frame.cable_forces, frame.cable_forces_valid)
         # estimate: D_F from the measured angles
-        distances = kinematics.cable_lengths(measured, self.params) - self._zero_lengths
+        distances = kinematics.cable_path_lengths(measured, self.params) - self._zero_lengths
         if self._tension_up is not None and self._state is LoopState.RUNNING:
             self._tension_up_tick()
         if not self._slack_armed and self._tension_up is None:
@@ -600,7 +600,7 @@ class ControlLoop:
         ref = self._reference.sample(self._ref_clock)
         # control: T_T by the inverse dynamics at the desired state, L_T, the law
         inv = dynamics.inverse_dynamics(ref.angles, ref.rates, ref.accels, self.params)
-        theory = kinematics.cable_lengths(ref.angles, self.params) - self._zero_lengths
+        theory = kinematics.cable_path_lengths(ref.angles, self.params) - self._zero_lengths
         if self._state is LoopState.RUNNING:
             command = self.controller.update(theory, distances, inv.tensions, forces)
         else:                                   # stopped: the integrators stay where they were

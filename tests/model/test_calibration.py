@@ -11,8 +11,11 @@ from model.params import RobotParams
 
 
 def truth_vector(rng) -> np.ndarray:
-    """A seeded as-built robot: each parameter one typical error (GROUPS) at random."""
-    return rng.normal(0.0, 1.0, len(cal.parameter_names()))
+    """A seeded as-built robot: each parameter one typical error (GROUPS) at random; the hole
+    plays positive."""
+    x = rng.normal(0.0, 1.0, len(cal.parameter_names()))
+    x[96:] = np.abs(x[96:])
+    return x
 
 
 def simulate(x_true, params, rng, n=80, motor_noise=1e-6, angle_noise=5e-6):
@@ -46,7 +49,9 @@ def test_it_recovers_what_the_data_determine_within_the_uncertainties(case):
     params, x_true, data, result = case
     true_values = cal._Model(data, params).nominal + x_true * cal._sizes()
     found = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
-    assert len(found) >= 70, [e.name for e in result.not_identified]
+    assert len(found) >= 76, [e.name for e in result.not_identified]
+    plays = [k for k, n in enumerate(cal.parameter_names()) if n.startswith("hole_plays")]
+    assert set(plays) <= set(found)
     z = np.array([(result.estimates[k].value - true_values[k]) / result.estimates[k].std for k in found])
     assert np.abs(z).max() < 4.5 and 0.4 < np.sqrt(np.mean(z ** 2)) < 1.8, np.round(z, 1)
     # the identified ones are known far better than before: most to a tenth of their typical error
@@ -88,11 +93,11 @@ def test_the_calibrated_model_predicts_poses_it_never_saw(case):
     rng = np.random.default_rng(99)
     fresh = simulate(x_true, params, rng, n=30)
     from model.control import open_loop_command
-    from model.kinematics import cable_lengths
+    from model.kinematics import cable_path_lengths
 
     def predicted(p):
         q = p.sensor_calibration.true_angles(fresh.angles) if p.sensor_calibration else fresh.angles
-        return np.array([open_loop_command(cable_lengths(qk, p) - cable_lengths(np.zeros((6, 2)), p), t, p)
+        return np.array([open_loop_command(cable_path_lengths(qk, p) - cable_path_lengths(np.zeros((6, 2)), p), t, p)
                          for qk, t in zip(q, fresh.forces)])
 
     err_nominal = np.abs(predicted(params) - fresh.motors).max()

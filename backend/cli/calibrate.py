@@ -1,0 +1,64 @@
+"""``csr calibrate``: identify the simulated robot as built and write a calibrated robot model.
+
+It holds ``--poses`` excitation poses in dual loop on a fresh simulated robot (lockstep, the
+controller never reads the truth), identifies the as-built parameters
+(:mod:`model.calibration`), prints every estimate with its uncertainty and what the data could
+not determine, and writes the calibrated ``RobotParams`` TOML (``--output``) that ``csr serve
+--robot-params`` and ``csr experiment --robot-params`` load. ``--compare`` then runs the open
+loop over Tables 2-5 with the nominal and the calibrated model (true-angle errors, degrees).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+NAME = "calibrate"
+HELP = "identify the simulated robot as built from poses held at rest; write a calibrated robot model"
+
+
+def configure(parser: argparse.ArgumentParser):
+    parser.add_argument("--output", "-o", metavar="FILE", required=True, help="the calibrated RobotParams TOML")
+    parser.add_argument("--poses", type=int, default=60, help="excitation poses (8 to 1000; default 60)")
+    parser.add_argument("--amplitude-deg", type=float, default=17.0,
+                        help="largest angle of the excitation poses, degrees (default 17)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated as-built robot")
+    parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
+    parser.add_argument("--compare", action="store_true",
+                        help="then compare the open loop with the nominal and the calibrated model")
+
+    def run(args: argparse.Namespace) -> int:
+        import math
+
+        from backend.experiments import calibration, runner
+        from model.calibration import identify
+        from model.params import RobotParams
+
+        out = Path(args.output)
+        if not out.parent.is_dir():
+            raise ValueError(f"--output: the folder {out.parent} does not exist")
+        if not 0.0 < args.amplitude_deg <= 30.0:
+            raise ValueError(f"--amplitude-deg must be in (0, 30] degrees; got {args.amplitude_deg}")
+        started = time.monotonic()
+
+        def progress(text: str) -> None:
+            print(f"[{time.monotonic() - started:6.1f} s] {text}", file=sys.stderr, flush=True)
+
+        settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed)
+        poses = calibration.excitation_poses(RobotParams(), args.poses, math.radians(args.amplitude_deg), args.seed)
+        data = calibration.collect(settings, poses, progress)
+        result = identify(data)
+        print(calibration.report(result))
+        result.params.to_toml(out)
+        print(f"calibrated robot model written to {out} ({result.params.describe()})")
+        if args.compare:
+            cmp = calibration.compare_open_loop(settings, result.params, progress)
+            print("open loop, largest true error per case (deg): nominal model -> calibrated model")
+            for name, a, b in zip(cmp.cases, cmp.nominal_deg, cmp.calibrated_deg):
+                print(f"  {name:16s} {a:7.3f} -> {b:7.3f}")
+            print(f"  worst            {cmp.nominal_deg.max():7.3f} -> {cmp.calibrated_deg.max():7.3f}")
+        return 0
+
+    return run
