@@ -78,8 +78,6 @@ export class ControlPanel {
     this.render(r.gains);
     // show the preset the gains in use are, if they are one
     const same = Object.entries(r.presets).find(([, g]) => JSON.stringify(g) === JSON.stringify(r.gains));
-    const cfg = app.config;
-    $("#robot-model").textContent = cfg.robot_model + (cfg.robot_params_file ? ` — ${cfg.robot_params_file}` : "");
     const sel = $("#gain-preset");
     $$("#gain-preset option[data-custom]").forEach((o) => o.remove());
     if (same) sel.value = same[0];

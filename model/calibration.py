@@ -10,7 +10,8 @@ motors' positions ``motors`` (N, 18) m. At rest a taut cable's motor position is
 error: :func:`model.control.open_loop_command` inverted). The parameters, 102 in eight groups
 (:data:`GROUPS`), are the discs' offsets, hole-circle radii and clockings, each cable's EA and
 encoder zero, each angle sensor's offset and scale, and each joint's hole play (the D and P
-holes' together: only their sum shortens the path, E_fir). :func:`identify` fits them by nonlinear
+holes' together: only their sum shortens the path, E_fir); with ``per_hole``, also each
+hole's own radial and angular position error (two more groups). :func:`identify` fits them by nonlinear
 least squares (``scipy.optimize.least_squares``, a robust loss on the data), each parameter in
 units of its typical as-built error and with that error as a prior (a Gaussian around
 nominal): a maximum a posteriori estimate, and the standard uncertainty of each from the
@@ -49,7 +50,22 @@ GROUPS = (("disc_offsets", (N_JOINTS, 2), "m", 1e-4),
           ("zero_offsets", (N_CABLES,), "m", 2.5e-5),
           ("angle_offsets", (N_JOINTS, 2), "rad", 5e-4),
           ("angle_scales", (N_JOINTS, 2), "", 2e-3),
-          ("hole_plays", (N_JOINTS,), "m", 5e-4))
+          ("hole_plays", (N_JOINTS,), "m", 5e-4),
+          ("hole_radii", (N_JOINTS, 2, N_CABLES), "m", 2e-4),
+          ("hole_angles", (N_JOINTS, 2, N_CABLES), "rad", 0.01))
+
+
+def _slices() -> dict[str, slice]:
+    """Where each group sits in the parameter vector."""
+    out, start = {}, 0
+    for name, shape, _, _ in GROUPS:
+        size = int(np.prod(shape))
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+SLICES = _slices()
 
 #: groups that static cable data cannot determine at all, and why: they stay at nominal
 STRUCTURALLY_UNIDENTIFIED = {
@@ -72,6 +88,9 @@ def parameter_names() -> list[str]:
             out += [f"{name}[C{j + 1}]" for j in range(N_CABLES)]
         elif shape == (N_JOINTS,):
             out += [f"{name}[joint {i + 1}]" for i in range(N_JOINTS)]
+        elif len(shape) == 3:
+            out += [f"{name}[joint {i + 1}, {side}, C{j + 1}]" for i in range(N_JOINTS) for side in "DP"
+                    for j in range(N_CABLES)]
         elif name.startswith("disc"):
             out += [f"{name}[joint {i + 1}, {side}]" for i in range(N_JOINTS) for side in "DP"]
         else:
@@ -149,9 +168,10 @@ class _Model:
         self.data = data
         self.params = params
         d, r = params.disc_offset, params.hole_circle_radius
-        self.nominal = np.concatenate([np.full(12, d), np.full(12, r), np.zeros(12),
-                                       np.full(N_CABLES, params.cable_axial_stiffness), np.zeros(N_CABLES),
-                                       np.zeros(12), np.zeros(12), np.zeros(N_JOINTS)])
+        self.nominal = np.zeros(SLICES["hole_angles"].stop)
+        self.nominal[SLICES["disc_offsets"]] = d
+        self.nominal[SLICES["disc_radii"]] = r
+        self.nominal[SLICES["axial_stiffness"]] = params.cable_axial_stiffness
         self.sizes = _sizes()
         self.free = cable_free_lengths(params)
         self.zero_angles = np.zeros((1, N_JOINTS, 2))
@@ -161,12 +181,11 @@ class _Model:
         return self.nominal + x * self.sizes
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        v = self.values(x)
-        off, rad, clk = v[:12].reshape(6, 2), v[12:24].reshape(6, 2), v[24:36].reshape(6, 2)
-        ea, zero = v[36:54], v[54:72]
-        a_off, a_scale = v[72:84].reshape(6, 2), v[84:96].reshape(6, 2)
-        play = v[96:102]
-        k0, g = hole_coefficients_from_holes(*disc_holes(off, rad, clk))
+        grp = _groups(self.values(x))
+        ea, zero, play = grp["axial_stiffness"], grp["zero_offsets"], grp["hole_plays"]
+        a_off, a_scale = grp["angle_offsets"], grp["angle_scales"]
+        k0, g = hole_coefficients_from_holes(*disc_holes(grp["disc_offsets"], grp["disc_radii"], grp["disc_clockings"],
+                                                         grp["hole_radii"], grp["hole_angles"]))
         q = np.ascontiguousarray((self.data.angles - a_off) / (1.0 + a_scale))
         c = np.empty((len(q), N_CABLES))
         c0 = np.empty((1, N_CABLES))
@@ -179,16 +198,22 @@ class _Model:
         return c - c0 - shortening - self.data.forces * self.free / ea - zero
 
 
-def identify(data: CalibrationData, params: RobotParams | None = None) -> Calibration:
+def identify(data: CalibrationData, params: RobotParams | None = None, *, per_hole: bool = False) -> Calibration:
     """Identify the as-built robot from ``data``, starting from ``params`` (nominal by default);
-    see the module docstring."""
+    see the module docstring. ``per_hole``: also each hole's own radial and angular position
+    (252 more parameters, for the holes a cable runs through; they need many poses)."""
     params = params or RobotParams()
     model = _Model(data, params)
     names = parameter_names()
     n = len(names)
 
     group = np.concatenate([[g] * int(np.prod(shape)) for g, shape, _, _ in GROUPS])
-    free = np.flatnonzero([g not in STRUCTURALLY_UNIDENTIFIED for g in group])
+    empty = np.zeros(n, dtype=bool)                       # holes no cable runs through: no data on them
+    for name in ("hole_radii", "hole_angles"):
+        empty[SLICES[name]] = np.repeat(~CABLE_IN_JOINT[:, None, :], 2, axis=1).ravel()
+    skipped = np.isin(group, ["hole_radii", "hole_angles"]) & (not per_hole)
+    free = np.flatnonzero([g not in STRUCTURALLY_UNIDENTIFIED and not e and not k
+                           for g, e, k in zip(group, empty, skipped)])
 
     def residuals(x_free):
         x = np.zeros(n)
@@ -223,7 +248,8 @@ def identify(data: CalibrationData, params: RobotParams | None = None) -> Calibr
             estimates.append(Estimate(names[k], float(values[k]), float(model.nominal[k]), float(std[k] * sizes[k]),
                                       units[k]))
             continue
-        why = STRUCTURALLY_UNIDENTIFIED.get(group[k]) or (
+        why = ("no cable runs through this hole" if empty[k] else "not fitted (per_hole is off)" if skipped[k]
+               else STRUCTURALLY_UNIDENTIFIED.get(group[k])) or (
             f"the data cannot separate it from the others (they leave {std[k]:.0%} of its typical error "
             f"uncertain)")
         estimates.append(Estimate(names[k], float(model.nominal[k]), float(model.nominal[k]), None, units[k],
@@ -240,13 +266,20 @@ def _posterior_std(jac: np.ndarray) -> np.ndarray:
     return np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
 
 
+def _groups(v: np.ndarray) -> dict[str, np.ndarray]:
+    """The parameter vector ``v`` (SI) as its groups, each in its shape."""
+    return {name: v[SLICES[name]].reshape(shape) for name, shape, _, _ in GROUPS}
+
+
 def _calibrated(params: RobotParams, v: np.ndarray) -> RobotParams:
     """``params`` carrying the estimates ``v`` (:data:`GROUPS` order, SI)."""
-    pairs = lambda a: a.reshape(N_JOINTS, 2).tolist()   # noqa: E731
-    play = np.maximum(v[96:102], 0.0) / 2.0                 # the joint's play, half on each disc
-    geometry = DiscGeometry(offsets=pairs(v[:12]), radii=pairs(v[12:24]), clockings=pairs(v[24:36]),
-                            plays=np.stack([play, play], axis=1).tolist())
-    cables = CableCalibration(axial_stiffness=v[36:54].tolist(), zero_offsets=v[54:72].tolist())
-    sensors = SensorCalibration(angle_offsets=pairs(v[72:84]), angle_scales=pairs(v[84:96]))
+    g = _groups(v)
+    play = np.maximum(g["hole_plays"], 0.0) / 2.0            # the joint's play, half on each disc
+    geometry = DiscGeometry(offsets=g["disc_offsets"].tolist(), radii=g["disc_radii"].tolist(),
+                            clockings=g["disc_clockings"].tolist(), plays=np.stack([play, play], axis=1).tolist(),
+                            hole_radius_errors=g["hole_radii"].tolist() if g["hole_radii"].any() else None,
+                            hole_angle_errors=g["hole_angles"].tolist() if g["hole_angles"].any() else None)
+    cables = CableCalibration(axial_stiffness=g["axial_stiffness"].tolist(), zero_offsets=g["zero_offsets"].tolist())
+    sensors = SensorCalibration(angle_offsets=g["angle_offsets"].tolist(), angle_scales=g["angle_scales"].tolist())
     return params.model_copy(update={"disc_geometry": geometry, "cable_calibration": cables,
                                      "sensor_calibration": sensors})

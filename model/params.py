@@ -126,9 +126,18 @@ class DiscGeometry(BaseModel):
     #: radial play of the disc's holes, m (hole radius less cable radius): a cable turned in a
     #: hole hugs the inside of the bend and its path shortens (E_fir); zero in the design
     plays: tuple[Pair, ...] = ((0.0, 0.0),) * N_JOINTS
+    #: each hole's own radial (m) and angular (rad) position error on its disc, beyond the
+    #: disc's circle and clocking: [joint][D, P side][cable], 6 x 2 x 18; None: none
+    hole_radius_errors: tuple[tuple[tuple[Finite, ...], ...], ...] | None = None
+    hole_angle_errors: tuple[tuple[tuple[Finite, ...], ...], ...] | None = None
 
     @model_validator(mode="after")
     def _shapes(self) -> "DiscGeometry":
+        for name in ("hole_radius_errors", "hole_angle_errors"):
+            value = getattr(self, name)
+            if value is not None and np.shape(value) != (N_JOINTS, 2, N_CABLES):
+                raise ValueError(f"disc_geometry.{name}: expected {N_JOINTS} x 2 x {N_CABLES} values "
+                                 f"([joint][D, P side][cable]); got shape {np.shape(value)}")
         for name in ("offsets", "radii", "clockings", "plays"):
             value = getattr(self, name)
             if len(value) != N_JOINTS:
@@ -156,19 +165,29 @@ class DiscGeometry(BaseModel):
     def holes(self) -> tuple[np.ndarray, np.ndarray]:
         """Hole positions relative to each joint centre: (a, b), each (6, 18, 3) m; a: on the D-side
         disc in the parent link's frame, b: on the P-side disc in the child link's frame."""
-        return disc_holes(*(np.asarray(getattr(self, n), dtype=float) for n in ("offsets", "radii", "clockings")))
+        errors = [None if getattr(self, n) is None else np.asarray(getattr(self, n), dtype=float)
+                  for n in ("hole_radius_errors", "hole_angle_errors")]
+        return disc_holes(*(np.asarray(getattr(self, n), dtype=float) for n in ("offsets", "radii", "clockings")),
+                          *errors)
 
 
-def disc_holes(offsets: np.ndarray, radii: np.ndarray, clockings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def disc_holes(offsets: np.ndarray, radii: np.ndarray, clockings: np.ndarray, radius_errors: np.ndarray | None = None,
+               angle_errors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The holes (a, b), each (6, 18, 3) m, of discs with ``offsets``, ``radii`` (m) and
-    ``clockings`` (rad), each (6, 2) [joint, (D side, P side)]: see :meth:`DiscGeometry.holes`."""
+    ``clockings`` (rad), each (6, 2) [joint, (D side, P side)], and each hole's own errors
+    (6, 2, 18) m / rad: see :meth:`DiscGeometry.holes`."""
     out = []
     for k, sign in ((0, -1.0), (1, 1.0)):
         psi = HOLE_ANGLES[None, :] + clockings[:, k, None]                    # (6, 18)
+        rad = np.broadcast_to(radii[:, k, None], (N_JOINTS, N_CABLES))
+        if angle_errors is not None:
+            psi = psi + angle_errors[:, k, :]
+        if radius_errors is not None:
+            rad = rad + radius_errors[:, k, :]
         pts = np.empty((N_JOINTS, N_CABLES, 3))
         pts[..., 0] = sign * offsets[:, k, None]
-        pts[..., 1] = radii[:, k, None] * np.cos(psi)
-        pts[..., 2] = radii[:, k, None] * np.sin(psi)
+        pts[..., 1] = rad * np.cos(psi)
+        pts[..., 2] = rad * np.sin(psi)
         out.append(pts)
     return out[0], out[1]
 

@@ -26,6 +26,8 @@ def configure(parser: argparse.ArgumentParser):
                         help="largest angle of the excitation poses, degrees (default 17)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated as-built robot")
     parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
+    parser.add_argument("--per-hole", action="store_true",
+                        help="also fit each hole's own position (252 more parameters: use 100 poses or more)")
     parser.add_argument("--compare", action="store_true",
                         help="then compare the open loop with the nominal and the calibrated model")
 
@@ -49,7 +51,7 @@ def configure(parser: argparse.ArgumentParser):
         settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed)
         poses = calibration.excitation_poses(RobotParams(), args.poses, math.radians(args.amplitude_deg), args.seed)
         data = calibration.collect(settings, poses, progress)
-        result = identify(data)
+        result = identify(data, per_hole=args.per_hole)
         print(calibration.report(result))
         result.params.to_toml(out)
         print(f"calibrated robot model written to {out} ({result.params.describe()})")

@@ -110,6 +110,7 @@ def report(result: Calibration) -> str:
         for e in missing:
             reasons.setdefault(e.not_identified, []).append(e.name)
         for why, names in reasons.items():
-            lines.append(f"  {', '.join(names)}: {why}")
+            shown = ", ".join(names) if len(names) <= 8 else f"{len(names)} parameters ({', '.join(names[:3])}, ...)"
+            lines.append(f"  {shown}: {why}")
     lines += [f"note: {n}" for n in result.notes]
     return "\n".join(lines)

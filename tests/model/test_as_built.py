@@ -17,12 +17,14 @@ from tests.conftest import random_angles
 
 def as_built(params: RobotParams, seed: int = 3) -> RobotParams:
     """``params`` with seeded disc errors of the prototype's sizes (0.1 mm offsets, 0.45 mm
-    circle radii, 0.01 rad clockings)."""
+    circle radii, 0.01 rad clockings, and each hole 0.2 mm and 0.01 rad off)."""
     rng = np.random.default_rng(seed)
     d, r = params.disc_offset, params.hole_circle_radius
     geometry = DiscGeometry(offsets=(d + rng.normal(0, 1e-4, (6, 2))).tolist(),
                             radii=(r + rng.normal(0, 4.5e-4, (6, 2))).tolist(),
-                            clockings=rng.normal(0, 0.01, (6, 2)).tolist())
+                            clockings=rng.normal(0, 0.01, (6, 2)).tolist(),
+                            hole_radius_errors=rng.normal(0, 2e-4, (6, 2, 18)).tolist(),
+                            hole_angle_errors=rng.normal(0, 0.01, (6, 2, 18)).tolist())
     return params.model_copy(update={"disc_geometry": geometry})
 
 
@@ -117,6 +119,10 @@ def test_the_disc_geometry_round_trips_through_toml_and_bad_shapes_are_named(bui
     data = built.model_dump(mode="json")
     data["disc_geometry"]["offsets"][2] = (0.012, -0.001)
     with pytest.raises(ValidationError, match=r"disc_geometry.offsets\[2\]\[1\] \(joint 3, P side\)"):
+        RobotParams.model_validate(data)
+    data = built.model_dump(mode="json")
+    data["disc_geometry"]["hole_angle_errors"] = data["disc_geometry"]["hole_angle_errors"][:3]
+    with pytest.raises(ValidationError, match=r"disc_geometry.hole_angle_errors: expected 6 x 2 x 18"):
         RobotParams.model_validate(data)
     data = built.model_dump(mode="json")
     data["disc_geometry"]["radii"][4] = (0.0238, 0.019)

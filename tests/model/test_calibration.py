@@ -10,11 +10,13 @@ from model.calibration import CalibrationData, identify
 from model.params import RobotParams
 
 
-def truth_vector(rng) -> np.ndarray:
+def truth_vector(rng, per_hole: bool = False) -> np.ndarray:
     """A seeded as-built robot: each parameter one typical error (GROUPS) at random; the hole
-    plays positive."""
+    plays positive; the holes' own errors zero unless ``per_hole``."""
     x = rng.normal(0.0, 1.0, len(cal.parameter_names()))
-    x[96:] = np.abs(x[96:])
+    x[cal.SLICES["hole_plays"]] = np.abs(x[cal.SLICES["hole_plays"]])
+    if not per_hole:
+        x[cal.SLICES["hole_radii"]] = x[cal.SLICES["hole_angles"]] = 0.0
     return x
 
 
@@ -26,7 +28,7 @@ def simulate(x_true, params, rng, n=80, motor_noise=1e-6, angle_noise=5e-6):
     sizes = cal._sizes()
     model = cal._Model(CalibrationData(q, tensions, np.zeros((n, 18))), params)
     v = model.nominal + x_true * sizes
-    a_off, a_scale = v[72:84].reshape(6, 2), v[84:96].reshape(6, 2)
+    a_off, a_scale = v[cal.SLICES["angle_offsets"]].reshape(6, 2), v[cal.SLICES["angle_scales"]].reshape(6, 2)
     sensed = q * (1 + a_scale) + a_off + rng.normal(0, angle_noise, q.shape)
     # the motors of the true robot at the true angles: the model's prediction from the exact sensing
     exact = cal._Model(CalibrationData(q * (1 + a_scale) + a_off, tensions, np.zeros((n, 18))), params)
@@ -40,7 +42,7 @@ def case():
     rng = np.random.default_rng(11)
     params = RobotParams()
     x_true = truth_vector(rng)
-    x_true[:12] = 0.0          # the disc offsets: static data cannot determine them (reported below)
+    x_true[cal.SLICES["disc_offsets"]] = 0.0   # static data cannot determine them (reported below)
     data = simulate(x_true, params, rng)
     return params, x_true, data, identify(data, params)
 
@@ -49,7 +51,7 @@ def test_it_recovers_what_the_data_determine_within_the_uncertainties(case):
     params, x_true, data, result = case
     true_values = cal._Model(data, params).nominal + x_true * cal._sizes()
     found = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
-    assert len(found) >= 76, [e.name for e in result.not_identified]
+    assert len(found) >= 84, [e.name for e in result.not_identified if "per_hole" not in e.not_identified]
     plays = [k for k, n in enumerate(cal.parameter_names()) if n.startswith("hole_plays")]
     assert set(plays) <= set(found)
     z = np.array([(result.estimates[k].value - true_values[k]) / result.estimates[k].std for k in found])
@@ -59,7 +61,7 @@ def test_it_recovers_what_the_data_determine_within_the_uncertainties(case):
     assert np.median(rel) < 0.15
     # the residual falls from the as-built errors' size to the noise's
     assert result.residual_rms_nominal > 20 * result.residual_rms and result.residual_rms < 3e-6
-    assert result.rank == len(cal.parameter_names()) - 12 and 10 < result.condition < 1e5
+    assert result.rank == 90 and 10 < result.condition < 1e5           # the 102 less the 12 disc offsets
 
 
 def test_what_it_cannot_separate_is_reported_and_left_at_nominal(case):
@@ -85,7 +87,8 @@ def test_a_second_set_of_disc_offsets_fits_the_same_data_exactly(params):
     fit = least_squares(lambda x: (model.predict(x) - data.motors).ravel(), np.zeros(len(x_true)), method="trf",
                         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
     assert np.sqrt(np.mean(fit.fun ** 2)) < 1e-12                  # an exact fit...
-    assert np.abs(fit.x[:12] - x_true[:12]).max() > 0.5              # ... at other disc offsets
+    offsets = cal.SLICES["disc_offsets"]
+    assert np.abs(fit.x[offsets] - x_true[offsets]).max() > 0.5      # ... at other disc offsets
 
 
 def test_the_calibrated_model_predicts_poses_it_never_saw(case):
@@ -103,6 +106,25 @@ def test_the_calibrated_model_predicts_poses_it_never_saw(case):
     err_nominal = np.abs(predicted(params) - fresh.motors).max()
     err_calibrated = np.abs(predicted(result.params) - fresh.motors).max()
     assert err_calibrated < 1e-5 and err_calibrated < err_nominal / 10, (err_nominal, err_calibrated)
+
+
+def test_each_hole_s_own_position_is_recovered_within_its_uncertainty(params):
+    """per_hole: the 252 hole positions a cable runs through join the fit; what it identifies
+    is within its reported uncertainty, the empty holes are reported as such."""
+    rng = np.random.default_rng(21)
+    x_true = truth_vector(rng, per_hole=True)
+    x_true[cal.SLICES["disc_offsets"]] = 0.0
+    data = simulate(x_true, params, rng, n=80)
+    result = identify(data, params, per_hole=True)
+    true_values = cal._Model(data, params).nominal + x_true * cal._sizes()
+    found = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
+    holes = [k for k in found if cal.parameter_names()[k].startswith(("hole_radii", "hole_angles"))]
+    assert len(holes) >= 150 and len(found) >= 300
+    z = np.array([(result.estimates[k].value - true_values[k]) / result.estimates[k].std for k in found])
+    assert np.abs(z).max() < 4.5 and 0.6 < np.sqrt(np.mean(z ** 2)) < 1.5
+    empty = [e for e in result.not_identified if e.not_identified.startswith("no cable runs")]
+    assert len(empty) == 2 * 2 * (6 * 18 - 63)                  # 45 empty holes on each side, radius and angle
+    assert result.residual_rms < 0.2 * result.residual_rms_nominal
 
 
 def test_bad_data_are_refused_naming_the_array():
