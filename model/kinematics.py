@@ -24,7 +24,7 @@ from functools import lru_cache
 import numpy as np
 
 from model import _cable_kernels
-from model._kinematics_kernels import _world_centres
+from model._kinematics_kernels import forward_chain
 from model.params import (
     ANGLE_NAMES,
     CABLE_JOINT,
@@ -165,7 +165,9 @@ def world_joint_centres(angles, table, params: RobotParams) -> np.ndarray:
     a = np.asarray(angles, dtype=float)
     if a.shape == (N_JOINTS, 2) and np.ndim(table) == 0:       # one pose: the compiled kernel
         out = np.empty((N_JOINTS + 1, 3))
-        _world_centres(a, params.link_length_array(), float(table), out)
+        forward_chain(a, params.link_length_array(), np.empty((N_JOINTS + 1, 3, 3)), out,
+                      np.empty((N_JOINTS, 2, 3)))
+        out[:, 0] += float(table)
         return out
     links, _ = link_rotations(a)
     centres = np.cumsum(params.link_length_array()[:, None] * links[..., :, :, 0], axis=-2)
