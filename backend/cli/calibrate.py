@@ -27,7 +27,8 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated as-built robot")
     parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
     parser.add_argument("--per-hole", action="store_true",
-                        help="also fit each hole's own position (252 more parameters: use 100 poses or more)")
+                        help="also fit each hole's own position (252 more parameters; experimental: on the "
+                             "simulated prototype it can make the open loop worse)")
     parser.add_argument("--compare", action="store_true",
                         help="then compare the open loop with the nominal and the calibrated model")
 
