@@ -38,7 +38,7 @@ from scipy.optimize import least_squares
 
 from model._cable_kernels import cable_lengths_batch, hole_coefficients_from_holes
 from model.cables import cable_free_lengths
-from model.kinematics import BEND_SMOOTHING, CABLE_IN_JOINT
+from model.kinematics import CABLE_IN_JOINT, play_shortening
 from model.params import (ANGLE_NAMES, N_CABLES, N_JOINTS, CableCalibration, DiscGeometry, RobotParams,
                           SensorCalibration, disc_holes)
 
@@ -175,7 +175,6 @@ class _Model:
         self.sizes = _sizes()
         self.free = cable_free_lengths(params)
         self.zero_angles = np.zeros((1, N_JOINTS, 2))
-        self.in_joint = CABLE_IN_JOINT.astype(float)
 
     def values(self, x: np.ndarray) -> np.ndarray:
         return self.nominal + x * self.sizes
@@ -191,11 +190,7 @@ class _Model:
         c0 = np.empty((1, N_CABLES))
         cable_lengths_batch(q, k0, g, c)
         cable_lengths_batch(self.zero_angles, k0, g, c0)
-        # E_fir: each bent gap shortens every cable through it (kinematics.hole_play_shortening)
-        gamma = np.arccos(np.clip(np.cos(q[..., 0]) * np.cos(q[..., 1]), -1.0, 1.0))
-        smooth = np.sqrt(gamma ** 2 + BEND_SMOOTHING ** 2) - BEND_SMOOTHING
-        shortening = (2.0 * play * np.sin(0.25 * smooth)) @ self.in_joint
-        return c - c0 - shortening - self.data.forces * self.free / ea - zero
+        return c - c0 - play_shortening(q, play) - self.data.forces * self.free / ea - zero
 
 
 def identify(data: CalibrationData, params: RobotParams | None = None, *, per_hole: bool = False) -> Calibration:

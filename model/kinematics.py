@@ -296,14 +296,18 @@ def hole_play_shortening(angles, params: RobotParams) -> np.ndarray:
     delta_P) sin(gamma_s / 4), gamma_s smoothed below :data:`BEND_SMOOTHING`."""
     a = check_angles(angles)
     geometry = params.disc_geometry
-    out = np.zeros(a.shape[:-2] + (N_CABLES,))
     if geometry is None or not any(p for pair in geometry.plays for p in pair):
-        return out
-    cos_g = np.clip(np.cos(a[..., 0]) * np.cos(a[..., 1]), -1.0, 1.0)
-    gamma = np.arccos(cos_g)                                            # (..., 6)
+        return np.zeros(a.shape[:-2] + (N_CABLES,))
+    return play_shortening(a, np.asarray(geometry.plays).sum(axis=1))
+
+
+def play_shortening(angles: np.ndarray, joint_plays: np.ndarray) -> np.ndarray:
+    """The E_fir shortening (..., 18) m of every cable for angles (..., 6, 2) rad and each
+    joint's hole play ``joint_plays`` (6,) m (its D and P holes' together); unchecked, for
+    callers that evaluate it many times (the calibration's fit)."""
+    gamma = np.arccos(np.clip(np.cos(angles[..., 0]) * np.cos(angles[..., 1]), -1.0, 1.0))     # (..., 6)
     smooth = np.sqrt(gamma ** 2 + BEND_SMOOTHING ** 2) - BEND_SMOOTHING
-    per_gap = 2.0 * np.asarray(geometry.plays).sum(axis=1) * np.sin(0.25 * smooth)     # (..., 6)
-    return per_gap @ CABLE_IN_JOINT.astype(float)
+    return (2.0 * joint_plays * np.sin(0.25 * smooth)) @ CABLE_IN_JOINT.astype(float)
 
 
 def cable_path_lengths(angles, params: RobotParams) -> np.ndarray:
