@@ -123,6 +123,24 @@ def cable_lengths_batch(angles: np.ndarray, k0: np.ndarray, g: np.ndarray, out: 
 
 
 @njit(cache=True, nogil=True)
+def play_shortening_batch(angles: np.ndarray, plays: np.ndarray, smoothing: float, out: np.ndarray) -> None:
+    """angles (n, 6, 2), each joint's hole play ``plays`` (6,) m -> out (n, 18): E_fir, every
+    cable through joint i shortened by 2 plays_i sin(gamma_s / 4) (see
+    :func:`model.kinematics.hole_play_shortening`)."""
+    for b in range(angles.shape[0]):
+        for j in range(N_CABLES):
+            out[b, j] = 0.0
+        for i in range(N_JOINTS):
+            c = math.cos(angles[b, i, 0]) * math.cos(angles[b, i, 1])
+            gamma = math.acos(min(max(c, -1.0), 1.0))
+            smooth = math.sqrt(gamma * gamma + smoothing * smoothing) - smoothing
+            short = 2.0 * plays[i] * math.sin(0.25 * smooth)
+            for j in range(N_CABLES):
+                if _T[j] >= i + 1:
+                    out[b, j] += short
+
+
+@njit(cache=True, nogil=True)
 def hole_distance_and_gradient(k0, g, j: int, f, fa, fb) -> tuple:
     """(s, ds/dalpha, ds/dbeta) of hole ``j`` for the features ``f`` of a joint's rotation and their
     derivatives ``fa``, ``fb`` (:func:`features_with_derivatives`): s = sqrt(k0[j] + g[j] . f),

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from model import _dynamics_kernel
+from model._per_params import per_params
 from model.kinematics import KinematicsError, _coefficients, check_angles
 from model.params import GRAVITY, N_CABLES, N_JOINTS, RobotParams
 
@@ -83,22 +84,9 @@ class InverseDynamicsResult:
         return self
 
 
-_ARRAYS: dict[int, tuple[RobotParams, dict]] = {}
-
-
+@per_params
 def _param_arrays(params: RobotParams) -> dict:
     """The parameters as kernel arrays, cached per params object (hashing one is slow)."""
-    hit = _ARRAYS.get(id(params))
-    if hit is not None and hit[0] is params:
-        return hit[1]
-    if len(_ARRAYS) > 32:
-        _ARRAYS.clear()
-    arrays = _build_param_arrays(params)
-    _ARRAYS[id(params)] = (params, arrays)
-    return arrays
-
-
-def _build_param_arrays(params: RobotParams) -> dict:
     links, rings = params.links[1:], params.rings
     k0, g = _coefficients(params)             # the discs' hole distances (as built, when calibrated)
     return dict(

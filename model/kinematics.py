@@ -25,6 +25,7 @@ import numpy as np
 
 from model import _cable_kernels
 from model._kinematics_kernels import forward_chain
+from model._per_params import per_params
 from model.params import (
     ANGLE_NAMES,
     CABLE_JOINT,
@@ -237,18 +238,21 @@ def angles_from_pose(pose: Pose) -> np.ndarray:
     return np.stack([alpha, beta], axis=-1)
 
 
+@per_params
 def _coefficients(params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """The hole-distance coefficients (K (6, 18), G (6, 18, 8)) of the robot's discs: the
     nominal design's, or its as-built ``disc_geometry``'s (:mod:`model._cable_kernels`)."""
-    return _hole_coefficients(params.disc_offset, params.hole_circle_radius, params.disc_geometry)
+    if params.disc_geometry is None:
+        return _nominal_coefficients(params.disc_offset, params.hole_circle_radius)
+    k0, g = _cable_kernels.hole_coefficients_from_holes(*params.disc_geometry.holes())
+    k0.setflags(write=False)
+    g.setflags(write=False)
+    return k0, g
 
 
-@lru_cache(maxsize=64)
-def _hole_coefficients(d: float, r: float, geometry) -> tuple[np.ndarray, np.ndarray]:
-    if geometry is None:
-        k0, g = _cable_kernels.hole_coefficients(d, r)
-    else:
-        k0, g = _cable_kernels.hole_coefficients_from_holes(*geometry.holes())
+@lru_cache(maxsize=16)
+def _nominal_coefficients(d: float, r: float) -> tuple[np.ndarray, np.ndarray]:
+    k0, g = _cable_kernels.hole_coefficients(d, r)
     k0.setflags(write=False)
     g.setflags(write=False)
     return k0, g
@@ -295,19 +299,31 @@ def hole_play_shortening(angles, params: RobotParams) -> np.ndarray:
     arccos(cos alpha_i cos beta_i), so gap i shortens every cable through it by 2 (delta_D +
     delta_P) sin(gamma_s / 4), gamma_s smoothed below :data:`BEND_SMOOTHING`."""
     a = check_angles(angles)
-    geometry = params.disc_geometry
-    if geometry is None or not any(p for pair in geometry.plays for p in pair):
+    plays = _joint_plays(params)
+    if plays is None:
         return np.zeros(a.shape[:-2] + (N_CABLES,))
-    return play_shortening(a, np.asarray(geometry.plays).sum(axis=1))
+    return play_shortening(a, plays)
+
+
+@per_params
+def _joint_plays(params: RobotParams) -> np.ndarray | None:
+    """Each joint's hole play (6,) m (its D and P holes' together), None on a robot without."""
+    geometry = params.disc_geometry
+    if geometry is None or not np.any(geometry.plays):
+        return None
+    return np.asarray(geometry.plays, dtype=float).sum(axis=1)
 
 
 def play_shortening(angles: np.ndarray, joint_plays: np.ndarray) -> np.ndarray:
     """The E_fir shortening (..., 18) m of every cable for angles (..., 6, 2) rad and each
     joint's hole play ``joint_plays`` (6,) m (its D and P holes' together); unchecked, for
-    callers that evaluate it many times (the calibration's fit)."""
-    gamma = np.arccos(np.clip(np.cos(angles[..., 0]) * np.cos(angles[..., 1]), -1.0, 1.0))     # (..., 6)
-    smooth = np.sqrt(gamma ** 2 + BEND_SMOOTHING ** 2) - BEND_SMOOTHING
-    return (2.0 * joint_plays * np.sin(0.25 * smooth)) @ CABLE_IN_JOINT.astype(float)
+    callers that evaluate it many times (the calibration's fit). Compiled
+    (:func:`model._cable_kernels.play_shortening_batch`)."""
+    angles = np.asarray(angles, dtype=float)
+    flat = _as_batch(angles)
+    out = np.empty((flat.shape[0], N_CABLES))
+    _cable_kernels.play_shortening_batch(flat, np.ascontiguousarray(joint_plays, dtype=float), BEND_SMOOTHING, out)
+    return out.reshape(angles.shape[:-2] + (N_CABLES,))
 
 
 def cable_path_lengths(angles, params: RobotParams) -> np.ndarray:
@@ -315,9 +331,10 @@ def cable_path_lengths(angles, params: RobotParams) -> np.ndarray:
     less the hole play's shortening (:func:`hole_play_shortening`, E_fir); equal to
     :func:`cable_lengths` on a robot without play."""
     lengths = cable_lengths(angles, params)
-    if params.disc_geometry is None:
+    plays = _joint_plays(params)
+    if plays is None:
         return lengths
-    return lengths - hole_play_shortening(angles, params)
+    return lengths - play_shortening(check_angles(angles), plays)
 
 
 def cable_zero_lengths(params: RobotParams) -> np.ndarray:

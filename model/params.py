@@ -19,6 +19,7 @@ import numpy as np
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from model._per_params import per_params
 from model.fields import Finite, NonNegative, Positive
 
 N_JOINTS = 6
@@ -238,13 +239,38 @@ class SensorCalibration(BaseModel):
                              f"not a calibration error")
         return self
 
+    @property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(angle offsets (6, 2), 1 + scales (6, 2), force offsets (18,), 1 + gains (18,)), built
+        once per object (a loop inverts them on every read)."""
+        return _sensor_arrays(self)
+
     def true_angles(self, sensed: np.ndarray) -> np.ndarray:
         """The angles (6, 2) rad the sensors' readings ``sensed`` (6, 2) rad stand for."""
-        return (np.asarray(sensed) - np.asarray(self.angle_offsets)) / (1.0 + np.asarray(self.angle_scales))
+        offsets, scales, _, _ = self._arrays
+        return (np.asarray(sensed) - offsets) / scales
 
     def true_forces(self, sensed: np.ndarray) -> np.ndarray:
         """The tensions (18,) N the transducers' readings ``sensed`` (18,) N stand for."""
-        return (np.asarray(sensed) - np.asarray(self.force_offsets)) / (1.0 + np.asarray(self.force_gains))
+        _, _, offsets, gains = self._arrays
+        return (np.asarray(sensed) - offsets) / gains
+
+    def sensed_angles(self, true: np.ndarray) -> np.ndarray:
+        """What the angle sensors read (6, 2) rad for the true angles ``true`` (6, 2) rad: the
+        inverse of :meth:`true_angles` (a calibrated loop's angles back to raw readings)."""
+        offsets, scales, _, _ = self._arrays
+        return np.asarray(true) * scales + offsets
+
+    def sensed_forces(self, true: np.ndarray) -> np.ndarray:
+        """What the transducers read (18,) N for the true tensions ``true`` (18,) N."""
+        _, _, offsets, gains = self._arrays
+        return np.asarray(true) * gains + offsets
+
+
+@per_params
+def _sensor_arrays(cal: SensorCalibration) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return (np.asarray(cal.angle_offsets, dtype=float), 1.0 + np.asarray(cal.angle_scales, dtype=float),
+            np.asarray(cal.force_offsets, dtype=float), 1.0 + np.asarray(cal.force_gains, dtype=float))
 
 
 class RobotParams(BaseModel):

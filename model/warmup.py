@@ -34,6 +34,7 @@ def compile_kernels(params: RobotParams | None = None) -> float:
     frozen.setflags(write=False)
     for angles in (straight, frozen):
         kinematics.cable_lengths(angles, p)
+        kinematics.play_shortening(angles, np.zeros(6))             # E_fir of an as-built robot
         kinematics.world_joint_centres(angles, table, p)
         dynamics.inverse_dynamics(angles, angles, angles, p)
         solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), angles, p)

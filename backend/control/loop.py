@@ -93,10 +93,7 @@ class ControlLoop:
         self.controller = CableController(params, GAIN_PRESETS[self.config.gains], self.config.mode)
         self.supervisor = Supervisor(params, self.config.supervisor, period=self.period)
         self._zero_lengths = kinematics.cable_zero_lengths(params)
-        cal = params.sensor_calibration               # the sensors' known errors, inverted on every read
-        self._sensor_fix = None if cal is None else (
-            np.asarray(cal.angle_offsets, dtype=float), 1.0 + np.asarray(cal.angle_scales, dtype=float),
-            np.asarray(cal.force_offsets, dtype=float), 1.0 + np.asarray(cal.force_gains, dtype=float))
+        self._sensor_fix = params.sensor_calibration     # the sensors' known errors, inverted on every read
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._reference = None
         self._state = LoopState.IDLE
@@ -463,9 +460,9 @@ class ControlLoop:
         frame = self.driver.read()
         if self._sensor_fix is None:
             return frame
-        a_off, a_gain, f_off, f_gain = self._sensor_fix
-        return replace(frame, joint_angles=(frame.joint_angles - a_off) / a_gain,
-                       cable_forces=(frame.cable_forces - f_off) / f_gain)
+        fix = self._sensor_fix
+        return replace(frame, joint_angles=fix.true_angles(frame.joint_angles),
+                       cable_forces=fix.true_forces(frame.cable_forces))
 
     def _current_reference_point(self) -> tuple[np.ndarray, float]:
         if self._reference is None:
