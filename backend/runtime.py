@@ -118,7 +118,8 @@ class Runtime:
                     self.warnings.append(f"Foxglove server not started on port {s.foxglove_port}: {exc}")
             self.recorder = Recorder(self.loop, s.recordings_dir, rate_hz=s.recording_rate_hz,
                                      flush_s=s.recording_flush_s, record_motion=s.record_motion,
-                                     motion_idle_s=s.motion_idle_s, live=self.foxglove)
+                                     motion_idle_s=s.motion_idle_s, live=self.foxglove,
+                                     robot_params=self.params)
             self.recorder.start()
             self.jobs = JobRunner(self, self.store, HANDLERS, on_start=self._job_started, on_end=self._job_ended)
             self.jobs.start()

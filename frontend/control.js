@@ -1,6 +1,7 @@
 // Control mode (open, single, dual loop) and the gains of eqs 29-34 (a preset or values).
 import { get } from "./api.js";
-import { $, $$, h, num } from "./util.js";
+import { $, $$, fmt, h, num } from "./util.js";
+import { cableResiduals } from "./jobs.js";
 
 const GAINS = {
   k_pf: "force loop P (m/N)", k_df: "force loop D (m/N)", e1_clamp: "|e1| bound per period (m)",
@@ -46,6 +47,13 @@ export class ControlPanel {
     }
     const cfg = app.config;
     $("#robot-model").textContent = cfg.robot_model + (cfg.robot_params_file ? ` — ${cfg.robot_params_file}` : "");
+    const cal = cfg.robot_calibration;
+    if (cal) {
+      $("#robot-calibration").replaceChildren(
+        h("div.hint", { text: `calibrated from ${cal.source}, ${cal.created.replace("T", " ").replace("+00:00", " UTC")}; ${cal.poses} poses` }),
+        h("div.hint", { text: `residual RMS ${fmt(cal.residual_rms_nominal * 1e6, 1)} µm nominal → ${fmt(cal.residual_rms * 1e6, 1)} µm calibrated; ${cal.identified} parameters identified, ${cal.weakly_determined} weakly, ${cal.not_identified} at nominal` }),
+        h("details.sub", {}, h("summary", { text: "residual per cable" }), cableResiduals(cal.cable_residual_rms)));
+    }
     const sel = $("#gain-preset");
     sel.replaceChildren(...app.config.gain_presets.map((p) => h("option", { value: p, text: p })));
     $("#gain-preset-apply").addEventListener("click", async () => {

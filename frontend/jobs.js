@@ -6,6 +6,16 @@ import { $, fmt, fmtBytes, fmtTime, h } from "./util.js";
 const MODE_COLOURS = { open: "#d62728", single: "#ff7f0e", dual: "#1f77b4" };
 const ANGLES = ["α1", "β1", "α2", "β2", "α3", "β3", "α4", "β4", "α5", "β5", "α6", "β6"];
 
+/** A calibration's residual RMS per cable (18 values, m) as labelled bars, in µm. */
+export function cableResiduals(rms) {
+  const top = Math.max(...rms, 1e-9);
+  return h("div.cable-residuals", { title: "residual RMS of motor position per cable after the calibration, µm" },
+    ...rms.map((v, j) => h("div.bar-row", {},
+      h("span.bar-label", { text: `C${j + 1}` }),
+      h("span.bar", { style: `width:${(100 * v / top).toFixed(1)}%` }),
+      h("span.bar-value", { text: `${fmt(v * 1e6, 1)} µm` }))));
+}
+
 export class JobsPanel {
   constructor(app) {
     this.app = app;
@@ -13,6 +23,7 @@ export class JobsPanel {
     this.open = new Set();
     this.rendered = new Map();        // job id -> signature of what is drawn
     $("#exp-run").addEventListener("click", () => this.runExperiment());
+    $("#cal-run").addEventListener("click", () => this.runCalibration());
     this.poll();
     // a job listing carries every result (plans, experiments): ask for it sparingly
     setInterval(() => this.poll(), 2500);
@@ -52,7 +63,8 @@ export class JobsPanel {
 
   renderJob(job) {
     const active = job.state === "queued" || job.state === "running";
-    const kind = job.kind === "tip_path" ? `tip path (${job.params.action})` : job.kind === "move_to" ? "move to" : `experiment ${job.params.protocol || ""}`;
+    const kind = job.kind === "tip_path" ? `tip path (${job.params.action})` : job.kind === "move_to" ? "move to"
+      : job.kind === "calibrate" ? `calibration (${job.params.poses} poses)` : `${job.kind} ${job.params.protocol || ""}`;
     const head = h("div.job-head", {},
       h("span.job-kind", { text: kind, title: kind }), h(`span.chip.${job.state}`, { text: job.state }),
       active ? h("button.btn", { "data-needs": "lease", text: "Cancel", onclick: () => this.cancel(job.id) }) : null,
@@ -98,6 +110,14 @@ export class JobsPanel {
         h("dt", { text: "feasible" }), h("dd", { text: r.report && r.report.feasible ? "yes" : "no" }),
         r.max_angle_error_deg !== undefined ? [h("dt", { text: "arrival error" }), h("dd", { text: `${fmt(r.max_angle_error_deg, 3)} deg` })] : []),
         r.report && r.report.summary ? h("pre", { text: r.report.summary }) : null);
+    } else if (job.kind === "calibrate") {
+      box.append(h("dl.stats.wide", {},
+        h("dt", { text: "residual RMS" }), h("dd", { text: `${fmt(r.residual_rms_nominal * 1e6, 1)} µm nominal → ${fmt(r.residual_rms * 1e6, 1)} µm calibrated` }),
+        h("dt", { text: "parameters" }), h("dd", { text: `${r.identified} identified, ${r.weakly_determined} weakly determined, ${r.not_identified} left at nominal` }),
+        h("dt", { text: "model file" }), h("dd", { text: r.robot_params_file, title: r.use })),
+        cableResiduals(r.cable_residual_rms),
+        h("div.hint", {}, "Load it: ", h("code", { text: r.use })),
+        h("pre", { text: r.report || "" }));
     } else if (job.kind === "experiment") {
       if (r.results && r.results.protocols) {
         for (const [protocol, data] of Object.entries(r.results.protocols)) box.append(this.experimentPlot(protocol, data));
@@ -149,6 +169,18 @@ export class JobsPanel {
       }, [x, ...modes.map((m) => series[m])], plotEl);
     });
     return div;
+  }
+
+  async runCalibration() {
+    const body = {
+      poses: Number($("#cal-poses").value), amplitude_deg: Number($("#cal-amplitude").value),
+      seed: Number($("#cal-seed").value) || 0, per_hole: $("#cal-per-hole").checked,
+    };
+    try {
+      const job = await this.app.call("POST", "/api/jobs/calibrate", body, { what: "calibration" });
+      this.app.log("info", `calibration (${body.poses} poses) submitted as job ${job.id}`);
+      this.poll(true);
+    } catch { /* reported */ }
   }
 
   async runExperiment() {

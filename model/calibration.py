@@ -20,18 +20,24 @@ Jacobian at the solution.
 Not every parameter is separable from this data. The discs' axial offsets are not at all
 (another set of offsets fits the same data exactly: :data:`STRUCTURALLY_UNIDENTIFIED`), and a
 transducer's gain error is an EA error of its cable (only ``T / EA`` enters; the EA
-identified is the effective one). Any other parameter the data leave uncertain by more than
-half its typical error is reported as not identified and left at nominal. The rank and
-condition number of the data's Jacobian are reported too. On data simulated from a perturbed
-model (80 poses within +-0.4 rad, ``tests/model/test_calibration.py``) the other 84 are all
-identified, to 3.5 % of their typical errors (median), the errors within their reported
-uncertainties (RMS of error / uncertainty 1.0). Known simplifications: the hole play's path
-shortening (E_fir), joint compliance and friction are not modelled here.
+identified is the effective one); those, and the holes no cable runs through, are left at
+nominal. A parameter the data leave uncertain by more than half its typical error is reported
+as *weakly determined*: the data fix some combination of it with others, not its own value.
+It keeps its MAP value all the same: the prior shrinks it toward nominal as far as the data
+allow, and the combination the data fix is kept. Setting such parameters to nominal after the
+joint fit undoes what their correlated partners made up for; on simulated per-hole data it made
+the calibrated model predict unseen poses 15-80x worse (61 um instead of 4 um of motor
+position, ``tests/model/test_calibration.py``). The rank and condition number of the data's
+Jacobian are reported too. On data simulated from a perturbed model (80 poses within +-0.4 rad)
+the other 84 are all identified, to 3.5 % of their typical errors (median), the errors within
+their reported uncertainties (RMS of error / uncertainty 1.0). Known simplifications: joint
+compliance and friction are not modelled.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -39,8 +45,8 @@ from scipy.optimize import least_squares
 from model._cable_kernels import cable_lengths_batch, hole_coefficients_from_holes
 from model.cables import cable_free_lengths
 from model.kinematics import CABLE_IN_JOINT, play_shortening
-from model.params import (ANGLE_NAMES, N_CABLES, N_JOINTS, CableCalibration, DiscGeometry, RobotParams,
-                          SensorCalibration, disc_holes)
+from model.params import (ANGLE_NAMES, N_CABLES, N_JOINTS, CableCalibration, CalibrationRecord, DiscGeometry,
+                          RobotParams, SensorCalibration, disc_holes)
 
 #: (name, shape, unit, typical as-built error): the parameters, in the order of the vector
 GROUPS = (("disc_offsets", (N_JOINTS, 2), "m", 1e-4),
@@ -130,7 +136,9 @@ class CalibrationData:
 @dataclass(frozen=True)
 class Estimate:
     """One parameter's estimate: ``value`` and ``nominal`` in ``unit``, its standard uncertainty
-    ``std`` (None when not identified), and why not when it was not."""
+    ``std`` (None when not identified), why not when it was not (``not_identified``: left at
+    nominal), and why its value is uncertain when the data determine it only in combination
+    with others (``weakly_determined``)."""
 
     name: str
     value: float
@@ -138,13 +146,20 @@ class Estimate:
     std: float | None
     unit: str
     not_identified: str | None = None
+    weakly_determined: str | None = None
+
+    @property
+    def identified(self) -> bool:
+        """Determined by the data on its own (to better than :data:`IDENTIFIED_BELOW`)."""
+        return self.not_identified is None and self.weakly_determined is None
 
 
 @dataclass(frozen=True)
 class Calibration:
     """What :func:`identify` found: the calibrated ``params``, every parameter's :class:`Estimate`,
     the rank and condition number of the (scaled) Jacobian with every parameter free, and the
-    residual RMS (m of motor position) of the nominal model and of the calibrated one."""
+    residual RMS (m of motor position) of the nominal model and of the calibrated one, overall
+    and per cable (18,) m."""
 
     params: RobotParams
     estimates: list[Estimate]
@@ -154,10 +169,28 @@ class Calibration:
     residual_rms: float
     samples: int
     notes: list[str] = field(default_factory=list)
+    cable_residual_rms: np.ndarray = field(default_factory=lambda: np.zeros(N_CABLES))
+
+    def recorded(self, source: str) -> RobotParams:
+        """The calibrated params with their :class:`~model.params.CalibrationRecord`: where the
+        data came from (``source``), now, and how well the model fits them."""
+        record = CalibrationRecord(
+            source=source, created=datetime.now(timezone.utc).isoformat(timespec="seconds"), poses=self.samples,
+            residual_rms_nominal=self.residual_rms_nominal, residual_rms=self.residual_rms,
+            cable_residual_rms=[float(v) for v in self.cable_residual_rms],
+            identified=sum(e.identified for e in self.estimates), weakly_determined=len(self.weakly_determined),
+            not_identified=len(self.not_identified))
+        return self.params.model_copy(update={"calibration_record": record})
 
     @property
     def not_identified(self) -> list[Estimate]:
+        """The parameters left at nominal, each with why."""
         return [e for e in self.estimates if e.not_identified is not None]
+
+    @property
+    def weakly_determined(self) -> list[Estimate]:
+        """The parameters the data fix only in combination with others (MAP values kept)."""
+        return [e for e in self.estimates if e.weakly_determined is not None]
 
 
 class _Model:
@@ -210,14 +243,14 @@ def identify(data: CalibrationData, params: RobotParams | None = None, *, per_ho
     free = np.flatnonzero([g not in STRUCTURALLY_UNIDENTIFIED and not e and not k
                            for g, e, k in zip(group, empty, skipped)])
 
-    def residuals(x_free):
+    def residuals(x_some, which):
         x = np.zeros(n)
-        x[free] = x_free
+        x[which] = x_some
         return (model.predict(x) - data.motors).ravel()
 
-    rms0 = float(np.sqrt(np.mean(residuals(np.zeros(len(free))) ** 2)))
+    rms0 = float(np.sqrt(np.mean(residuals(np.zeros(len(free)), free) ** 2)))
     # 1. the data alone: their noise level, and the Jacobian's rank and condition
-    plain = least_squares(residuals, np.zeros(len(free)), method="trf", x_scale=1.0, max_nfev=200)
+    plain = least_squares(residuals, np.zeros(len(free)), method="trf", x_scale=1.0, max_nfev=200, args=(free,))
     noise = max(float(np.sqrt(np.mean(plain.fun ** 2))), 1e-9)
     sv = np.linalg.svd(plain.jac, compute_uv=False)
     rank = int((sv > sv[0] * 1e-9).sum())
@@ -225,34 +258,39 @@ def identify(data: CalibrationData, params: RobotParams | None = None, *, per_ho
 
     # 2. the data (in units of their noise) with the prior: each parameter ~ N(nominal, its
     #    typical error); a robust loss on the data's rows
-    def weighted(x_free):
-        return np.concatenate([residuals(x_free) / noise, x_free])
+    def weighted(x_some, which):
+        return np.concatenate([residuals(x_some, which) / noise, x_some])
 
-    fit = least_squares(weighted, plain.x, method="trf", loss="soft_l1", f_scale=3.0, x_scale=1.0, max_nfev=200)
-    std = np.full(n, np.inf)
+    fit = least_squares(weighted, plain.x, method="trf", loss="soft_l1", f_scale=3.0, x_scale=1.0, max_nfev=200,
+                        args=(free,))
+    std = np.full(n, np.inf)                      # scaled: 1 = as uncertain as before the data
     std[free] = _posterior_std(fit.jac)
     x = np.zeros(n)
-    x[free] = fit.x
-    x = np.where(std <= IDENTIFIED_BELOW, x, 0.0)                # the data-less stay at nominal
+    x[free] = fit.x              # the weakly determined keep their MAP values too (see the docstring)
     values = model.values(x)
     sizes = model.sizes
     units = np.concatenate([[unit] * int(np.prod(shape)) for _, shape, unit, _ in GROUPS])
+    fitted = np.zeros(n, dtype=bool)
+    fitted[free] = True
     estimates = []
     for k in range(n):
-        if std[k] <= IDENTIFIED_BELOW:
+        if fitted[k]:
+            weak = None if std[k] <= IDENTIFIED_BELOW else (
+                f"not separated from the others: the data leave {std[k]:.0%} of its typical error uncertain "
+                f"(the estimate is the prior-weighted one; what the data determine is its combination)")
             estimates.append(Estimate(names[k], float(values[k]), float(model.nominal[k]), float(std[k] * sizes[k]),
-                                      units[k]))
+                                      units[k], weakly_determined=weak))
             continue
         why = ("no cable runs through this hole" if empty[k] else "not fitted (per_hole is off)" if skipped[k]
-               else STRUCTURALLY_UNIDENTIFIED.get(group[k])) or (
-            f"the data cannot separate it from the others (they leave {std[k]:.0%} of its typical error "
-            f"uncertain)")
+               else STRUCTURALLY_UNIDENTIFIED[group[k]])
         estimates.append(Estimate(names[k], float(model.nominal[k]), float(model.nominal[k]), None, units[k],
-                                  why + "; left at nominal"))
-    rms = float(np.sqrt(np.mean(residuals(x[free]) ** 2)))
+                                  not_identified=why + "; left at nominal"))
+    left = residuals(x[free], free).reshape(-1, N_CABLES)
+    rms = float(np.sqrt(np.mean(left ** 2)))
     return Calibration(_calibrated(params, values), estimates, rank, condition, rms0, rms, len(data.motors),
                        notes=["transducer gains are not identified: only T / EA enters, the EA found is the "
-                              "effective one", "hole play (E_fir), joint compliance and friction are not modelled"])
+                              "effective one", "joint compliance and friction are not modelled"],
+                       cable_residual_rms=np.sqrt(np.mean(left ** 2, axis=0)))
 
 
 def _posterior_std(jac: np.ndarray) -> np.ndarray:

@@ -267,6 +267,33 @@ class SensorCalibration(BaseModel):
         return np.asarray(true) * gains + offsets
 
 
+class CalibrationRecord(BaseModel):
+    """Where a calibrated model came from and how well it fits its data: ``source`` (the
+    recordings or the simulated robot it was identified from), ``created`` (ISO 8601, UTC), the
+    ``poses`` held, the residual RMS of motor position (m) with the nominal model and with the
+    calibrated one, per cable (18, C1 first) too, and how many parameters were identified, only
+    weakly determined, or left at nominal."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    source: str
+    created: str
+    poses: int = Field(ge=1)
+    residual_rms_nominal: NonNegative
+    residual_rms: NonNegative
+    cable_residual_rms: tuple[NonNegative, ...]
+    identified: int = Field(ge=0)
+    weakly_determined: int = Field(ge=0)
+    not_identified: int = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "CalibrationRecord":
+        if len(self.cable_residual_rms) != N_CABLES:
+            raise ValueError(f"calibration_record.cable_residual_rms: expected {N_CABLES} values (C1..C18), "
+                             f"got {len(self.cable_residual_rms)}")
+        return self
+
+
 @per_params
 def _sensor_arrays(cal: SensorCalibration) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return (np.asarray(cal.angle_offsets, dtype=float), 1.0 + np.asarray(cal.angle_scales, dtype=float),
@@ -310,6 +337,8 @@ class RobotParams(BaseModel):
     cable_calibration: CableCalibration | None = None
     #: the angle sensors' and transducers' calibration errors; None: read as exact
     sensor_calibration: SensorCalibration | None = None
+    #: where the calibrated parts came from (``csr calibrate``); None: not calibrated here
+    calibration_record: CalibrationRecord | None = None
 
     @model_validator(mode="after")
     def _geometry_consistent(self) -> "RobotParams":

@@ -1,7 +1,9 @@
 """``csr calibrate``: identify the simulated robot as built and write a calibrated robot model.
 
 It holds ``--poses`` excitation poses in dual loop on a fresh simulated robot (lockstep, the
-controller never reads the truth), identifies the as-built parameters
+controller never reads the truth), or takes the poses held in earlier recordings
+(``--from-recording FILE...``: a calibration job's, or any where the robot held poses in dual
+loop for 2 s), identifies the as-built parameters
 (:mod:`model.calibration`), prints every estimate with its uncertainty and what the data could
 not determine, and writes the calibrated ``RobotParams`` TOML (``--output``) that ``csr serve
 --robot-params`` and ``csr experiment --robot-params`` load. ``--compare`` then runs the open
@@ -21,9 +23,14 @@ HELP = "identify the simulated robot as built from poses held at rest; write a c
 
 def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--output", "-o", metavar="FILE", required=True, help="the calibrated RobotParams TOML")
+    parser.add_argument("--from-recording", nargs="+", metavar="FILE", default=None,
+                        help="identify from the poses held in these MCAP recordings instead of a simulated robot")
     parser.add_argument("--poses", type=int, default=60, help="excitation poses (8 to 1000; default 60)")
     parser.add_argument("--amplitude-deg", type=float, default=17.0,
                         help="largest angle of the excitation poses, degrees (default 17)")
+    parser.add_argument("--settle-s", type=float, default=None,
+                        help="s a pose is held before its readings are averaged (default 1.5)")
+    parser.add_argument("--average-s", type=float, default=None, help="s of readings averaged per pose (default 0.5)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated as-built robot")
     parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
     parser.add_argument("--per-hole", action="store_true",
@@ -49,13 +56,31 @@ def configure(parser: argparse.ArgumentParser):
         def progress(text: str) -> None:
             print(f"[{time.monotonic() - started:6.1f} s] {text}", file=sys.stderr, flush=True)
 
+        holds = {"settle_s": calibration.SETTLE_S if args.settle_s is None else args.settle_s,
+                 "average_s": calibration.AVERAGE_S if args.average_s is None else args.average_s}
+        if not (0.0 <= holds["settle_s"] <= 60.0 and 0.0 < holds["average_s"] <= 60.0):
+            raise ValueError(f"--settle-s must be 0 to 60 s and --average-s above 0 up to 60 s; got "
+                             f"{holds['settle_s']:g} and {holds['average_s']:g}")
         settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed)
-        poses = calibration.excitation_poses(RobotParams(), args.poses, math.radians(args.amplitude_deg), args.seed)
-        data = calibration.collect(settings, poses, progress)
+        if args.from_recording:
+            try:
+                data = calibration.read_recordings(args.from_recording, **holds)
+            except ValueError as exc:
+                raise ValueError(f"--from-recording: {exc} (--settle-s and --average-s set how long a hold "
+                                 f"must be)") from None
+            source = "recording" + ("s " if len(args.from_recording) > 1 else " ") + ", ".join(
+                Path(f).name for f in args.from_recording)
+            progress(f"{len(data.motors)} poses held in {source}")
+        else:
+            poses = calibration.excitation_poses(RobotParams(), args.poses, math.radians(args.amplitude_deg),
+                                                 args.seed)
+            data = calibration.collect(settings, poses, progress, **holds)
+            source = f"the simulated {args.preset} robot, seed {args.seed}"
         result = identify(data, per_hole=args.per_hole)
         print(calibration.report(result))
-        result.params.to_toml(out)
-        print(f"calibrated robot model written to {out} ({result.params.describe()})")
+        calibrated = result.recorded(source)
+        calibrated.to_toml(out)
+        print(f"calibrated robot model written to {out} ({calibrated.describe()}, from {source})")
         if args.compare:
             cmp = calibration.compare_open_loop(settings, result.params, progress)
             print("open loop, largest true error per case (deg): nominal model -> calibrated model")

@@ -1,71 +1,202 @@
-"""Calibrating the simulated robot: hold excitation poses in dual loop, average the readings,
-identify the as-built robot (:mod:`model.calibration`), and compare the open loop with the
-nominal and the calibrated model.
+"""Calibration data and their identification: excitation poses held at rest in dual loop, the
+readings averaged, the as-built robot identified (:mod:`model.calibration`), and the open loop
+compared with the nominal and the calibrated model.
 
-Everything runs in lockstep on a fresh simulated robot of the preset and seed
-(:func:`backend.experiments.runner.make_loop`); the controller never reads the simulator's
-truth, which only the comparison's error figures use. SI units inside; degrees in the report.
+The data come from one of three places, all through :func:`holds`:
+
+- a fresh simulated robot of a preset and seed, in lockstep (:func:`collect`; ``csr calibrate``);
+- the live robot, by the calibration job (:func:`backend.jobs.kinds.calibrate`);
+- earlier recordings (:func:`read_recordings`; ``csr calibrate --from-recording``): every
+  stretch of a recording where the robot held a pose in dual loop long enough is a pose.
+
+The controller never reads the simulator's truth, which only the comparison's error figures use.
+The readings identified are the raw ones: a loop that ran a calibrated model corrected its
+sensors' readings, and :func:`holds` turns them back with that model's sensor calibration. SI
+units inside; degrees in the report.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Iterable
 
 import numpy as np
 
 from backend.experiments import runner
 from backend.experiments.protocols import STEADY_PROTOCOLS, steady_cases
 from model.calibration import Calibration, CalibrationData
-from model.params import RobotParams
+from model.dynamics import inverse_dynamics
+from model.params import N_CABLES, N_JOINTS, RobotParams, SensorCalibration
 
 #: s held at each pose before averaging, and s of samples averaged
 SETTLE_S = 1.5
 AVERAGE_S = 0.5
+#: s a hold may fall short of settle + average and still count (a few samples of any recording rate)
+HOLD_SLACK_S = 0.05
 
 
 def excitation_poses(params: RobotParams, count: int = 60, amplitude: float = 0.3, seed: int = 0) -> np.ndarray:
     """``count`` poses (count, 6, 2) rad for the calibration: every angle uniform within
-    +-``amplitude`` rad (and within the joint limits), seeded; the straight arm first."""
+    +-``amplitude`` rad (and within the joint limits), seeded, the straight arm first; a pose
+    whose static tensions the inverse dynamics cannot keep within [T_min, T_max] is drawn again."""
     if not 8 <= count <= 1000:
         raise ValueError(f"count must be 8 to 1000 poses; got {count}")
     lim = params.joint_limit_array()
     reach = np.minimum(np.minimum(-lim[..., 0], lim[..., 1]), amplitude)
     rng = np.random.default_rng(seed)
-    poses = rng.uniform(-1.0, 1.0, (count, 6, 2)) * reach
-    poses[0] = 0.0
-    return poses
+    poses = [np.zeros((N_JOINTS, 2))]
+    still = np.zeros((N_JOINTS, 2))
+    for _ in range(100 * count):
+        if len(poses) == count:
+            break
+        pose = rng.uniform(-1.0, 1.0, (N_JOINTS, 2)) * reach
+        if not inverse_dynamics(pose, still, still, params).problems:
+            poses.append(pose)
+    else:
+        raise ValueError(f"only {len(poses)} of {count} poses within +-{np.degrees(amplitude):.1f} deg keep the "
+                         f"tensions within their limits: lower the amplitude")
+    return np.array(poses)
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One sample of what the controller saw: ``time`` s; ``steady``: running in dual loop,
+    tensioned, the reference ``reference_id`` at rest at ``desired`` (6, 2) rad; the sensed
+    ``angles`` (6, 2) rad, the transducers' ``forces`` (18,) N and the ``motors`` (18,) m, as the
+    loop saw them (corrected by its model's sensor calibration, if any)."""
+
+    time: float
+    reference_id: int
+    steady: bool
+    desired: np.ndarray
+    angles: np.ndarray
+    forces: np.ndarray
+    motors: np.ndarray
+
+    @classmethod
+    def of(cls, snap) -> "Reading":
+        """From a loop snapshot (:class:`backend.control.snapshot.LoopSnapshot`)."""
+        return cls(float(snap.time), int(snap.reference_id),
+                   snap.state.value == "running" and snap.mode == "dual" and bool(snap.reference_done)
+                   and not snap.tensioning, np.asarray(snap.desired_angles, dtype=float),
+                   np.asarray(snap.measured_angles, dtype=float), np.asarray(snap.measured_tensions, dtype=float),
+                   np.asarray(snap.motor_positions, dtype=float))
+
+    @classmethod
+    def of_message(cls, msg: dict) -> "Reading":
+        """From a recorded snapshot message (:class:`backend.wire.Snapshot` as JSON)."""
+        return cls(float(msg["time"]), int(msg.get("reference_id", 0)),
+                   msg["state"] == "running" and msg["mode"] == "dual" and bool(msg["reference_done"])
+                   and not msg.get("tensioning", False), np.asarray(msg["desired_angles"], dtype=float),
+                   np.asarray(msg["measured_angles"], dtype=float), np.asarray(msg["measured_tensions"], dtype=float),
+                   np.asarray(msg["motor_positions"], dtype=float))
+
+
+def holds(readings: Iterable[Reading], sensors: SensorCalibration | None = None, *, settle_s: float = SETTLE_S,
+          average_s: float = AVERAGE_S) -> CalibrationData:
+    """The poses held in ``readings`` (in time order), one per stretch of steady readings at one
+    reference and one desired pose that lasts ``settle_s + average_s``: its last ``average_s``
+    averaged. ``sensors``: the sensor calibration the loop corrected its readings by, undone
+    here (the identification starts from the raw readings). ValueError when fewer than 8."""
+    angles, forces, motors = _held(readings, sensors, settle_s, average_s)
+    if len(motors) < MIN_POSES:
+        raise ValueError(f"{len(motors)} poses held in dual loop for {settle_s + average_s:g} s found; at least "
+                         f"{MIN_POSES} are needed")
+    return CalibrationData(angles, forces, motors)
+
+
+#: the fewest poses a calibration takes
+MIN_POSES = 8
+
+
+def _held(readings, sensors, settle_s: float, average_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`holds`' poses as arrays (n, 6, 2) rad, (n, 18) N and (n, 18) m, any n."""
+    angles, forces, motors = [], [], []
+    run: list[Reading] = []
+
+    def close() -> None:
+        if run and run[-1].time - run[0].time >= settle_s + average_s - HOLD_SLACK_S:
+            last = [r for r in run if r.time >= run[-1].time - average_s]
+            a = np.mean([r.angles for r in last], axis=0)
+            f = np.mean([r.forces for r in last], axis=0)
+            if sensors is not None:
+                a, f = sensors.sensed_angles(a), sensors.sensed_forces(f)
+            angles.append(a)
+            forces.append(f)
+            motors.append(np.mean([r.motors for r in last], axis=0))
+        run.clear()
+
+    for r in readings:
+        if not r.steady:
+            close()
+            continue
+        if run and (r.reference_id != run[0].reference_id or np.abs(r.desired - run[0].desired).max() > 1e-9
+                    or r.time < run[-1].time):
+            close()
+        run.append(r)
+    close()
+    return (np.reshape(angles, (-1, N_JOINTS, 2)), np.reshape(forces, (-1, N_CABLES)),
+            np.reshape(motors, (-1, N_CABLES)))
+
+
+def read_recordings(paths: Iterable[str | Path], *, settle_s: float = SETTLE_S,
+                    average_s: float = AVERAGE_S) -> CalibrationData:
+    """The poses held in MCAP recordings (:func:`holds` on each file's snapshots), together.
+    A truncated recording is read up to its last complete chunk. ValueError, naming the file,
+    for a file that is not a readable recording of this console, and when fewer than 8 poses
+    are found."""
+    from mcap.reader import make_reader
+
+    from backend.recording.channels import SNAPSHOT_TOPIC
+    from backend.recording.recorder import ROBOT_MODEL_METADATA
+
+    parts = []
+    for path in paths:
+        path = Path(path)
+        try:
+            with open(path, "rb") as f:
+                reader = make_reader(f)
+                sensors = None
+                for meta in reader.iter_metadata():
+                    if meta.name == ROBOT_MODEL_METADATA and "params" in meta.metadata:
+                        sensors = RobotParams.model_validate_json(meta.metadata["params"]).sensor_calibration
+            with open(path, "rb") as f:
+                messages = (json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[SNAPSHOT_TOPIC]))
+                parts.append(_held((Reading.of_message(m) for m in messages), sensors, settle_s, average_s))
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"{path}: not a readable recording of this console ({exc})") from None
+    if not parts:
+        raise ValueError("no recordings given")
+    n = sum(len(m) for _, _, m in parts)
+    if n < MIN_POSES:
+        raise ValueError(f"{n} poses held in dual loop for {settle_s + average_s:g} s found in the recording"
+                         f"{'s' if len(parts) > 1 else ''}; at least {MIN_POSES} are needed (a hold counts from "
+                         f"the end of a move, at rest, tensioned)")
+    return CalibrationData(*(np.concatenate([p[k] for p in parts]) for k in range(3)))
 
 
 def collect(settings: runner.ExperimentSettings, poses: np.ndarray,
-            progress: Callable[[str], None] | None = None) -> CalibrationData:
-    """Hold each pose in dual loop on a fresh simulated robot, settle, and average what the
-    controller sees: the sensed angles, the transducers and the motor encoders (the nominal
-    model in the loop, so the readings are raw)."""
+            progress: Callable[[str], None] | None = None, *, settle_s: float = SETTLE_S,
+            average_s: float = AVERAGE_S) -> CalibrationData:
+    """Hold each pose in dual loop on a fresh simulated robot, settle ``settle_s``, and average
+    over ``average_s`` what the controller sees: the sensed angles, the transducers and the motor
+    encoders (the nominal model in the loop, so the readings are raw)."""
     driver, loop = runner.make_loop("dual", settings, RobotParams())
-    angles, forces, motors = [], [], []
+    readings: list[Reading] = []
     try:
         runner.home(loop, settings)
         for k, pose in enumerate(poses):
             if progress and k % 10 == 0:
                 progress(f"calibration pose {k + 1}/{len(poses)}")
             runner.move_and_wait(loop, pose)
-            runner.check_running(loop.run_for(SETTLE_S))
-            a, f, m = [], [], []
-
-            def take(snap):
-                a.append(snap.measured_angles)
-                f.append(snap.measured_tensions)
-                m.append(snap.motor_positions)
-
-            runner.check_running(loop.run_for(AVERAGE_S, on_tick=take))
-            angles.append(np.mean(a, axis=0))
-            forces.append(np.mean(f, axis=0))
-            motors.append(np.mean(m, axis=0))
+            runner.check_running(loop.run_for(settle_s + average_s, on_tick=lambda s: readings.append(Reading.of(s))))
+            readings.append(Reading(np.inf, -1, False, pose, pose, np.zeros(N_CABLES), np.zeros(N_CABLES)))
     finally:
         loop.stop()
         driver.close()
-    return CalibrationData(np.array(angles), np.array(forces), np.array(motors))
+    return holds(readings, settle_s=settle_s, average_s=average_s)
 
 
 @dataclass(frozen=True)
@@ -97,12 +228,17 @@ def report(result: Calibration) -> str:
     lines = [f"calibration from {result.samples} poses: residual RMS {result.residual_rms_nominal * 1e6:.1f} um "
              f"with the nominal model, {result.residual_rms * 1e6:.2f} um calibrated; data Jacobian rank "
              f"{result.rank}, condition {result.condition:.0f}"]
+    weak = result.weakly_determined
     for e in result.estimates:
         if e.not_identified is not None:
             continue
         scale, unit = {"m": (1e3, "mm"), "rad": (np.degrees(1.0), "deg"), "N": (1.0, "N"), "": (100.0, "%")}[e.unit]
         dev = (e.value - e.nominal) * scale
-        lines.append(f"  {e.name:34s} {dev:+10.4f} {unit} from nominal  +- {e.std * scale:.4f}")
+        mark = "  (weakly determined)" if e.weakly_determined else ""
+        lines.append(f"  {e.name:34s} {dev:+10.4f} {unit} from nominal  +- {e.std * scale:.4f}{mark}")
+    if weak:
+        lines.append(f"weakly determined ({len(weak)}): the data fix them only in combination with others; "
+                     f"each keeps its prior-weighted estimate")
     missing = result.not_identified
     if missing:
         lines.append(f"not identified ({len(missing)}), left at nominal:")

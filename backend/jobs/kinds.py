@@ -278,6 +278,104 @@ def retract(ctx: JobContext):
     return result
 
 
+# ============================================================================ calibration
+def _hold_and_sample(ctx: JobContext, seconds: float, readings: list) -> None:
+    """Keep every new snapshot for ``seconds`` while the robot holds its pose (a cancel holds)."""
+    from backend.experiments.calibration import Reading
+
+    loop = ctx.runtime.loop
+    end = time.monotonic() + seconds
+    last_tick = -1
+    while time.monotonic() < end:
+        try:
+            ctx.check()
+        except (JobCancelled, JobFailed):
+            loop.hold()
+            raise
+        snap = _running_snapshot(ctx)
+        if snap.tick != last_tick:
+            readings.append(Reading.of(snap))
+            last_tick = snap.tick
+        time.sleep(CALIBRATION_POLL)
+
+
+#: s between two samples of the snapshot while a calibration pose is held
+CALIBRATION_POLL = 0.004
+
+
+def calibrate(ctx: JobContext):
+    """Identify the live robot as built: hold excitation poses in dual loop, average the raw
+    readings, fit (:func:`model.calibration.identify`) and write the calibrated model's TOML
+    under the data dir. The robot returns to the pose it started at; a cancel leaves it holding."""
+    from backend.experiments import calibration as cal
+    from model.calibration import identify
+
+    rt = ctx.runtime
+    loop = rt.loop
+    p = ctx.params
+    snap = _running_snapshot(ctx)
+    if snap.tensioning or loop.tensioning:
+        raise JobFailed("the cables are still being tensioned up: calibrate once the robot holds its start pose")
+    if snap.mode != "dual":
+        raise JobFailed(f"the calibration holds its poses in dual loop (the cables stay taut and the angles "
+                        f"are held); the loop is in {snap.mode} mode: switch it to dual first")
+    if not snap.reference_done:
+        raise JobFailed("the robot is moving: wait for the current motion to end")
+    settle, average = float(p.get("settle_s", cal.SETTLE_S)), float(p.get("average_s", cal.AVERAGE_S))
+    try:
+        poses = cal.excitation_poses(rt.params, int(p.get("poses", 60)), np.radians(float(p.get("amplitude_deg", 17.0))),
+                                     int(p.get("seed", 0)))
+    except ValueError as exc:
+        raise JobFailed(str(exc)) from None
+    start, start_table = np.asarray(snap.desired_angles, dtype=float), float(snap.table_desired)
+    cfg = loop.config
+    timeout = float(rt.settings.move_timeout_s)
+    readings: list = []
+    here = start
+    for k, pose in enumerate(poses):
+        what = f"pose {k + 1} of {len(poses)}"
+        duration = synchronised_duration(here, pose, cfg.max_joint_rate, cfg.max_joint_accel)
+        try:
+            ref_id = loop.set_joint_target(pose, None)
+        except LoopCommandError as exc:
+            raise JobFailed(f"{what}: {exc}") from None
+        ctx.progress(0.9 * k / len(poses), f"moving to {what}", force=True)
+        _follow(ctx, ref_id, 0.0, timeout + duration, f"the move to {what}")
+        ctx.progress(0.9 * (k + 0.5) / len(poses), f"holding {what}", force=True)
+        _hold_and_sample(ctx, settle + average + 2 * CALIBRATION_POLL, readings)
+        readings.append(cal.Reading(np.inf, -1, False, pose, pose, np.zeros(18), np.zeros(18)))    # a pose ends
+        here = pose
+    ctx.progress(0.9, "returning to the start pose", force=True)
+    try:
+        ref_id = loop.set_joint_target(start, start_table)
+    except LoopCommandError as exc:
+        raise JobFailed(f"the return to the start pose: {exc}") from None
+    _follow(ctx, ref_id, 0.0, timeout + synchronised_duration(here, start, cfg.max_joint_rate, cfg.max_joint_accel),
+            "the return to the start pose")
+    try:
+        data = cal.holds(readings, rt.params.sensor_calibration, settle_s=settle, average_s=average)
+    except ValueError as exc:
+        raise JobFailed(f"too few poses were held steady: {exc}") from None
+    if len(data.motors) < len(poses):
+        raise JobFailed(f"only {len(data.motors)} of {len(poses)} poses were held steady in dual loop for "
+                        f"{settle + average:g} s (a trip, a mode change or another command in between?)")
+    ctx.progress(0.95, f"identifying the robot from {len(data.motors)} poses", force=True)
+    result = identify(data, per_hole=bool(p.get("per_hole", False)))
+    out_dir = Path(rt.settings.data_dir) / "calibrations"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    toml = out_dir / f"{ctx.job.id}.toml"
+    source = f"job {ctx.job.id} on the {rt.settings.driver} robot" + (f", recording {ctx.recording}"
+                                                                       if ctx.recording else "")
+    calibrated = result.recorded(source)
+    calibrated.to_toml(toml)
+    text = cal.report(result)
+    (out_dir / f"{ctx.job.id}.txt").write_text(text + "\n")
+    record = calibrated.calibration_record
+    return jsonable({"robot_params_file": str(toml), "report_file": str(out_dir / f"{ctx.job.id}.txt"),
+                     "report": text, "model": calibrated.describe(), "use": f"csr serve --robot-params {toml}",
+                     **record.model_dump(), "rank": result.rank, "condition": result.condition})
+
+
 # ============================================================================ experiments
 _PROGRESS_LINE = re.compile(r"\]\s+(?P<what>.+)$")
 
@@ -363,4 +461,5 @@ HANDLERS = {
     "tip_path": (tip_path_lane, tip_path),
     "experiment": ("compute", experiment),
     "retract": ("robot", retract),
+    "calibrate": ("robot", calibrate),
 }

@@ -15,6 +15,11 @@ from backend.telemetry import snapshot_message
 from backend.wire import Event
 
 
+#: the metadata record naming the controller's robot model: ``model`` (in words) and ``params``
+#: (the RobotParams as JSON)
+ROBOT_MODEL_METADATA = "robot_model"
+
+
 class Recorder:
     """Writes the loop's snapshots to the current recording, in its own thread.
 
@@ -23,7 +28,10 @@ class Recorder:
     """
 
     def __init__(self, loop, directory: Path, *, rate_hz: float = 100.0, flush_s: float = 0.5,
-                 record_motion: bool = True, motion_idle_s: float = 1.5, live=None):
+                 record_motion: bool = True, motion_idle_s: float = 1.5, live=None, robot_params=None):
+        """``robot_params``: the controller's robot model, written into every file (metadata
+        ``robot_model``) so that a recording says what its corrected readings were corrected by
+        (``csr calibrate --from-recording`` turns them back into the raw ones)."""
         self.loop = loop
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
@@ -32,6 +40,7 @@ class Recorder:
         self.record_motion = record_motion
         self.motion_idle_s = motion_idle_s
         self.live = live                       # a FoxgloveLive or None
+        self.robot_params = robot_params
         self._lock = threading.Lock()
         self._file: McapFile | None = None
         self._name: str | None = None          # the current recording's, set before its file exists
@@ -106,6 +115,10 @@ class Recorder:
         self._name = name
         try:
             self._file = McapFile(self.directory / name, {"kind": kind, **metadata}, flush_s=self.flush_s)
+            if self.robot_params is not None:
+                self._file.add_metadata(ROBOT_MODEL_METADATA, {
+                    "model": self.robot_params.describe(),
+                    "params": self.robot_params.model_dump_json(exclude_none=True)})
         except BaseException:
             self._name = None
             raise

@@ -8,6 +8,7 @@ import pytest
 from backend.experiments import calibration as cal
 from backend.experiments import runner
 from model.calibration import identify
+from model.dynamics import inverse_dynamics
 from model.params import RobotParams
 
 
@@ -35,8 +36,46 @@ def test_excitation_poses_stay_within_the_limits_and_bad_counts_are_refused():
     poses = cal.excitation_poses(p, 50, 0.7, seed=2)
     lim = p.joint_limit_array()
     assert np.all(poses >= lim[..., 0]) and np.all(poses <= lim[..., 1]) and np.all(poses[0] == 0)
+    still = np.zeros((6, 2))
+    assert not any(inverse_dynamics(q, still, still, p).problems for q in poses)     # tensions within limits
     with pytest.raises(ValueError, match="8 to 1000"):
         cal.excitation_poses(p, 3)
+
+
+def reading(t, ref, pose, steady=True, angle=0.0):
+    return cal.Reading(t, ref, steady, pose, pose + angle, np.full(18, 20.0), np.full(18, 1e-3 * ref))
+
+
+def test_a_pose_is_a_steady_hold_long_enough_its_end_averaged_and_its_sensors_undone():
+    """holds(): one pose per steady stretch at one reference of settle + average; shorter holds,
+    unsteady samples and a new reference split them; the readings are turned back into raw ones
+    by the sensor calibration the loop corrected them with."""
+    from model.params import SensorCalibration
+
+    dt = 0.01
+    poses = [np.full((6, 2), 0.01 * k) for k in range(10)]
+    readings = []
+    t = 0.0
+    for k, pose in enumerate(poses):
+        for i in range(int(2.0 / dt) + 1):                # 2 s at rest: long enough
+            readings.append(reading(t, k + 1, pose, angle=1e-4 if i * dt >= 1.5 else 0.0))
+            t += dt
+        for _ in range(20):                               # moving on: not steady
+            readings.append(reading(t, k + 1, pose, steady=False))
+            t += dt
+    for i in range(100):                                  # a 1 s hold: too short
+        readings.append(reading(t, 99, poses[0]))
+        t += dt
+    data = cal.holds(readings)
+    assert len(data.motors) == 10
+    np.testing.assert_allclose(data.angles, np.array(poses) + 1e-4, atol=1e-12)   # the last 0.5 s only
+    np.testing.assert_allclose(data.motors[:, 0], 1e-3 * np.arange(1, 11))
+    sensors = SensorCalibration(angle_offsets=np.full((6, 2), 2e-3).tolist(), force_gains=(0.1,) * 18)
+    raw = cal.holds(readings, sensors)
+    np.testing.assert_allclose(raw.angles, data.angles + 2e-3)
+    np.testing.assert_allclose(raw.forces, 22.0)
+    with pytest.raises(ValueError, match="0 poses held in dual loop for 5 s found; at least 8"):
+        cal.holds(readings, settle_s=4.5)
 
 
 def test_csr_calibrate_writes_a_model_that_serve_and_experiment_load(tmp_path, capsys):

@@ -50,7 +50,7 @@ def case():
 def test_it_recovers_what_the_data_determine_within_the_uncertainties(case):
     params, x_true, data, result = case
     true_values = cal._Model(data, params).nominal + x_true * cal._sizes()
-    found = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
+    found = [k for k, e in enumerate(result.estimates) if e.identified]
     assert len(found) >= 84, [e.name for e in result.not_identified if "per_hole" not in e.not_identified]
     plays = [k for k, n in enumerate(cal.parameter_names()) if n.startswith("hole_plays")]
     assert set(plays) <= set(found)
@@ -93,19 +93,38 @@ def test_a_second_set_of_disc_offsets_fits_the_same_data_exactly(params):
 
 def test_the_calibrated_model_predicts_poses_it_never_saw(case):
     params, x_true, _, result = case
-    rng = np.random.default_rng(99)
-    fresh = simulate(x_true, params, rng, n=30)
+    fresh = simulate(x_true, params, np.random.default_rng(99), n=30)
+    err_nominal = np.abs(open_loop_motors(fresh, params) - fresh.motors).max()
+    err_calibrated = np.abs(open_loop_motors(fresh, result.params) - fresh.motors).max()
+    assert err_calibrated < 1e-5 and err_calibrated < err_nominal / 10, (err_nominal, err_calibrated)
+
+
+def open_loop_motors(data: CalibrationData, p: RobotParams) -> np.ndarray:
+    """The open-loop motor positions (n, 18) m the model ``p`` commands for the data's sensed
+    angles and tensions (the sensors' readings corrected by ``p``'s sensor calibration)."""
     from model.control import open_loop_command
     from model.kinematics import cable_path_lengths
 
-    def predicted(p):
-        q = p.sensor_calibration.true_angles(fresh.angles) if p.sensor_calibration else fresh.angles
-        return np.array([open_loop_command(cable_path_lengths(qk, p) - cable_path_lengths(np.zeros((6, 2)), p), t, p)
-                         for qk, t in zip(q, fresh.forces)])
+    q = p.sensor_calibration.true_angles(data.angles) if p.sensor_calibration else data.angles
+    zero = cable_path_lengths(np.zeros((6, 2)), p)
+    return np.array([open_loop_command(cable_path_lengths(qk, p) - zero, t, p) for qk, t in zip(q, data.forces)])
 
-    err_nominal = np.abs(predicted(params) - fresh.motors).max()
-    err_calibrated = np.abs(predicted(result.params) - fresh.motors).max()
-    assert err_calibrated < 1e-5 and err_calibrated < err_nominal / 10, (err_nominal, err_calibrated)
+
+def test_the_weakly_determined_keep_the_combination_the_data_fix():
+    """per_hole from 80 poses: some parameters (20) are fixed only in combination. Their MAP values
+    are kept, so the model predicts unseen poses to a few um; setting them to nominal after the
+    fit (as an earlier rule did) left 61 um here, the nominal model 1.2 mm."""
+    params = RobotParams()
+    rng = np.random.default_rng(21)
+    x_true = truth_vector(rng, per_hole=True)
+    x_true[cal.SLICES["disc_offsets"]] = 0.0
+    result = identify(simulate(x_true, params, rng, n=80), params, per_hole=True)
+    assert len(result.weakly_determined) >= 10
+    assert all(e.std is not None and e.value != e.nominal for e in result.weakly_determined)
+    fresh = simulate(x_true, params, np.random.default_rng(99), n=40)
+    err_nominal = np.abs(open_loop_motors(fresh, params) - fresh.motors).max()
+    err_calibrated = np.abs(open_loop_motors(fresh, result.params) - fresh.motors).max()
+    assert err_nominal > 1e-3 and err_calibrated < 15e-6, (err_nominal, err_calibrated)
 
 
 def test_each_hole_s_own_position_is_recovered_within_its_uncertainty(params):
@@ -117,10 +136,12 @@ def test_each_hole_s_own_position_is_recovered_within_its_uncertainty(params):
     data = simulate(x_true, params, rng, n=80)
     result = identify(data, params, per_hole=True)
     true_values = cal._Model(data, params).nominal + x_true * cal._sizes()
-    found = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
+    fitted = [k for k, e in enumerate(result.estimates) if e.not_identified is None]
+    found = [k for k in fitted if result.estimates[k].identified]
     holes = [k for k in found if cal.parameter_names()[k].startswith(("hole_radii", "hole_angles"))]
     assert len(holes) >= 150 and len(found) >= 300
-    z = np.array([(result.estimates[k].value - true_values[k]) / result.estimates[k].std for k in found])
+    # every fitted value, the weakly determined too, is within its reported uncertainty
+    z = np.array([(result.estimates[k].value - true_values[k]) / result.estimates[k].std for k in fitted])
     assert np.abs(z).max() < 4.5 and 0.6 < np.sqrt(np.mean(z ** 2)) < 1.5
     empty = [e for e in result.not_identified if e.not_identified.startswith("no cable runs")]
     assert len(empty) == 2 * 2 * (6 * 18 - 63)                  # 45 empty holes on each side, radius and angle

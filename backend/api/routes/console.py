@@ -21,6 +21,7 @@ from backend.deadman import TeleopRefused
 from backend.teleop import teleop_of
 from backend.courses import CourseError, course_names, load_course
 from backend.teleop_follow import follow_teleop_of
+from model.params import CalibrationRecord
 
 router = APIRouter(prefix="/api/console", tags=["console"], route_class=StrictJsonRoute)
 Index = Annotated[int, Path(ge=0, le=199, description="0-based waypoint index")]
@@ -51,6 +52,9 @@ class ConsoleConfig(BaseModel):
                                          "calibrated parts (disc geometry, cables, sensors)")
     robot_params_file: str | None = Field(None, description="the TOML file it was loaded from (csr serve "
                                                             "--robot-params); null: the built-in nominal model")
+    robot_calibration: CalibrationRecord | None = Field(
+        None, description="where the calibrated model came from (source, created) and how well it fits its data "
+                          "(residual RMS of motor position, m, overall and per cable); null: not from csr calibrate")
 
 
 class ObstacleOut(BaseModel):
@@ -212,7 +216,8 @@ def get_config(runtime: RuntimeDep) -> ConsoleConfig:
         scene_path=None if runtime.scene is None else "/scene/",
         teleop_timeout_s=teleop_of(runtime).timeout, driver=runtime.settings.driver,
         robot_model=p.describe(),
-        robot_params_file=None if runtime.settings.robot_params is None else str(runtime.settings.robot_params))
+        robot_params_file=None if runtime.settings.robot_params is None else str(runtime.settings.robot_params),
+        robot_calibration=p.calibration_record)
 
 
 # ============================================================================ scene state

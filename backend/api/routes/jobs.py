@@ -1,4 +1,5 @@
-"""Jobs: move-to, tip-following path (plan, preview, execute), retract along it, the section 6 experiments.
+"""Jobs: move-to, tip-following path (plan, preview, execute), retract along it, calibration of the
+live robot, the section 6 experiments.
 
 Submitting answers 202 with the job (id, state ``queued``); poll ``GET /api/jobs/{id}`` for
 its state, progress and result. Jobs on the robot run one at a time in submission order;
@@ -15,8 +16,8 @@ from fastapi import APIRouter, HTTPException, Path, Query, status
 
 from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Operator, RuntimeDep, require_running
-from backend.api.schemas import (ExperimentRequest, Job, JobList, JobState, MoveToRequest, RetractRequest,
-                                 TipPathRequest)
+from backend.api.schemas import (CalibrateRequest, ExperimentRequest, Job, JobList, JobState, MoveToRequest,
+                                 RetractRequest, TipPathRequest)
 from backend.control.loop import LoopCommandError
 from model import kinematics
 
@@ -61,6 +62,22 @@ def retract(body: RetractRequest, runtime: RuntimeDep, lease: Operator) -> Job:
     (the job, with the reason) when the robot has left the end of both."""
     require_running(runtime, "queue a retract")
     return _submit(runtime, "retract", body.model_dump(mode="json"), lease.operator)
+
+
+@router.post("/calibrate", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
+             summary="calibrate the live robot as built: hold excitation poses in dual loop, identify, "
+                     "write a calibrated robot model (its TOML under the data dir)")
+def calibrate(body: CalibrateRequest, runtime: RuntimeDep, lease: Operator) -> Job:
+    """Refused (409, with why) unless the loop runs, the cables are tensioned and the mode is dual;
+    the job checks again when it starts. It takes ``poses`` x (move + settle + average) s."""
+    require_running(runtime, "calibrate")
+    snap = runtime.loop.snapshot
+    if snap.tensioning:
+        raise HTTPException(status.HTTP_409_CONFLICT, "cannot calibrate: the cables are still being tensioned up")
+    if snap.mode != "dual":
+        raise HTTPException(status.HTTP_409_CONFLICT, f"cannot calibrate: the loop is in {snap.mode} mode; the "
+                            f"calibration holds its poses in dual loop (POST /api/commands/mode with mode dual first)")
+    return _submit(runtime, "calibrate", body.model_dump(mode="json"), lease.operator)
 
 
 @router.post("/experiment", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
