@@ -51,7 +51,7 @@ export class ControlPanel {
     if (cal) {
       $("#robot-calibration").replaceChildren(
         h("div.hint", { text: `calibrated from ${cal.source}, ${cal.created.replace("T", " ").replace("+00:00", " UTC")}; ${cal.poses} poses` }),
-        h("div.hint", { text: `residual RMS ${fmt(cal.residual_rms_nominal * 1e6, 1)} µm nominal → ${fmt(cal.residual_rms * 1e6, 1)} µm calibrated; ${cal.identified} parameters identified, ${cal.weakly_determined} weakly, ${cal.not_identified} at nominal` }),
+        h("div.hint", { text: `residual RMS ${fmt(cal.residual_rms_nominal * 1e6, 1)} µm nominal → ${fmt(cal.residual_rms * 1e6, 1)} µm calibrated; ${cal.identified} parameters identified, ${cal.weakly_determined} weakly, ${cal.not_identified} not identifiable` }),
         h("details.sub", {}, h("summary", { text: "residual per cable" }), cableResiduals(cal.cable_residual_rms)));
     }
     const sel = $("#gain-preset");

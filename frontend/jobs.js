@@ -113,7 +113,7 @@ export class JobsPanel {
     } else if (job.kind === "calibrate") {
       box.append(h("dl.stats.wide", {},
         h("dt", { text: "residual RMS" }), h("dd", { text: `${fmt(r.residual_rms_nominal * 1e6, 1)} µm nominal → ${fmt(r.residual_rms * 1e6, 1)} µm calibrated` }),
-        h("dt", { text: "parameters" }), h("dd", { text: `${r.identified} identified, ${r.weakly_determined} weakly determined, ${r.not_identified} left at nominal` }),
+        h("dt", { text: "parameters" }), h("dd", { text: `${r.identified} identified, ${r.weakly_determined} weakly determined, ${r.not_identified} not identifiable (left at nominal)` }),
         h("dt", { text: "model file" }), h("dd", { text: r.robot_params_file, title: r.use })),
         cableResiduals(r.cable_residual_rms),
         h("div.hint", {}, "Load it: ", h("code", { text: r.use })),

@@ -173,13 +173,16 @@ class Calibration:
 
     def recorded(self, source: str) -> RobotParams:
         """The calibrated params with their :class:`~model.params.CalibrationRecord`: where the
-        data came from (``source``), now, and how well the model fits them."""
+        data came from (``source``), now, how well the model fits them, and the counts of the
+        parameters identified, weakly determined and not identifiable (the holes no cable runs
+        through and the per-hole ones not fitted are not counted)."""
         record = CalibrationRecord(
             source=source, created=datetime.now(timezone.utc).isoformat(timespec="seconds"), poses=self.samples,
             residual_rms_nominal=self.residual_rms_nominal, residual_rms=self.residual_rms,
             cable_residual_rms=[float(v) for v in self.cable_residual_rms],
             identified=sum(e.identified for e in self.estimates), weakly_determined=len(self.weakly_determined),
-            not_identified=len(self.not_identified))
+            not_identified=sum(not e.not_identified.startswith(("not fitted", "no cable runs"))
+                               for e in self.not_identified))
         return self.params.model_copy(update={"calibration_record": record})
 
     @property

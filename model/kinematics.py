@@ -338,8 +338,13 @@ def cable_path_lengths(angles, params: RobotParams) -> np.ndarray:
 
 
 def cable_zero_lengths(params: RobotParams) -> np.ndarray:
-    """C_s of the straight arm (2d t_j per cable), shape (18,), m."""
-    return 2.0 * params.disc_offset * CABLE_JOINT.astype(float)
+    """C_s of the straight arm, shape (18,), m: 2d t_j per cable for the nominal design; for an
+    as-built robot (``params.disc_geometry``) its discs' hole distances with the arm straight,
+    which a calibration's encoder zeros are relative to (a D hole and its P hole off-axis from
+    each other make the straight gap longer than 2d)."""
+    if params.disc_geometry is None:
+        return 2.0 * params.disc_offset * CABLE_JOINT.astype(float)
+    return cable_path_lengths(np.zeros((N_JOINTS, 2)), params)
 
 
 def segment_derivatives(angles, params: RobotParams) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from backend.experiments.calibration import DEFAULT_AMPLITUDE_DEG, DEFAULT_POSES
+
 NAME = "calibrate"
 HELP = "identify the simulated robot as built from poses held at rest; write a calibrated robot model"
 
@@ -25,17 +27,18 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--output", "-o", metavar="FILE", required=True, help="the calibrated RobotParams TOML")
     parser.add_argument("--from-recording", nargs="+", metavar="FILE", default=None,
                         help="identify from the poses held in these MCAP recordings instead of a simulated robot")
-    parser.add_argument("--poses", type=int, default=60, help="excitation poses (8 to 1000; default 60)")
-    parser.add_argument("--amplitude-deg", type=float, default=17.0,
-                        help="largest angle of the excitation poses, degrees (default 17)")
+    parser.add_argument("--poses", type=int, default=DEFAULT_POSES,
+                        help=f"excitation poses (8 to 1000; default {DEFAULT_POSES})")
+    parser.add_argument("--amplitude-deg", type=float, default=DEFAULT_AMPLITUDE_DEG,
+                        help=f"largest angle of the excitation poses, degrees (default {DEFAULT_AMPLITUDE_DEG:g})")
     parser.add_argument("--settle-s", type=float, default=None,
                         help="s a pose is held before its readings are averaged (default 1.5)")
     parser.add_argument("--average-s", type=float, default=None, help="s of readings averaged per pose (default 0.5)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated as-built robot")
     parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
-    parser.add_argument("--per-hole", action="store_true",
-                        help="also fit each hole's own position (252 more parameters; experimental: on the "
-                             "simulated prototype it can make the open loop worse)")
+    parser.add_argument("--per-hole", action=argparse.BooleanOptionalAction, default=True,
+                        help="also fit each hole's own position (252 more parameters, the default; they need "
+                             "many poses: --no-per-hole fits per disc only, for fewer than ~100 poses)")
     parser.add_argument("--compare", action="store_true",
                         help="then compare the open loop with the nominal and the calibrated model")
 
@@ -74,13 +77,23 @@ def configure(parser: argparse.ArgumentParser):
         else:
             poses = calibration.excitation_poses(RobotParams(), args.poses, math.radians(args.amplitude_deg),
                                                  args.seed)
-            data = calibration.collect(settings, poses, progress, **holds)
+            try:
+                data = calibration.collect(settings, poses, progress, **holds)
+            except runner.ExperimentAborted as exc:
+                raise ValueError(f"the calibration stopped: {exc} (a smaller --amplitude-deg keeps the poses "
+                                 f"further from the limits)") from None
             source = f"the simulated {args.preset} robot, seed {args.seed}"
         result = identify(data, per_hole=args.per_hole)
         print(calibration.report(result))
         calibrated = result.recorded(source)
         calibrated.to_toml(out)
         print(f"calibrated robot model written to {out} ({calibrated.describe()}, from {source})")
+        if args.compare and not args.from_recording:
+            print(f"against the simulated {args.preset} robot's hidden values (seed {args.seed}): "
+                  f"z = (estimate - truth) / reported uncertainty")
+            for row in calibration.against_truth(result, args.preset, args.seed):
+                print(f"  {row.group:16s} {row.count:4d} estimated  RMS z {row.rms_z:5.2f}  max |z| {row.max_z:5.2f}  "
+                      f"{row.within_2:4.0%} within 2")
         if args.compare:
             cmp = calibration.compare_open_loop(settings, result.params, progress)
             print("open loop, largest true error per case (deg): nominal model -> calibrated model")

@@ -28,11 +28,17 @@ from backend.experiments import runner
 from backend.experiments.protocols import STEADY_PROTOCOLS, steady_cases
 from model.calibration import Calibration, CalibrationData
 from model.dynamics import inverse_dynamics
-from model.params import N_CABLES, N_JOINTS, RobotParams, SensorCalibration
+from model.params import CABLE_JOINT, N_CABLES, N_JOINTS, RobotParams, SensorCalibration
 
+#: the excitation the identification is measured with (README): per-hole needs many poses, and
+#: poses as far out as the cases the robot is used at (30 deg), else the model extrapolates
+DEFAULT_POSES = 150
+DEFAULT_AMPLITUDE_DEG = 30.0
 #: s held at each pose before averaging, and s of samples averaged
 SETTLE_S = 1.5
 AVERAGE_S = 0.5
+#: the largest static tension of an excitation pose, as a share of T_max
+TENSION_MARGIN = 0.6
 #: s a hold may fall short of settle + average and still count (a few samples of any recording rate)
 HOLD_SLACK_S = 0.05
 
@@ -40,7 +46,9 @@ HOLD_SLACK_S = 0.05
 def excitation_poses(params: RobotParams, count: int = 60, amplitude: float = 0.3, seed: int = 0) -> np.ndarray:
     """``count`` poses (count, 6, 2) rad for the calibration: every angle uniform within
     +-``amplitude`` rad (and within the joint limits), seeded, the straight arm first; a pose
-    whose static tensions the inverse dynamics cannot keep within [T_min, T_max] is drawn again."""
+    whose static tensions the inverse dynamics cannot keep at or above the pretension and within
+    :data:`TENSION_MARGIN` of T_max is drawn again (the loop's corrections and the moves need
+    the rest)."""
     if not 8 <= count <= 1000:
         raise ValueError(f"count must be 8 to 1000 poses; got {count}")
     lim = params.joint_limit_array()
@@ -52,11 +60,12 @@ def excitation_poses(params: RobotParams, count: int = 60, amplitude: float = 0.
         if len(poses) == count:
             break
         pose = rng.uniform(-1.0, 1.0, (N_JOINTS, 2)) * reach
-        if not inverse_dynamics(pose, still, still, params).problems:
+        statics = inverse_dynamics(pose, still, still, params)
+        if not statics.problems and statics.tensions.max() <= TENSION_MARGIN * params.max_tension:
             poses.append(pose)
     else:
         raise ValueError(f"only {len(poses)} of {count} poses within +-{np.degrees(amplitude):.1f} deg keep the "
-                         f"tensions within their limits: lower the amplitude")
+                         f"tensions within {TENSION_MARGIN:.0%} of T_max: lower the amplitude")
     return np.array(poses)
 
 
@@ -220,6 +229,71 @@ def compare_open_loop(settings: runner.ExperimentSettings, calibrated: RobotPara
                 res = runner.run_steady_case(case, "open", settings, params)
                 out.append(float(np.abs(res.truth_deg - case.reference_deg).max()))
     return OpenLoopComparison(names, np.array(before), np.array(after))
+
+
+#: the groups :func:`against_truth` compares: those the simulator draws as the controller's model
+#: parametrises them
+TRUTH_GROUPS = ("disc_radii", "disc_clockings", "axial_stiffness", "zero_offsets", "angle_offsets", "angle_scales",
+                "hole_plays", "hole_radii", "hole_angles")
+
+
+def hidden_values(preset: str, seed: int) -> dict[str, np.ndarray]:
+    """The simulated robot's hidden as-built values in the controller's parametrisation
+    (:data:`model.calibration.GROUPS`, SI): what a calibration should find. The EA is the
+    effective one, EA (1 + transducer gain error), as only T / EA enters the data."""
+    from drivers.sim.asbuilt import build_asbuilt, rng_for
+    from drivers.sim.config import load_config
+    from drivers.sim.sensors import SensorModel
+
+    config = load_config(preset, seed=seed)
+    tol, built = config.tolerances, build_asbuilt(config)
+    sensors = SensorModel(config.sensors, config.physics.timestep, seed)
+    discs = N_JOINTS + 7                                       # the proximal discs of Link_0..6, the distal of 0..5
+    circle = rng_for(seed, "disc_circle").normal(0.0, 1.0, discs) * tol.disc_circle_sigma
+    clock = rng_for(seed, "disc_clocking").normal(0.0, 1.0, discs) * tol.disc_clocking_sigma
+    dpsi = rng_for(seed, "hole_angle").normal(0.0, 1.0, (discs, N_CABLES)) * tol.hole_angle_sigma
+    dr = rng_for(seed, "hole_radius").normal(0.0, 1.0, (discs, N_CABLES)) * tol.hole_radius_sigma
+    d_side, p_side = 7 + np.arange(N_JOINTS), 1 + np.arange(N_JOINTS)     # joint i's two discs
+    r = config.robot.hole_circle_radius
+    present = np.arange(1, N_JOINTS + 1)[:, None] <= CABLE_JOINT[None, :]
+    play = built.radial_play_d + built.radial_play_p
+    return {"disc_radii": r + np.stack([circle[d_side], circle[p_side]], axis=1),
+            "disc_clockings": np.stack([clock[d_side], clock[p_side]], axis=1),
+            "axial_stiffness": built.axial_stiffness * (1.0 + sensors.force_gains),
+            "zero_offsets": built.zero_offsets,
+            "angle_offsets": sensors.angle_offsets, "angle_scales": sensors.angle_scales,
+            "hole_plays": np.array([play[i][present[i]].mean() for i in range(N_JOINTS)]),
+            "hole_radii": np.stack([dr[d_side], dr[p_side]], axis=1),
+            "hole_angles": np.stack([dpsi[d_side], dpsi[p_side]], axis=1)}
+
+
+@dataclass(frozen=True)
+class TruthRow:
+    """One group's estimates against the hidden values: how many were estimated, the RMS and
+    largest of (estimate - truth) / reported uncertainty, and the share within two."""
+
+    group: str
+    count: int
+    rms_z: float
+    max_z: float
+    within_2: float
+
+
+def against_truth(result: Calibration, preset: str, seed: int) -> list[TruthRow]:
+    """The calibration's estimates (identified and weakly determined) against the simulated
+    robot's hidden values (:func:`hidden_values`), per group."""
+    from model.calibration import SLICES
+
+    hidden = hidden_values(preset, seed)
+    rows = []
+    for group in TRUTH_GROUPS:
+        truth = np.ravel(hidden[group])
+        est = result.estimates[SLICES[group]]
+        z = np.array([(e.value - t) / e.std for e, t in zip(est, truth) if e.std])
+        if len(z):
+            rows.append(TruthRow(group, len(z), float(np.sqrt(np.mean(z ** 2))), float(np.abs(z).max()),
+                                 float(np.mean(np.abs(z) <= 2.0))))
+    return rows
 
 
 def report(result: Calibration) -> str:

@@ -303,12 +303,33 @@ def _hold_and_sample(ctx: JobContext, seconds: float, readings: list) -> None:
 CALIBRATION_POLL = 0.004
 
 
+def _identify_apart(ctx: JobContext, data, per_hole: bool):
+    """:func:`model.calibration.identify` in a process of its own (tens of seconds of fitting
+    must not hold the service's interpreter); a cancel or a shutdown terminates it."""
+    import multiprocessing
+
+    from model.calibration import identify
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        pending = pool.apply_async(identify, (data,), {"per_hole": per_hole})
+        while not pending.ready():
+            try:
+                ctx.check()
+            except (JobCancelled, JobFailed):
+                pool.terminate()
+                raise
+            pending.wait(0.2)
+        try:
+            return pending.get()
+        except Exception as exc:  # noqa: BLE001 - the fit's failure fails the job, with its reason
+            raise JobFailed(f"the identification failed: {exc!r}") from None
+
+
 def calibrate(ctx: JobContext):
     """Identify the live robot as built: hold excitation poses in dual loop, average the raw
     readings, fit (:func:`model.calibration.identify`) and write the calibrated model's TOML
     under the data dir. The robot returns to the pose it started at; a cancel leaves it holding."""
     from backend.experiments import calibration as cal
-    from model.calibration import identify
 
     rt = ctx.runtime
     loop = rt.loop
@@ -323,7 +344,8 @@ def calibrate(ctx: JobContext):
         raise JobFailed("the robot is moving: wait for the current motion to end")
     settle, average = float(p.get("settle_s", cal.SETTLE_S)), float(p.get("average_s", cal.AVERAGE_S))
     try:
-        poses = cal.excitation_poses(rt.params, int(p.get("poses", 60)), np.radians(float(p.get("amplitude_deg", 17.0))),
+        poses = cal.excitation_poses(rt.params, int(p.get("poses", cal.DEFAULT_POSES)),
+                                     np.radians(float(p.get("amplitude_deg", cal.DEFAULT_AMPLITUDE_DEG))),
                                      int(p.get("seed", 0)))
     except ValueError as exc:
         raise JobFailed(str(exc)) from None
@@ -360,12 +382,12 @@ def calibrate(ctx: JobContext):
         raise JobFailed(f"only {len(data.motors)} of {len(poses)} poses were held steady in dual loop for "
                         f"{settle + average:g} s (a trip, a mode change or another command in between?)")
     ctx.progress(0.95, f"identifying the robot from {len(data.motors)} poses", force=True)
-    result = identify(data, per_hole=bool(p.get("per_hole", False)))
+    result = _identify_apart(ctx, data, bool(p.get("per_hole", True)))
     out_dir = Path(rt.settings.data_dir) / "calibrations"
     out_dir.mkdir(parents=True, exist_ok=True)
     toml = out_dir / f"{ctx.job.id}.toml"
-    source = f"job {ctx.job.id} on the {rt.settings.driver} robot" + (f", recording {ctx.recording}"
-                                                                       if ctx.recording else "")
+    robot = {"sim": "simulated", "can": "CAN"}.get(rt.settings.driver, rt.settings.driver)
+    source = f"job {ctx.job.id} on the {robot} robot" + (f", recording {ctx.recording}" if ctx.recording else "")
     calibrated = result.recorded(source)
     calibrated.to_toml(toml)
     text = cal.report(result)

@@ -11,13 +11,26 @@ import time
 import numpy as np
 
 from backend.cli import main
-from backend.experiments.calibration import read_recordings
+from backend.experiments.calibration import excitation_poses, read_recordings
 from backend.recording.integrity import is_complete
 from model.params import RobotParams
 from serverproc import snapshot, wait_job, wait_running
 
 #: a short calibration: 10 poses within +-10 deg, 0.5 s settled and 0.3 s averaged each
-SHORT = {"poses": 10, "amplitude_deg": 10.0, "seed": 3, "settle_s": 0.5, "average_s": 0.3}
+SHORT = {"poses": 10, "amplitude_deg": 10.0, "seed": 3, "settle_s": 0.5, "average_s": 0.3, "per_hole": False}
+
+
+def dual_loop_at_rest(c, op) -> dict:
+    """The robot running in dual loop (the test servers start in open loop), tensioned, at rest."""
+    wait_running(c, op)
+    assert c.post("/api/commands/mode", headers=op, json={"mode": "dual"}).status_code == 200
+    deadline = time.monotonic() + 10.0
+    while True:
+        snap = snapshot(c)
+        if snap["mode"] == "dual" and not snap["tensioning"] and snap["reference_done"]:
+            return snap
+        assert time.monotonic() < deadline, f"the robot did not settle in dual loop: {snap['mode']}"
+        time.sleep(0.05)
 
 
 def test_it_is_refused_unless_the_robot_runs_tensioned_in_dual_loop(server, op):
@@ -46,8 +59,7 @@ def test_it_is_refused_unless_the_robot_runs_tensioned_in_dual_loop(server, op):
 
 def test_a_calibration_of_the_live_robot_writes_a_model_its_recording_reproduces(server, op, tmp_path, capsys):
     with server.client() as c:
-        start = wait_running(c, op)
-        time.sleep(1.5)                                            # past the tension ramp
+        start = dual_loop_at_rest(c, op)
         job = c.post("/api/jobs/calibrate", headers=op, json=SHORT)
         assert job.status_code == 202, job.text
         done = wait_job(c, job.json()["id"], timeout=120)
@@ -68,12 +80,16 @@ def test_a_calibration_of_the_live_robot_writes_a_model_its_recording_reproduces
     path = server.data_dir / "recordings" / done["recording"]
     assert is_complete(path)
     data = read_recordings([path], settle_s=SHORT["settle_s"], average_s=SHORT["average_s"])
-    assert len(data.motors) == 10
+    poses = excitation_poses(RobotParams(), SHORT["poses"], np.radians(SHORT["amplitude_deg"]), SHORT["seed"])
+    np.testing.assert_allclose(data.angles[:10], poses, atol=np.radians(0.2))       # each held in dual loop
+    # and, while the fit ran, the start pose it returned to (a hold like any other)
+    assert len(data.motors) == 10 or (len(data.motors) == 11 and np.allclose(
+        data.angles[10], start["desired_angles"], atol=np.radians(0.2)))
     out = tmp_path / "offline.toml"
     holds = ["--settle-s", str(SHORT["settle_s"]), "--average-s", str(SHORT["average_s"])]
-    assert main(["calibrate", "--from-recording", str(path), "--output", str(out), *holds]) == 0
+    assert main(["calibrate", "--from-recording", str(path), "--output", str(out), "--no-per-hole", *holds]) == 0
     offline = RobotParams.from_toml(out).calibration_record
-    assert offline.poses == 10 and done["recording"] in offline.source
+    assert offline.poses == len(data.motors) and done["recording"] in offline.source
     assert offline.residual_rms < 0.5 * offline.residual_rms_nominal
     # the same data, sampled at the recording's 100 Hz instead of the job's own samples: the same fit
     assert abs(offline.residual_rms_nominal - record.residual_rms_nominal) < 0.05 * record.residual_rms_nominal
@@ -85,8 +101,7 @@ def test_a_calibration_of_the_live_robot_writes_a_model_its_recording_reproduces
 
 def test_a_cancelled_calibration_leaves_the_robot_holding_and_its_recording_closed(server, op):
     with server.client() as c:
-        wait_running(c, op)
-        time.sleep(1.5)
+        dual_loop_at_rest(c, op)
         job = c.post("/api/jobs/calibrate", headers=op, json={**SHORT, "poses": 30}).json()
         deadline = time.monotonic() + 60
         while "pose 3 " not in (c.get(f"/api/jobs/{job['id']}").json()["message"] or ""):

@@ -101,12 +101,13 @@ def test_the_calibrated_model_predicts_poses_it_never_saw(case):
 
 def open_loop_motors(data: CalibrationData, p: RobotParams) -> np.ndarray:
     """The open-loop motor positions (n, 18) m the model ``p`` commands for the data's sensed
-    angles and tensions (the sensors' readings corrected by ``p``'s sensor calibration)."""
+    angles and tensions (the sensors' readings corrected by ``p``'s sensor calibration), as
+    the control loop computes them: L_T = C_s(A) - C_s(0), C_s(0) its ``cable_zero_lengths``."""
     from model.control import open_loop_command
-    from model.kinematics import cable_path_lengths
+    from model.kinematics import cable_path_lengths, cable_zero_lengths
 
     q = p.sensor_calibration.true_angles(data.angles) if p.sensor_calibration else data.angles
-    zero = cable_path_lengths(np.zeros((6, 2)), p)
+    zero = cable_zero_lengths(p)
     return np.array([open_loop_command(cable_path_lengths(qk, p) - zero, t, p) for qk, t in zip(q, data.forces)])
 
 
