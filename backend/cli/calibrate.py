@@ -100,6 +100,14 @@ def configure(parser: argparse.ArgumentParser):
             for name, a, b in zip(cmp.cases, cmp.nominal_deg, cmp.calibrated_deg):
                 print(f"  {name:16s} {a:7.3f} -> {b:7.3f}")
             print(f"  worst            {cmp.nominal_deg.max():7.3f} -> {cmp.calibrated_deg.max():7.3f}")
+            dual = calibration.compare_dual_loop(settings, result.params, progress)
+            print(f"dual loop, Table 5: settling time (s, within {calibration.SETTLE_BAND_DEG:g} deg of the end) and "
+                  f"the final true error (deg): nominal model -> calibrated model")
+            for k, name in enumerate(dual.cases):
+                print(f"  {name:16s} {dual.settle_s['nominal'][k]:5.2f} s {dual.final_deg['nominal'][k]:6.3f} -> "
+                      f"{dual.settle_s['calibrated'][k]:5.2f} s {dual.final_deg['calibrated'][k]:6.3f}")
+            print(f"  continuous ISE of the true angles (deg^2 s): {dual.ise_true['nominal']:.3f} -> "
+                  f"{dual.ise_true['calibrated']:.3f}")
         return 0
 
     return run

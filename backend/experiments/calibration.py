@@ -231,6 +231,67 @@ def compare_open_loop(settings: runner.ExperimentSettings, calibrated: RobotPara
     return OpenLoopComparison(names, np.array(before), np.array(after))
 
 
+@dataclass(frozen=True)
+class DualLoopComparison:
+    """The dual loop with the nominal and the calibrated model, per Table 5 case: ``settle_s``
+    (model -> (3,) s after the move ends until the true angles stay within
+    :data:`SETTLE_BAND_DEG` of where they end), ``final_deg`` (model -> (3,) largest true error
+    at the end, deg) and ``ise_true`` (model -> the continuous motion's ISE of the true angles,
+    summed over the 12 angles, deg^2 s)."""
+
+    cases: list[str]
+    settle_s: dict[str, np.ndarray]
+    final_deg: dict[str, np.ndarray]
+    ise_true: dict[str, float]
+
+
+#: deg: a case has settled once every true angle stays this close to its final value
+SETTLE_BAND_DEG = 0.02
+#: s watched after a move ends (the final value: the mean of its last 0.5 s)
+SETTLE_WINDOW_S = 5.0
+
+
+def compare_dual_loop(settings: runner.ExperimentSettings, calibrated: RobotParams,
+                      progress: Callable[[str], None] | None = None) -> DualLoopComparison:
+    """Table 5's cases and the continuous motion in dual loop, nominal against calibrated model."""
+    from dataclasses import replace as with_robot
+
+    cases = steady_cases("composite")
+    settle: dict[str, list] = {"nominal": [], "calibrated": []}
+    final: dict[str, list] = {"nominal": [], "calibrated": []}
+    ise: dict[str, float] = {}
+    for name, params in (("nominal", RobotParams()), ("calibrated", calibrated)):
+        for case in cases:
+            if progress:
+                progress(f"dual loop, {name} model, composite case {case.index + 1}")
+            driver, loop = runner.make_loop("dual", settings, params)
+            times, errors = [], []
+            try:
+                runner.home(loop, settings)
+                runner.move_and_wait(loop, np.radians(case.reference_deg))
+
+                def watch(snap):
+                    times.append(snap.time)
+                    errors.append(np.degrees(driver.truth().angles) - case.reference_deg)
+
+                runner.check_running(loop.run_for(SETTLE_WINDOW_S, on_tick=watch))
+            finally:
+                loop.stop()
+                driver.close()
+            t, e = np.asarray(times) - times[0], np.asarray(errors)
+            end = e[t >= t[-1] - 0.5].mean(axis=0)
+            outside = np.flatnonzero(np.abs(e - end).reshape(len(t), -1).max(axis=1) > SETTLE_BAND_DEG)
+            settle[name].append(0.0 if not len(outside) else float(t[min(outside[-1] + 1, len(t) - 1)]))
+            final[name].append(float(np.abs(end).max()))
+        if progress:
+            progress(f"dual loop, {name} model, continuous motion")
+        out = runner.run_continuous(("dual",), with_robot(settings, robot=params))
+        ise[name] = float(np.sum(out.ise_true["dual"]))
+    return DualLoopComparison([f"composite {c.index + 1}" for c in cases],
+                              {k: np.array(v) for k, v in settle.items()},
+                              {k: np.array(v) for k, v in final.items()}, ise)
+
+
 #: the groups :func:`against_truth` compares: those the simulator draws as the controller's model
 #: parametrises them
 TRUTH_GROUPS = ("disc_radii", "disc_clockings", "axial_stiffness", "zero_offsets", "angle_offsets", "angle_scales",

@@ -130,6 +130,24 @@ def test_the_disc_geometry_round_trips_through_toml_and_bad_shapes_are_named(bui
         RobotParams.model_validate(data)
 
 
+def test_the_calibration_record_round_trips_and_a_bad_one_is_named(built, tmp_path):
+    from model.params import CalibrationRecord
+
+    record = CalibrationRecord(source="recording job-1.mcap", created="2026-12-18T08:00:00+00:00", poses=150,
+                               residual_rms_nominal=4.5e-4, residual_rms=1.1e-5, cable_residual_rms=[1e-5] * 18,
+                               identified=300, weakly_determined=40, not_identified=12)
+    path = tmp_path / "calibrated.toml"
+    built.model_copy(update={"calibration_record": record}).to_toml(path)
+    assert RobotParams.from_toml(path).calibration_record == record
+    data = RobotParams.from_toml(path).model_dump(mode="json")
+    data["calibration_record"]["cable_residual_rms"] = [1e-5] * 17
+    with pytest.raises(ValidationError, match=r"calibration_record.cable_residual_rms: expected 18 values"):
+        RobotParams.model_validate(data)
+    path.write_text(path.read_text().replace("poses = 150", "poses = 0"))
+    with pytest.raises(ValueError, match=r"(?s)calibrated.toml.*calibration_record.poses"):
+        RobotParams.from_toml(path)
+
+
 def test_cable_and_sensor_calibrations_round_trip_and_enter_the_commands(params, tmp_path):
     from model.cables import cable_stiffnesses, preload
     from model.control import open_loop_command
