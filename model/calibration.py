@@ -12,7 +12,8 @@ error: :func:`model.control.open_loop_command` inverted). The parameters, 102 in
 encoder zero, each angle sensor's offset and scale, and each joint's hole play (the D and P
 holes' together: only their sum shortens the path, E_fir); with ``per_hole``, also each
 hole's own radial and angular position error (two more groups). :func:`identify` fits them by nonlinear
-least squares (``scipy.optimize.least_squares``, a robust loss on the data), each parameter in
+least squares (``scipy.optimize.least_squares`` with the model's analytic Jacobian,
+:meth:`_Model.jacobian`, and a robust loss on the data), each parameter in
 units of its typical as-built error and with that error as a prior (a Gaussian around
 nominal): a maximum a posteriori estimate, and the standard uncertainty of each from the
 Jacobian at the solution.
@@ -44,9 +45,9 @@ from scipy.optimize import least_squares
 
 from model._cable_kernels import cable_lengths_batch, hole_coefficients_from_holes
 from model.cables import cable_free_lengths
-from model.kinematics import CABLE_IN_JOINT, play_shortening
-from model.params import (ANGLE_NAMES, N_CABLES, N_JOINTS, CableCalibration, CalibrationRecord, DiscGeometry,
-                          RobotParams, SensorCalibration, disc_holes)
+from model.kinematics import BEND_SMOOTHING, CABLE_IN_JOINT, play_shortening
+from model.params import (ANGLE_NAMES, HOLE_ANGLES, N_CABLES, N_JOINTS, CableCalibration, CalibrationRecord,
+                          DiscGeometry, RobotParams, SensorCalibration, disc_holes)
 
 #: (name, shape, unit, typical as-built error): the parameters, in the order of the vector
 GROUPS = (("disc_offsets", (N_JOINTS, 2), "m", 1e-4),
@@ -228,6 +229,49 @@ class _Model:
         cable_lengths_batch(self.zero_angles, k0, g, c0)
         return c - c0 - play_shortening(q, play) - self.data.forces * self.free / ea - zero
 
+    def jacobian(self, x: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """d predict(x).ravel() / d x[which], shape (n * 18, len(which)), in the scaled units.
+
+        Analytic for the geometry (a hole distance s = |Q b - a| moves with its holes a, b by
+        (a - Q b) / s and Q^T (Q b - a) / s, a hole with its radius and angle on the disc), the
+        EA, the zeros and the hole play; central differences for the 24 angle-sensor parameters
+        (they enter through the angles, where the play's smoothing makes it fiddly)."""
+        grp = _groups(self.values(x))
+        n = len(self.data.angles)
+        holes = disc_holes(grp["disc_offsets"], grp["disc_radii"], grp["disc_clockings"], grp["hole_radii"],
+                           grp["hole_angles"])                                     # D (6, 18, 3), P (6, 18, 3)
+        q = (self.data.angles - grp["angle_offsets"]) / (1.0 + grp["angle_scales"])
+        grads = [g - g0 for g, g0 in zip(_hole_gradients(q, *holes), _hole_gradients(self.zero_angles, *holes))]
+        present = CABLE_IN_JOINT[None, :, :]
+        jac = np.zeros((n, N_CABLES, len(self.nominal)))
+        rows = np.arange(N_CABLES)
+        for side, (sign, grad) in enumerate(zip((-1.0, 1.0), grads)):            # (n, 6, 18, 3) each
+            psi = HOLE_ANGLES[None, :] + grp["disc_clockings"][:, side, None] + grp["hole_angles"][:, side, :]
+            rad = grp["disc_radii"][:, side, None] + grp["hole_radii"][:, side, :]
+            d_rad = (grad[..., 1] * np.cos(psi) + grad[..., 2] * np.sin(psi)) * present
+            d_psi = rad * (grad[..., 2] * np.cos(psi) - grad[..., 1] * np.sin(psi)) * present
+            d_off = sign * grad[..., 0] * present
+            for i in range(N_JOINTS):
+                for name, d in (("disc_radii", d_rad), ("disc_clockings", d_psi), ("disc_offsets", d_off)):
+                    jac[:, :, SLICES[name].start + 2 * i + side] = d[:, i, :]
+                for name, d in (("hole_radii", d_rad), ("hole_angles", d_psi)):
+                    start = SLICES[name].start + (2 * i + side) * N_CABLES
+                    jac[:, rows, start + rows] = d[:, i, :]
+        ea = grp["axial_stiffness"]
+        jac[:, rows, SLICES["axial_stiffness"].start + rows] = self.data.forces * self.free / ea ** 2
+        jac[:, rows, SLICES["zero_offsets"].start + rows] = -1.0
+        gamma = np.arccos(np.clip(np.cos(q[..., 0]) * np.cos(q[..., 1]), -1.0, 1.0))       # (n, 6)
+        smooth = np.sqrt(gamma ** 2 + BEND_SMOOTHING ** 2) - BEND_SMOOTHING
+        jac[:, :, SLICES["hole_plays"]] = -2.0 * (np.sin(0.25 * smooth)[:, :, None] * CABLE_IN_JOINT).transpose(0, 2, 1)
+        jac = jac.reshape(n * N_CABLES, -1) * self.sizes
+        out = jac[:, which]
+        sensors = np.flatnonzero(np.isin(which, np.r_[SLICES["angle_offsets"], SLICES["angle_scales"]]))
+        for col in sensors:
+            step = np.zeros_like(x)
+            step[which[col]] = 1e-4                      # of a typical error
+            out[:, col] = ((self.predict(x + step) - self.predict(x - step)) / 2e-4).ravel()
+        return out
+
 
 def identify(data: CalibrationData, params: RobotParams | None = None, *, per_hole: bool = False) -> Calibration:
     """Identify the as-built robot from ``data``, starting from ``params`` (nominal by default);
@@ -253,7 +297,13 @@ def identify(data: CalibrationData, params: RobotParams | None = None, *, per_ho
 
     rms0 = float(np.sqrt(np.mean(residuals(np.zeros(len(free)), free) ** 2)))
     # 1. the data alone: their noise level, and the Jacobian's rank and condition
-    plain = least_squares(residuals, np.zeros(len(free)), method="trf", x_scale=1.0, max_nfev=200, args=(free,))
+    def jacobian(x_some, which):
+        x = np.zeros(n)
+        x[which] = x_some
+        return model.jacobian(x, which)
+
+    plain = least_squares(residuals, np.zeros(len(free)), jac=jacobian, method="trf", x_scale=1.0, max_nfev=200,
+                          args=(free,))
     noise = max(float(np.sqrt(np.mean(plain.fun ** 2))), 1e-9)
     sv = np.linalg.svd(plain.jac, compute_uv=False)
     rank = int((sv > sv[0] * 1e-9).sum())
@@ -264,8 +314,11 @@ def identify(data: CalibrationData, params: RobotParams | None = None, *, per_ho
     def weighted(x_some, which):
         return np.concatenate([residuals(x_some, which) / noise, x_some])
 
-    fit = least_squares(weighted, plain.x, method="trf", loss="soft_l1", f_scale=3.0, x_scale=1.0, max_nfev=200,
-                        args=(free,))
+    def weighted_jacobian(x_some, which):
+        return np.vstack([jacobian(x_some, which) / noise, np.eye(len(which))])
+
+    fit = least_squares(weighted, plain.x, jac=weighted_jacobian, method="trf", loss="soft_l1", f_scale=3.0,
+                        x_scale=1.0, max_nfev=200, args=(free,))
     std = np.full(n, np.inf)                      # scaled: 1 = as uncertain as before the data
     std[free] = _posterior_std(fit.jac)
     x = np.zeros(n)
@@ -294,6 +347,19 @@ def identify(data: CalibrationData, params: RobotParams | None = None, *, per_ho
                        notes=["transducer gains are not identified: only T / EA enters, the EA found is the "
                               "effective one", "joint compliance and friction are not modelled"],
                        cable_residual_rms=np.sqrt(np.mean(left ** 2, axis=0)))
+
+
+def _hole_gradients(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ds/da and ds/db, each (n, 6, 18, 3), of the hole distances s = |Q b - a| of poses q
+    (n, 6, 2) rad, for the D holes ``a`` (6, 18, 3) (parent frame) and the P holes ``b`` (child
+    frame); Q = Ry(alpha) Rz(beta) as in :mod:`model._cable_kernels`."""
+    ca, sa, cb, sb = np.cos(q[..., 0]), np.sin(q[..., 0]), np.cos(q[..., 1]), np.sin(q[..., 1])
+    zero = np.zeros_like(ca)
+    rot = np.stack([np.stack([ca * cb, -ca * sb, sa], -1), np.stack([sb, cb, zero], -1),
+                    np.stack([-sa * cb, sa * sb, ca], -1)], -2)                    # (n, 6, 3, 3)
+    w = np.einsum("nikl,ijl->nijk", rot, b) - a[None]                               # Q b - a
+    s = np.linalg.norm(w, axis=-1, keepdims=True)
+    return -w / s, np.einsum("nikl,nijk->nijl", rot, w) / s
 
 
 def _posterior_std(jac: np.ndarray) -> np.ndarray:

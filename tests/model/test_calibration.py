@@ -158,3 +158,20 @@ def test_bad_data_are_refused_naming_the_array():
     bad[2, 4] = np.nan
     with pytest.raises(ValueError, match="forces has a non-finite"):
         CalibrationData(np.zeros((10, 6, 2)), bad, np.zeros((10, 18)))
+
+
+def test_the_analytic_jacobian_is_the_model_s_derivative(params):
+    """_Model.jacobian against central differences of predict, every parameter of a perturbed
+    robot (the per-hole ones and the disc offsets included)."""
+    rng = np.random.default_rng(3)
+    x = truth_vector(rng, per_hole=True)
+    model = cal._Model(simulate(x, params, rng, n=12), params)
+    which = np.arange(len(x))
+    analytic = model.jacobian(x, which)
+    numeric = np.empty_like(analytic)
+    for k in which:
+        step = np.zeros_like(x)
+        step[k] = 1e-6
+        numeric[:, k] = ((model.predict(x + step) - model.predict(x - step)) / 2e-6).ravel()
+    scale = np.abs(numeric).max(axis=0) + 1e-12
+    assert np.all(np.abs(analytic - numeric).max(axis=0) <= 1e-4 * scale)
