@@ -6,6 +6,7 @@ recording closed."""
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -93,10 +94,13 @@ def test_a_calibration_of_the_live_robot_writes_a_model_its_recording_reproduces
     assert offline.residual_rms < 0.5 * offline.residual_rms_nominal
     # the same data, sampled at the recording's 100 Hz instead of the job's own samples: the same fit
     assert abs(offline.residual_rms_nominal - record.residual_rms_nominal) < 0.05 * record.residual_rms_nominal
-    # with the default holds (2 s) this job's 0.8 s holds are too short: said plainly, nothing written
+    # with the default holds (2 s) this job's 0.8 s holds are too short (only the start pose held
+    # while the fit ran can count): said plainly, nothing written
     capsys.readouterr()
     assert main(["calibrate", "--from-recording", str(path), "--output", str(tmp_path / "none.toml")]) == 2
-    assert "0 poses held" in capsys.readouterr().err and not (tmp_path / "none.toml").exists()
+    err = capsys.readouterr().err
+    assert re.search(r"[01] poses held in dual loop for 2 s found in the recording; at least 8 are needed", err), err
+    assert not (tmp_path / "none.toml").exists()
 
 
 def test_a_cancelled_calibration_leaves_the_robot_holding_and_its_recording_closed(server, op):

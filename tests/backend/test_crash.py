@@ -20,6 +20,7 @@ from websockets.sync.client import connect
 
 from mcap.reader import SeekingReader, make_reader
 
+from model.params import RobotParams
 from serverproc import ServerProcess, free_port, wait_running
 
 
@@ -63,7 +64,9 @@ def test_sigkill_during_a_recording_leaves_a_readable_file_and_restart_lists_job
     log_times = [m.log_time for _, m in messages]
     assert (stats.message_start_time, stats.message_end_time) == (min(log_times), max(log_times))
     assert stats.chunk_count == len(summary.chunk_indexes) >= 2 * duration - 2
-    assert stats.metadata_count == len(metadata) == 1
+    assert stats.metadata_count == len(metadata) == 2                       # csr, and the robot model
+    assert metadata["robot_model"]["model"] == "nominal"
+    assert RobotParams.model_validate_json(metadata["robot_model"]["params"]) == RobotParams()
     assert stat.S_IMODE(path.stat().st_mode) == 0o600         # the owner's only
     as_killed = path.read_bytes()
     # a restarted server (this time with the 3D scene and Foxglove) lists the job as failed, and

@@ -228,6 +228,8 @@ def test_keyboard_teleop_follows_and_the_deadman_holds(console, console_server, 
         targets = [np.round((np.array(st["target"]) - start) * 1e3, 1).tolist() for st in statuses if st["active"]]
         assert rise[2] > 0.004 and rise[0] < -0.004 and abs(rise[1]) < 0.002, \
             f"the tip did not follow the keys: {rise} m; targets (mm from the start) {targets}; {statuses[-1]}"
+        # the session's end stops the reference smoothly: it comes to rest and stays there
+        wait_for(lambda: snapshot(console_server)["reference_done"], 2.0, "the reference to come to rest")
         a = snapshot(console_server)["desired_angles"]
         time.sleep(0.4)
         b = snapshot(console_server)["desired_angles"]
