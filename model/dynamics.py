@@ -87,7 +87,7 @@ class InverseDynamicsResult:
 @per_params
 def _param_arrays(params: RobotParams) -> dict:
     """The parameters as kernel arrays, cached per params object (hashing one is slow)."""
-    links, rings = params.links[1:], params.rings
+    links, rings = params.links[1:-1] + (params.tip_link(),), params.rings     # the payload on Link_6
     k0, g = _coefficients(params)             # the discs' hole distances (as built, when calibrated)
     return dict(
         lengths=params.link_length_array(),

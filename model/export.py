@@ -84,6 +84,20 @@ def _mjcf_inertial(body: BodyInertia, indent: str) -> str:
     return f'{indent}<inertial pos="{_vec(body.com)}" mass="{_f(body.mass)}" fullinertia="{_vec(full)}"/>\n'
 
 
+def _mjcf_payload(params: RobotParams, indent: str) -> str:
+    payload = params.payload
+    tip = (float(params.link_lengths[-1]), 0.0, 0.0)
+    if payload is None:
+        pos, mass, inertia = tip, 1e-6, np.zeros((3, 3))
+    else:
+        pos = tip if payload.com is None else payload.com
+        mass, inertia = payload.mass, np.asarray(payload.inertia, dtype=float)
+    inertia = inertia + 1e-12 * np.eye(3)               # MuJoCo wants a body's inertia positive
+    full = (inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2])
+    return (f'{indent}<body name="payload" pos="{_vec(pos)}">\n'
+            f'{indent}  <inertial pos="0 0 0" mass="{_f(mass)}" fullinertia="{_vec(full)}"/>\n{indent}</body>\n')
+
+
 def hole_site_positions(params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """Hole positions in their link's body frame: the robot's ``disc_geometry`` (as built) or the
     nominal design.
@@ -105,14 +119,17 @@ def hole_site_positions(params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
 
 def to_mjcf(params: RobotParams, name: str = "csr", *, table: bool = True, segments: bool = False,
             timestep: float = 0.001, joint_damping: float = 0.0, joint_frictionloss: float = 0.0,
-            joint_armature: float = 0.0, hole_sites: tuple[np.ndarray, np.ndarray] | None = None) -> str:
+            joint_armature: float = 0.0, hole_sites: tuple[np.ndarray, np.ndarray] | None = None,
+            payload_body: bool = False) -> str:
     """MJCF text of the arm with its 18 cables as spatial tendons.
 
     ``table`` adds the sliding table as a slide joint ``table`` along X carrying ``link_0``;
     ``segments`` adds the per-gap tendons ``seg_i_j``. ``hole_sites`` overrides the hole
     positions of :func:`hole_site_positions` (an as-built robot with manufacturing errors).
     Joint damping (N m s/rad), dry friction (N m) and armature (kg m^2) apply to every
-    revolute joint.
+    revolute joint. ``payload_body`` welds a body ``payload`` to Link_6 at ``params.payload``'s
+    centre of mass (the tip without one; a speck of 1 mg without a payload), where an external
+    tip force can act (``xfrc_applied``).
     """
     lengths = params.link_length_array()
     lim = params.joint_limit_array()
@@ -161,6 +178,8 @@ def to_mjcf(params: RobotParams, name: str = "csr", *, table: bool = True, segme
                    + sites(i, ind2 + "  "))
         if i == N_JOINTS:
             out.append(f'{ind2}  <site name="tip" pos="{_f(lengths[-1])} 0 0"/>\n')
+            if payload_body:
+                out.append(_mjcf_payload(params, ind2 + "  "))
         depth += 2
     for level in range(depth - 1, -1, -1):
         out.append(f'{indent}{"  " * level}</body>\n')

@@ -267,6 +267,45 @@ class SensorCalibration(BaseModel):
         return np.asarray(true) * gains + offsets
 
 
+class Payload(BaseModel):
+    """A load carried at the tip, as the operator declares it (the controller's inverse dynamics
+    adds it to Link_6): ``mass`` kg; ``com`` m, its centre of mass in Link_6's frame (None: at the
+    tip O_m7); ``inertia`` kg m^2 about that centre, in Link_6's axes (zero: a point mass)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mass: Positive
+    com: Vec3 | None = None
+    inertia: Mat3 = ((0.0, 0.0, 0.0),) * 3
+
+    @model_validator(mode="after")
+    def _inertia_physical(self) -> "Payload":
+        inertia = np.asarray(self.inertia, dtype=float)
+        if not np.allclose(inertia, inertia.T, rtol=1e-9, atol=1e-15):
+            raise ValueError("payload.inertia must be a symmetric 3x3 matrix")
+        eig = np.linalg.eigvalsh(inertia)
+        if eig.min() < -1e-15 or eig[0] + eig[1] < eig[2] * (1.0 - 1e-9) - 1e-15:
+            raise ValueError(f"payload.inertia: principal moments {eig.tolist()} are not those of a real body "
+                             f"(each >= 0, and any two at least the third)")
+        return self
+
+
+def body_with_payload(body: BodyInertia, payload: Payload, tip: np.ndarray) -> BodyInertia:
+    """``body`` (Link_6) and the ``payload`` as one rigid body: the masses added, the centre of
+    mass their mean, the inertias moved to it (parallel axes); ``tip`` (3,) m, O_m7 in the body's
+    frame, where a payload without ``com`` sits."""
+    m1, m2 = body.mass, payload.mass
+    c1 = body.com_array
+    c2 = np.asarray(tip if payload.com is None else payload.com, dtype=float)
+    c = (m1 * c1 + m2 * c2) / (m1 + m2)
+
+    def moved(inertia: np.ndarray, mass: float, r: np.ndarray) -> np.ndarray:
+        return inertia + mass * (float(r @ r) * np.eye(3) - np.outer(r, r))
+
+    inertia = moved(body.inertia_array, m1, c1 - c) + moved(np.asarray(payload.inertia, dtype=float), m2, c2 - c)
+    return BodyInertia(mass=m1 + m2, com=tuple(c.tolist()), inertia=tuple(map(tuple, inertia.tolist())))
+
+
 class CalibrationRecord(BaseModel):
     """Where a calibrated model came from and how well it fits its data: ``source`` (the
     recordings or the simulated robot it was identified from), ``created`` (ISO 8601, UTC), the
@@ -339,6 +378,8 @@ class RobotParams(BaseModel):
     sensor_calibration: SensorCalibration | None = None
     #: where the calibrated parts came from (``csr calibrate``); None: not calibrated here
     calibration_record: CalibrationRecord | None = None
+    #: the load the operator declares at the tip (the inverse dynamics carries it); None: none
+    payload: Payload | None = None
 
     @model_validator(mode="after")
     def _geometry_consistent(self) -> "RobotParams":
@@ -426,13 +467,20 @@ class RobotParams(BaseModel):
         except ValidationError as exc:
             raise ValueError(f"robot parameters {path}: {exc}") from None
 
+    def tip_link(self) -> BodyInertia:
+        """Link_6's inertial data with the declared payload on it (:func:`body_with_payload`)."""
+        if self.payload is None:
+            return self.links[-1]
+        return body_with_payload(self.links[-1], self.payload, np.array([self.link_lengths[-1], 0.0, 0.0]))
+
     def describe(self) -> str:
         """In a few words, which model this is: ``nominal``, or ``as built (...)`` naming the
-        calibrated parts."""
+        calibrated parts; and the declared payload, if any."""
         parts = [name for name, present in (("disc geometry", self.disc_geometry is not None),
                                              ("cables", self.cable_calibration is not None),
                                              ("sensors", self.sensor_calibration is not None)) if present]
-        return "nominal" if not parts else f"as built ({', '.join(parts)})"
+        name = "nominal" if not parts else f"as built ({', '.join(parts)})"
+        return name if self.payload is None else f"{name}, payload {self.payload.mass:g} kg"
 
     def to_toml(self, path: str | Path | None = None) -> str:
         """The parameters as TOML text (under a ``[robot]`` table); write it if ``path``."""

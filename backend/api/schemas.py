@@ -279,7 +279,7 @@ class ExperimentRequest(Request):
     protocol: Literal["single-joint", "multi-pitch", "multi-yaw", "composite", "continuous", "all"]
     mode: Literal["open", "single", "dual", "all"] = "all"
     seed: int = Field(0, ge=0, le=2**31 - 1)
-    preset: Literal["prototype", "ideal"] = "prototype"
+    preset: Literal["prototype", "ideal", "prototype-load"] = "prototype"
     gains: Literal["tuned", "paper"] = "tuned"
     timeout_s: float | None = Field(None, gt=0.0, le=86400.0)
 

@@ -33,7 +33,7 @@ def rng_for(seed: int, stream: str) -> np.random.Generator:
 class AsBuilt:
     """One seeded as-built robot.
 
-    params            RobotParams with the as-built link lengths and masses
+    params            RobotParams with the as-built link lengths and masses, and the load's payload
     p_sites           (7, 18, 3) hole P_ij in Link_i's frame, m
     d_sites           (6, 18, 3) hole D_(i+1)j in Link_i's frame, m
     axial_stiffness   (18,) EA of each cable, N
@@ -57,7 +57,7 @@ class AsBuilt:
         return to_mjcf(self.params, name="csr_asbuilt", table=True, segments=True,
                        timestep=config.physics.timestep, joint_damping=config.physics.joint_damping,
                        joint_frictionloss=config.physics.joint_frictionloss,
-                       hole_sites=(self.p_sites, self.d_sites))
+                       hole_sites=(self.p_sites, self.d_sites), payload_body=True)
 
 
 def _scaled(body, factor: float):
@@ -86,7 +86,7 @@ def build_asbuilt(config: SimConfig) -> AsBuilt:
     rings = tuple(_scaled(b, float(f)) for b, f in zip(nominal.rings, mass[N_LINKS:]))
     params = RobotParams.model_validate(
         nominal.model_copy(update={"link_lengths": tuple(float(x) for x in lengths), "links": links,
-                                   "rings": rings}).model_dump())
+                                   "rings": rings, "payload": config.load.payload}).model_dump())
     p_sites, d_sites = hole_site_positions(params)
     p_sites, d_sites = p_sites.copy(), d_sites.copy()
     # 13 discs: the proximal disc of Link_0..Link_6 (P holes), then the distal discs of Link_0..Link_5.

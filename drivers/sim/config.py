@@ -119,6 +119,27 @@ class SensorConfig(FrozenSection):
     table_resolution: NonNegative = 0.0    # m per count
 
 
+class LoadConfig(FrozenSection):
+    """What the arm carries, unknown to the controller unless the operator declares it
+    (``RobotParams.payload``): a rigid payload welded to Link_6 and a constant external force."""
+
+    tip_mass: NonNegative = 0.0            # kg, the payload (0: none)
+    tip_com: tuple[Finite, Finite, Finite] | None = None   # m, its centre of mass in Link_6's frame (None: the tip)
+    tip_inertia: tuple[NonNegative, NonNegative, NonNegative] = (0.0, 0.0, 0.0)  # kg m^2, principal, Link_6 axes
+    tip_force: tuple[Finite, Finite, Finite] = (0.0, 0.0, 0.0)  # N, world frame, at the payload (the tip)
+
+    @property
+    def payload(self):
+        """The payload as a :class:`~model.params.Payload` (None without mass)."""
+        from model.params import Payload
+
+        if self.tip_mass <= 0.0:
+            return None
+        i = self.tip_inertia
+        return Payload(mass=self.tip_mass, com=self.tip_com, inertia=((i[0], 0.0, 0.0), (0.0, i[1], 0.0),
+                                                                      (0.0, 0.0, i[2])))
+
+
 class InitialConfig(FrozenSection):
     """The state the plant starts in (arm straight, drives off, brakes holding)."""
 
@@ -147,6 +168,7 @@ class SimConfig(FrozenSection):
     table: TableConfig = Field(default_factory=TableConfig)
     sensors: SensorConfig = Field(default_factory=SensorConfig)
     initial: InitialConfig = Field(default_factory=InitialConfig)
+    load: LoadConfig = Field(default_factory=LoadConfig)
 
     @model_validator(mode="after")
     def _consistent(self) -> "SimConfig":
@@ -170,7 +192,7 @@ class SimConfig(FrozenSection):
         return SimConfig.model_validate(data)
 
 
-PRESETS = ("ideal", "prototype")
+PRESETS = ("ideal", "prototype", "prototype-load")
 DEFAULT_PRESET = "prototype"
 
 

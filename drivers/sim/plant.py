@@ -307,6 +307,8 @@ class Plant:
         preload of ``initial.pretension``, drives off, friction states zero."""
         cfg = self.config
         mujoco.mj_resetData(self.model, self.data)
+        payload = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "payload")
+        self.data.xfrc_applied[payload, :3] = cfg.load.tip_force     # the external tip force, constant
         self.data.qpos[0] = cfg.table.initial_position
         self.data.qpos[1:] = np.asarray(cfg.initial.angles, dtype=float)
         for a in (self.motor, self.sigma, self.u_prev, self.axial, self.damp, self.hist_q, self.hist_t):

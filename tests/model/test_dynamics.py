@@ -151,3 +151,34 @@ def test_bad_input_raises_clear_errors(params, kwargs, message):
     extra = {k: v for k, v in kwargs.items() if k not in args}
     with pytest.raises(ValueError, match=message):
         dyn.inverse_dynamics(args["angles"], args["rates"], args["accels"], params, **extra)
+
+
+def test_a_declared_payload_changes_the_tensions_as_pinocchio_says(rng, params):
+    """Static: a 0.1 kg payload 2 cm beyond the tip, with its own inertia, merged into Link_6 by
+    hand for Pinocchio; the inverse dynamics with the declared payload gives RNEA's generalised
+    forces, and frictionless tensions that satisfy virtual work; it raises the tensions."""
+    from model.params import BodyInertia, Payload
+
+    payload = Payload(mass=0.1, com=(params.link_lengths[-1] + 0.02, 0.0, 0.0),
+                      inertia=((2e-5, 0, 0), (0, 3e-5, 0), (0, 0, 3e-5)))
+    loaded = params.model_copy(update={"payload": payload})
+    link = params.links[-1]
+    m = link.mass + payload.mass
+    c = (link.mass * link.com_array + payload.mass * np.asarray(payload.com)) / m
+    r1, r2 = link.com_array - c, np.asarray(payload.com) - c
+    inertia = (link.inertia_array + link.mass * (r1 @ r1 * np.eye(3) - np.outer(r1, r1))
+               + np.asarray(payload.inertia) + payload.mass * (r2 @ r2 * np.eye(3) - np.outer(r2, r2)))
+    merged = params.model_copy(update={"links": params.links[:-1] + (
+        BodyInertia(mass=m, com=tuple(c), inertia=tuple(map(tuple, inertia))),)})
+    model = pin.buildModelFromXML(to_urdf(merged))
+    data = model.createData()
+    still = np.zeros((6, 2))
+    for q in random_angles(rng, params, n=10):
+        tau = pin.rnea(model, data, q.ravel(), still.ravel(), still.ravel())
+        res = dyn.inverse_dynamics(q, still, still, loaded, friction=False)
+        np.testing.assert_allclose(res.joint_forces, tau, atol=1e-12 * np.abs(tau).max())
+        lhs = -kin.cable_jacobian(q, loaded).T @ res.tensions
+        assert np.abs(lhs - tau).max() <= 1e-9 * np.abs(tau).max()
+        bare = dyn.inverse_dynamics(q, still, still, params, friction=False)
+        assert np.abs(res.joint_forces - bare.joint_forces).max() > 1e-3      # it carries the load
+    assert loaded.describe() == "nominal, payload 0.1 kg"
