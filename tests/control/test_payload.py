@@ -5,8 +5,8 @@ really needs to hold it."""
 import numpy as np
 
 from backend.experiments import runner
-from model.params import RobotParams
 from drivers.sim.config import load_config
+from model.params import RobotParams
 
 
 def force_error(params: RobotParams, pose: np.ndarray, preset: str = "prototype-load") -> float:
