@@ -288,7 +288,7 @@ class CalibrateRequest(Request):
     """Calibrate the live robot as built: excitation poses held in dual loop, then identified."""
 
     poses: int = Field(150, ge=8, le=1000, description="excitation poses (the straight arm first)")
-    amplitude_deg: float = Field(30.0, gt=0.0, le=30.0, description="largest angle of a pose, degrees")
+    amplitude_deg: float = Field(15.0, gt=0.0, le=30.0, description="largest angle of a pose, degrees")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the poses")
     per_hole: bool = Field(True, description="also fit each hole's own position (252 more parameters; they "
                                              "need many poses: false fits per disc only, for fewer than ~100)")

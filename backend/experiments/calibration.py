@@ -31,12 +31,18 @@ from model.dynamics import inverse_dynamics
 from model.params import CABLE_JOINT, N_CABLES, N_JOINTS, RobotParams, SensorCalibration
 
 #: the excitation the identification is measured with (README): per-hole needs many poses, and
-#: poses as far out as the cases the robot is used at (30 deg), else the model extrapolates
+#: poses out toward the cases the robot is used at (else the model extrapolates), but not so far
+#: that a cable goes slack: on the simulated prototype in dual loop one did within 20 poses at
+#: +-25 deg and +-30 deg, even moving slowly (the slack check trips, as on the live robot)
 DEFAULT_POSES = 150
-DEFAULT_AMPLITUDE_DEG = 30.0
+DEFAULT_AMPLITUDE_DEG = 15.0
 #: s held at each pose before averaging, and s of samples averaged
 SETTLE_S = 1.5
 AVERAGE_S = 0.5
+#: rad/s, the joints' top rate between two excitation poses: at the operators' 0.35 rad/s a cable
+#: of the simulated prototype fell to 0.5 N on the way between +-25 deg poses (and tripped the
+#: slack check), at 0.1 rad/s it stayed above 2 N
+MOVE_RATE = 0.1
 #: the largest static tension of an excitation pose, as a share of T_max
 TENSION_MARGIN = 0.6
 #: s a hold may fall short of settle + average and still count (a few samples of any recording rate)
@@ -66,7 +72,20 @@ def excitation_poses(params: RobotParams, count: int = 60, amplitude: float = 0.
     else:
         raise ValueError(f"only {len(poses)} of {count} poses within +-{np.degrees(amplitude):.1f} deg keep the "
                          f"tensions within {TENSION_MARGIN:.0%} of T_max: lower the amplitude")
-    return np.array(poses)
+    return _nearest_first(np.array(poses))
+
+
+def _nearest_first(poses: np.ndarray) -> np.ndarray:
+    """The poses reordered so that each is the nearest (by the largest joint angle change) of those left
+    to the one before, from the first: short moves, which keep the cables taut on the way."""
+    left = list(range(1, len(poses)))
+    order = [0]
+    while left:
+        here = poses[order[-1]]
+        k = min(left, key=lambda i: float(np.abs(poses[i] - here).max()))
+        order.append(k)
+        left.remove(k)
+    return poses[order]
 
 
 @dataclass(frozen=True)
@@ -191,8 +210,12 @@ def collect(settings: runner.ExperimentSettings, poses: np.ndarray,
             average_s: float = AVERAGE_S) -> CalibrationData:
     """Hold each pose in dual loop on a fresh simulated robot, settle ``settle_s``, and average
     over ``average_s`` what the controller sees: the sensed angles, the transducers and the motor
-    encoders (the nominal model in the loop, so the readings are raw)."""
-    driver, loop = runner.make_loop("dual", settings, RobotParams())
+    encoders (the nominal model in the loop, so the readings are raw). The supervisor trips on a
+    slack cable, as on the live robot (the experiments' studies turn that off), and the moves
+    go at :data:`MOVE_RATE`."""
+    from dataclasses import replace
+
+    driver, loop = runner.make_loop("dual", replace(settings, slack_trip=True, max_joint_rate=MOVE_RATE), RobotParams())
     readings: list[Reading] = []
     try:
         runner.home(loop, settings)

@@ -303,6 +303,15 @@ def _hold_and_sample(ctx: JobContext, seconds: float, readings: list) -> None:
 CALIBRATION_POLL = 0.004
 
 
+def _slow_move(start: np.ndarray, goal: np.ndarray, table: float, rate: float, accel: float, period: float):
+    """A minimum-jerk move (times (n,) s, angles (n, 6, 2) rad, table (n,) m) from ``start`` to
+    ``goal`` at a top joint rate of ``rate`` rad/s, the table still."""
+    duration = max(synchronised_duration(start, goal, rate, accel), 5 * period)
+    times = np.append(np.arange(0.0, duration, 5 * period), duration)
+    s, _, _ = min_jerk(times / duration)
+    return times, start + (goal - start) * s[:, None, None], np.full(len(times), table)
+
+
 def _identify_apart(ctx: JobContext, data, per_hole: bool):
     """:func:`model.calibration.identify` in a process of its own (tens of seconds of fitting
     must not hold the service's interpreter); a cancel or a shutdown terminates it."""
@@ -356,9 +365,11 @@ def calibrate(ctx: JobContext):
     here = start
     for k, pose in enumerate(poses):
         what = f"pose {k + 1} of {len(poses)}"
-        duration = synchronised_duration(here, pose, cfg.max_joint_rate, cfg.max_joint_accel)
+        times, angles, table = _slow_move(here, pose, float(snap.table_desired), cal.MOVE_RATE, cfg.max_joint_accel,
+                                          loop.period)
+        duration = float(times[-1])
         try:
-            ref_id = loop.set_joint_target(pose, None)
+            ref_id = loop.run_trajectory(times, angles, table)
         except LoopCommandError as exc:
             raise JobFailed(f"{what}: {exc}") from None
         ctx.progress(0.9 * k / len(poses), f"moving to {what}", force=True)
