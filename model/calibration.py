@@ -290,17 +290,18 @@ def identify(data: CalibrationData, params: RobotParams | None = None, *, per_ho
     free = np.flatnonzero([g not in STRUCTURALLY_UNIDENTIFIED and not e and not k
                            for g, e, k in zip(group, empty, skipped)])
 
-    def residuals(x_some, which):
+    def full(x_some, which):                     # the whole (scaled) vector, zero where not fitted
         x = np.zeros(n)
         x[which] = x_some
-        return (model.predict(x) - data.motors).ravel()
+        return x
+
+    def residuals(x_some, which):
+        return (model.predict(full(x_some, which)) - data.motors).ravel()
 
     rms0 = float(np.sqrt(np.mean(residuals(np.zeros(len(free)), free) ** 2)))
     # 1. the data alone: their noise level, and the Jacobian's rank and condition
     def jacobian(x_some, which):
-        x = np.zeros(n)
-        x[which] = x_some
-        return model.jacobian(x, which)
+        return model.jacobian(full(x_some, which), which)
 
     plain = least_squares(residuals, np.zeros(len(free)), jac=jacobian, method="trf", x_scale=1.0, max_nfev=200,
                           args=(free,))

@@ -18,7 +18,7 @@ units inside; degrees in the report.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -28,7 +28,8 @@ from backend.experiments import runner
 from backend.experiments.protocols import STEADY_PROTOCOLS, steady_cases
 from model.calibration import Calibration, CalibrationData
 from model.dynamics import inverse_dynamics
-from model.params import CABLE_JOINT, N_CABLES, N_JOINTS, RobotParams, SensorCalibration
+from model.kinematics import CABLE_IN_JOINT
+from model.params import N_CABLES, N_JOINTS, N_LINKS, RobotParams, SensorCalibration
 
 #: the excitation the identification is measured with (README): per-hole needs many poses, and
 #: poses out toward the cases the robot is used at (else the model extrapolates), but not so far
@@ -213,8 +214,6 @@ def collect(settings: runner.ExperimentSettings, poses: np.ndarray,
     encoders (the nominal model in the loop, so the readings are raw). The supervisor trips on a
     slack cable, as on the live robot (the experiments' studies turn that off), and the moves
     go at :data:`MOVE_RATE`."""
-    from dataclasses import replace
-
     driver, loop = runner.make_loop("dual", replace(settings, slack_trip=True, max_joint_rate=MOVE_RATE), RobotParams())
     readings: list[Reading] = []
     try:
@@ -223,8 +222,8 @@ def collect(settings: runner.ExperimentSettings, poses: np.ndarray,
             if progress and k % 10 == 0:
                 progress(f"calibration pose {k + 1}/{len(poses)}")
             runner.move_and_wait(loop, pose)
+            # each pose is its own reference: holds() tells them apart by its id
             runner.check_running(loop.run_for(settle_s + average_s, on_tick=lambda s: readings.append(Reading.of(s))))
-            readings.append(Reading(np.inf, -1, False, pose, pose, np.zeros(N_CABLES), np.zeros(N_CABLES)))
     finally:
         loop.stop()
         driver.close()
@@ -277,8 +276,6 @@ SETTLE_WINDOW_S = 5.0
 def compare_dual_loop(settings: runner.ExperimentSettings, calibrated: RobotParams,
                       progress: Callable[[str], None] | None = None) -> DualLoopComparison:
     """Table 5's cases and the continuous motion in dual loop, nominal against calibrated model."""
-    from dataclasses import replace as with_robot
-
     cases = steady_cases("composite")
     settle: dict[str, list] = {"nominal": [], "calibrated": []}
     final: dict[str, list] = {"nominal": [], "calibrated": []}
@@ -308,7 +305,7 @@ def compare_dual_loop(settings: runner.ExperimentSettings, calibrated: RobotPara
             final[name].append(float(np.abs(end).max()))
         if progress:
             progress(f"dual loop, {name} model, continuous motion")
-        out = runner.run_continuous(("dual",), with_robot(settings, robot=params))
+        out = runner.run_continuous(("dual",), replace(settings, robot=params))
         ise[name] = float(np.sum(out.ise_true["dual"]))
     return DualLoopComparison([f"composite {c.index + 1}" for c in cases],
                               {k: np.array(v) for k, v in settle.items()},
@@ -325,28 +322,23 @@ def hidden_values(preset: str, seed: int) -> dict[str, np.ndarray]:
     """The simulated robot's hidden as-built values in the controller's parametrisation
     (:data:`model.calibration.GROUPS`, SI): what a calibration should find. The EA is the
     effective one, EA (1 + transducer gain error), as only T / EA enters the data."""
-    from drivers.sim.asbuilt import build_asbuilt, rng_for
+    from drivers.sim.asbuilt import build_asbuilt
     from drivers.sim.config import load_config
     from drivers.sim.sensors import SensorModel
 
     config = load_config(preset, seed=seed)
-    tol, built = config.tolerances, build_asbuilt(config)
+    built = build_asbuilt(config)
     sensors = SensorModel(config.sensors, config.physics.timestep, seed)
-    discs = N_JOINTS + 7                                       # the proximal discs of Link_0..6, the distal of 0..5
-    circle = rng_for(seed, "disc_circle").normal(0.0, 1.0, discs) * tol.disc_circle_sigma
-    clock = rng_for(seed, "disc_clocking").normal(0.0, 1.0, discs) * tol.disc_clocking_sigma
-    dpsi = rng_for(seed, "hole_angle").normal(0.0, 1.0, (discs, N_CABLES)) * tol.hole_angle_sigma
-    dr = rng_for(seed, "hole_radius").normal(0.0, 1.0, (discs, N_CABLES)) * tol.hole_radius_sigma
-    d_side, p_side = 7 + np.arange(N_JOINTS), 1 + np.arange(N_JOINTS)     # joint i's two discs
+    circle, clock, dpsi, dr = built.disc_circle, built.disc_clocking, built.hole_angle_errors, built.hole_radius_errors
+    d_side, p_side = N_LINKS + np.arange(N_JOINTS), 1 + np.arange(N_JOINTS)     # joint i's two discs
     r = config.robot.hole_circle_radius
-    present = np.arange(1, N_JOINTS + 1)[:, None] <= CABLE_JOINT[None, :]
     play = built.radial_play_d + built.radial_play_p
     return {"disc_radii": r + np.stack([circle[d_side], circle[p_side]], axis=1),
             "disc_clockings": np.stack([clock[d_side], clock[p_side]], axis=1),
             "axial_stiffness": built.axial_stiffness * (1.0 + sensors.force_gains),
             "zero_offsets": built.zero_offsets,
             "angle_offsets": sensors.angle_offsets, "angle_scales": sensors.angle_scales,
-            "hole_plays": np.array([play[i][present[i]].mean() for i in range(N_JOINTS)]),
+            "hole_plays": np.array([play[i][CABLE_IN_JOINT[i]].mean() for i in range(N_JOINTS)]),
             "hole_radii": np.stack([dr[d_side], dr[p_side]], axis=1),
             "hole_angles": np.stack([dpsi[d_side], dpsi[p_side]], axis=1)}
 

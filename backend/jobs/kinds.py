@@ -62,16 +62,21 @@ def _wait_tensioned(ctx: JobContext, timeout: float = 10.0) -> None:
         ctx.wait(POLL)
 
 
+def _check_or_hold(ctx: JobContext) -> None:
+    """:meth:`JobContext.check`; a cancelled or aborted job first holds the robot where it is."""
+    try:
+        ctx.check()
+    except (JobCancelled, JobFailed):
+        ctx.runtime.loop.hold()
+        raise
+
+
 def _follow(ctx: JobContext, ref_id: int, duration: float, timeout: float, what: str):
     """Wait until the loop's reference ``ref_id`` (or a later one) is done; progress by elapsed time."""
     loop = ctx.runtime.loop
     started = time.monotonic()
     while True:
-        try:
-            ctx.check()
-        except (JobCancelled, JobFailed):
-            loop.hold()
-            raise
+        _check_or_hold(ctx)
         snap = _running_snapshot(ctx)
         if snap.reference_id >= ref_id and snap.reference_done:
             return snap
@@ -283,15 +288,10 @@ def _hold_and_sample(ctx: JobContext, seconds: float, readings: list) -> None:
     """Keep every new snapshot for ``seconds`` while the robot holds its pose (a cancel holds)."""
     from backend.experiments.calibration import Reading
 
-    loop = ctx.runtime.loop
     end = time.monotonic() + seconds
     last_tick = -1
     while time.monotonic() < end:
-        try:
-            ctx.check()
-        except (JobCancelled, JobFailed):
-            loop.hold()
-            raise
+        _check_or_hold(ctx)
         snap = _running_snapshot(ctx)
         if snap.tick != last_tick:
             readings.append(Reading.of(snap))
@@ -375,8 +375,7 @@ def calibrate(ctx: JobContext):
         ctx.progress(0.9 * k / len(poses), f"moving to {what}", force=True)
         _follow(ctx, ref_id, 0.0, timeout + duration, f"the move to {what}")
         ctx.progress(0.9 * (k + 0.5) / len(poses), f"holding {what}", force=True)
-        _hold_and_sample(ctx, settle + average + 2 * CALIBRATION_POLL, readings)
-        readings.append(cal.Reading(np.inf, -1, False, pose, pose, np.zeros(18), np.zeros(18)))    # a pose ends
+        _hold_and_sample(ctx, settle + average + 2 * CALIBRATION_POLL, readings)    # each pose its own reference
         here = pose
     ctx.progress(0.9, "returning to the start pose", force=True)
     try:

@@ -41,6 +41,9 @@ class AsBuilt:
     radial_play_p     (6, 18) radial play of hole P_ij on Link_(i+1), m (E_fir)
     zero_offsets      (18,) encoder-zero error: free length at L_s = 0 minus the taut length, m
     joint_axial_stiffness (6,) N/m per joint-to-disc distance, inf = rigid (E_sec)
+    disc_circle, disc_clocking  (13,) each disc's hole-circle radius error (m) and clocking (rad);
+                      the 13 discs: the proximal disc of Link_0..6, then the distal of Link_0..5
+    hole_radius_errors, hole_angle_errors  (13, 18) each hole's own radius (m) and angle (rad) error
     """
 
     params: RobotParams
@@ -51,6 +54,10 @@ class AsBuilt:
     radial_play_p: np.ndarray
     zero_offsets: np.ndarray
     joint_axial_stiffness: np.ndarray
+    disc_circle: np.ndarray
+    disc_clocking: np.ndarray
+    hole_radius_errors: np.ndarray
+    hole_angle_errors: np.ndarray
 
     def mjcf(self, config: SimConfig) -> str:
         """MJCF of the as-built arm, with per-gap tendons and the sliding table."""
@@ -66,14 +73,15 @@ def _scaled(body, factor: float):
 
 
 def _disc_holes(rng_angle, rng_radius, rng_circle, rng_clock, tol, r_nominal: float, n_discs: int):
-    """Hole (y, z) positions of ``n_discs`` discs with perturbed pattern, shape (n, 18, 2)."""
+    """Hole (y, z) positions of ``n_discs`` discs with perturbed pattern, shape (n, 18, 2), and the
+    draws: each disc's circle and clocking error (n,), each hole's angle and radius error (n, 18)."""
     clock = rng_clock.normal(0.0, 1.0, n_discs) * tol.disc_clocking_sigma
     circle = rng_circle.normal(0.0, 1.0, n_discs) * tol.disc_circle_sigma
     dpsi = rng_angle.normal(0.0, 1.0, (n_discs, N_CABLES)) * tol.hole_angle_sigma
     dr = rng_radius.normal(0.0, 1.0, (n_discs, N_CABLES)) * tol.hole_radius_sigma
     psi = HOLE_ANGLES[None, :] + clock[:, None] + dpsi
     r = r_nominal + circle[:, None] + dr
-    return np.stack([r * np.cos(psi), r * np.sin(psi)], axis=-1)
+    return np.stack([r * np.cos(psi), r * np.sin(psi)], axis=-1), (circle, clock, dpsi, dr)
 
 
 def build_asbuilt(config: SimConfig) -> AsBuilt:
@@ -90,8 +98,9 @@ def build_asbuilt(config: SimConfig) -> AsBuilt:
     p_sites, d_sites = hole_site_positions(params)
     p_sites, d_sites = p_sites.copy(), d_sites.copy()
     # 13 discs: the proximal disc of Link_0..Link_6 (P holes), then the distal discs of Link_0..Link_5.
-    yz = _disc_holes(rng_for(seed, "hole_angle"), rng_for(seed, "hole_radius"), rng_for(seed, "disc_circle"),
-                     rng_for(seed, "disc_clocking"), tol, nominal.hole_circle_radius, N_LINKS + N_JOINTS)
+    yz, (circle, clock, dpsi, dr) = _disc_holes(
+        rng_for(seed, "hole_angle"), rng_for(seed, "hole_radius"), rng_for(seed, "disc_circle"),
+        rng_for(seed, "disc_clocking"), tol, nominal.hole_circle_radius, N_LINKS + N_JOINTS)
     dx = rng_for(seed, "disc_offset").normal(0.0, 1.0, N_LINKS + N_JOINTS) * tol.disc_offset_sigma
     p_sites[:, :, 1:] = yz[:N_LINKS]
     d_sites[:, :, 1:] = yz[N_LINKS:]
@@ -106,4 +115,4 @@ def build_asbuilt(config: SimConfig) -> AsBuilt:
     play = play * present[None]
     zero = rng_for(seed, "zero_offset").normal(0.0, 1.0, N_CABLES) * cab.zero_offset_sigma
     k_ax = np.full(N_JOINTS, np.inf if config.joints.axial_stiffness is None else config.joints.axial_stiffness)
-    return AsBuilt(params, p_sites, d_sites, ea, play[0], play[1], zero, k_ax)
+    return AsBuilt(params, p_sites, d_sites, ea, play[0], play[1], zero, k_ax, circle, clock, dr, dpsi)
