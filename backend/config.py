@@ -22,6 +22,12 @@ from model.control import ControlMode
 from model.gains import GAIN_PRESETS
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def default_data_dir() -> Path:
+    """The data dir the command-line tools use: ``CSR_DATA_DIR`` as ``csr serve`` reads it, else
+    ``var/`` in the checkout (:attr:`Settings.data_dir`'s default)."""
+    return Path(os.environ.get("CSR_DATA_DIR") or REPO_ROOT / "var")
 LOOPBACK_NAMES = ("localhost",)
 MIN_REMOTE_TOKEN_LENGTH = 16        # characters of a token that guards a non-loopback bind
 
@@ -75,7 +81,9 @@ class Settings(BaseSettings):
                                "and waits on the clock (0: sleep only). Waking a halted CPU costs ~0.1 ms on a "
                                "virtual machine; spinning buys that back for this fraction of a CPU's time")
     control_mode: ControlMode = Field(ControlMode.DUAL, description="control mode at start: open, single, dual")
-    gains: str = Field("tuned", description="gain preset at start: " + ", ".join(GAIN_PRESETS))
+    gains: str = Field("tuned", description="gain preset at start: " + ", ".join(GAIN_PRESETS) + ", a gain "
+                       "file's preset in data_dir/gains (by its name), or a gain file's path (.toml); a schedule "
+                       "is applied at the payload robot_params declares")
     switch_interval_s: float | None = Field(0.0005, gt=0.0, le=0.1, description="Python's thread switch "
                                             "interval (sys.setswitchinterval), s: a short one lets the "
                                             "loop thread take the GIL sooner; None leaves Python's 5 ms")
@@ -111,12 +119,37 @@ class Settings(BaseSettings):
     lease_timeout_s: float | None = Field(None, gt=0.0, description="a control lease not used for this "
                                           "long lapses, s; None: it lasts until released or taken over")
 
-    @field_validator("gains")
-    @classmethod
-    def _known_gains(cls, value: str) -> str:
-        if value not in GAIN_PRESETS:
-            raise ValueError(f"unknown gain preset {value!r}; use one of {', '.join(GAIN_PRESETS)}")
-        return value
+    @model_validator(mode="after")
+    def _known_gains(self) -> "Settings":
+        """``gains``: a built-in preset, a gain file's preset in ``data_dir/gains``, or a gain
+        file's path (.toml) whose name no other preset has; a file that does not load is named."""
+        from model.gain_files import load_gain_file
+
+        spec, directory = self.gains, self.data_dir / "gains"
+        if spec in GAIN_PRESETS:
+            return self
+        names, broken = {k: "a built-in preset" for k in GAIN_PRESETS}, []
+        for path in sorted(directory.glob("*.toml")) if directory.is_dir() else ():
+            try:
+                names.setdefault(load_gain_file(path).name, path)
+            except ValueError as exc:
+                broken.append(str(exc))
+        if spec.endswith(".toml") or "/" in spec:
+            if not Path(spec).is_file():
+                raise ValueError(f"gains: gain file {spec}: no such file")
+            try:
+                name = load_gain_file(spec).name
+            except ValueError as exc:
+                raise ValueError(f"gains: {exc}") from None
+            other = names.get(name)
+            if other is not None and (not isinstance(other, Path) or other.resolve() != Path(spec).resolve()):
+                raise ValueError(f"gains: gain file {spec}: the name {name!r} is taken by {other}; rename one")
+            return self
+        if spec not in names:
+            raise ValueError(f"gains: unknown gain preset {spec!r}; use one of {', '.join(names)} (built-in, or "
+                             f"a gain file's name in {directory}) or a gain file's path (.toml)"
+                             + (f"; gain files that do not load: {'; '.join(broken)}" if broken else ""))
+        return self
 
     @field_validator("robot_params")
     @classmethod
@@ -194,6 +227,16 @@ class Settings(BaseSettings):
     @property
     def database_path(self) -> Path:
         return self.data_dir / "jobs.sqlite"
+
+    @property
+    def gains_dir(self) -> Path:
+        """Gain files (``csr tune``'s presets, :mod:`model.gain_files`) the console offers."""
+        return self.data_dir / "gains"
+
+    @property
+    def tuning_dir(self) -> Path:
+        """``csr tune``'s studies (SQLite), reports and plots."""
+        return self.data_dir / "tuning"
 
     @property
     def token_path(self) -> Path:

@@ -22,6 +22,7 @@ import logging
 import sys
 import threading
 import time
+from pathlib import Path
 
 from backend.auth import LeaseManager, load_or_create_token
 from backend.console_state import ConsoleState
@@ -37,11 +38,31 @@ from backend.jobs.store import JobStore
 from backend.recording import FoxgloveLive, Recorder
 from backend.scene import ConsoleScene, SceneSessions
 from backend.telemetry import TelemetryHub
-from model.params import RobotParams
+from model.gain_files import GainPreset, builtin_presets, gain_library, load_gain_file
+from model.gains import GAIN_PRESETS, ControlGains
+from model.params import Payload, RobotParams
 from model.warmup import compile_kernels
 
 log = logging.getLogger("csr")
 ESTOP_CONFIRM_WAIT = 1.0         # s to wait for the loop's published state to show an e-stop latched
+CUSTOM_GAINS = "custom"          # what ``Runtime.gains_in_use`` says of gains set by value
+
+
+class UnknownGainPreset(ValueError):
+    """No preset of that name (the message names it, the presets there are, the broken files)."""
+
+
+def load_gain_presets(directory: Path | None) -> tuple[dict[str, GainPreset], list[str]]:
+    """The built-in presets and every gain file in ``directory`` that loads, by name, and the
+    messages of those that do not: one broken file does not hide the others."""
+    errors: list[str] = []
+    return gain_library(directory, errors=errors), errors
+
+
+def unknown_preset_message(name: str, presets, errors: list[str]) -> str:
+    """Why ``name`` is no preset: the ones there are, and the gain files that did not load."""
+    text = f"unknown gain preset {name!r}; use one of {', '.join(presets)}"
+    return text + (f" (gain files that do not load: {'; '.join(errors)})" if errors else "")
 
 
 def make_driver(settings: Settings):
@@ -94,6 +115,80 @@ class Runtime:
         self._gc_threshold: tuple[int, int, int] | None = None     # while full collections are held off
         self._lock = threading.Lock()
         self.warnings: list[str] = []
+        self.startup_gains: GainPreset | None = None       # the preset ``settings.gains`` names, once started
+        self._gains_applied: tuple[str, ControlGains] | None = None   # (name or "custom", gains) last set
+
+    # ------------------------------------------------------------------ gains
+    @property
+    def payload_kg(self) -> float:
+        """The payload mass the controller's robot model declares, kg (0 without one)."""
+        return self.params.payload.mass if self.params.payload is not None else 0.0
+
+    def gain_presets(self) -> tuple[dict[str, GainPreset], list[str]]:
+        """The presets on offer (built-in, the gain files of ``settings.gains_dir``, the start-up
+        preset if it came from a file elsewhere), and the messages of the files that do not load."""
+        presets, errors = load_gain_presets(self.settings.gains_dir)
+        start = self.startup_gains
+        if start is not None and start.name not in presets:
+            presets[start.name] = start
+        return presets, errors
+
+    def set_gains(self, gains: ControlGains, name: str = CUSTOM_GAINS) -> None:
+        """Give the loop ``gains``; ``name``: the preset they are (``custom`` for values)."""
+        self.loop.set_gains(gains)
+        self._gains_applied = (name, gains)
+
+    def use_gain_preset(self, name: str) -> ControlGains:
+        """Apply the preset ``name`` (a schedule at the declared payload); :class:`UnknownGainPreset`
+        if there is none of that name."""
+        presets, errors = self.gain_presets()
+        if name not in presets:
+            raise UnknownGainPreset(unknown_preset_message(name, presets, errors))
+        gains = presets[name].for_payload(self.payload_kg)
+        self.set_gains(gains, name)
+        return gains
+
+    def gains_in_use(self, gains: ControlGains, presets: dict[str, GainPreset] | None = None) -> str:
+        """The name of the preset the loop's ``gains`` are: the one last applied while the loop
+        still has its gains, else (a new loop process after a reset) the preset they equal, else
+        ``custom``."""
+        if self._gains_applied is not None and self._gains_applied[1] == gains:
+            return self._gains_applied[0]
+        for name, preset in (self.gain_presets()[0] if presets is None else presets).items():
+            if preset.for_payload(self.payload_kg) == gains:
+                return name
+        return CUSTOM_GAINS
+
+    def declare_payload(self, payload: Payload | None) -> ControlGains:
+        """Tell the loop what the arm now carries at its tip (None: nothing): its inverse dynamics
+        count it from the next tick, and a schedule preset in use is read again at the new mass.
+        LoopCommandError (nothing changed) when the loop refuses it. Returns the gains in use."""
+        presets = self.gain_presets()[0]
+        in_use = self.gains_in_use(self.loop.gains, presets)
+        self.params = self.loop.set_payload(payload)
+        preset = presets.get(in_use)
+        if preset is not None and preset.schedule is not None:
+            gains = preset.for_payload(self.payload_kg)
+            self.set_gains(gains, in_use)
+            return gains
+        return self.loop.gains
+
+    def _resolve_startup_gains(self) -> GainPreset:
+        """The preset ``settings.gains`` names: built-in, a gain file in ``gains_dir``, or a path."""
+        spec = self.settings.gains
+        if spec in GAIN_PRESETS:
+            return builtin_presets()[spec]
+        presets, errors = load_gain_presets(self.settings.gains_dir)
+        if spec.endswith(".toml") or "/" in spec:
+            preset = load_gain_file(spec)
+            other = presets.get(preset.name)
+            if other is not None and (other.path is None or other.path.resolve() != Path(spec).resolve()):
+                raise ValueError(f"gains: gain file {spec}: the name {preset.name!r} is taken by "
+                                 f"{other.path or 'a built-in preset'}; rename one")
+            return preset
+        if spec not in presets:
+            raise ValueError(f"gains: {unknown_preset_message(spec, presets, errors)}")
+        return presets[spec]
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Runtime":
@@ -108,8 +203,13 @@ class Runtime:
             except Exception as exc:  # noqa: BLE001 - the kernels then compile on first use
                 self.warnings.append(f"kernel warm-up failed: {exc!r}")
             self._freeze_garbage(full=True)    # the big collection, before any real-time thread runs
-            config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, gains=s.gains, spin_s=s.loop_spin_s)
+            preset = self.startup_gains = self._resolve_startup_gains()
+            gains = preset.for_payload(self.payload_kg)     # a schedule at the declared payload
+            # the loop starts with them (a built-in preset by name, so a new loop process has it too)
+            config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, spin_s=s.loop_spin_s,
+                                gains=preset.name if preset.path is None else gains)
             self.loop = self._start_loop(config) if s.loop_process else self._in_process_loop(config)
+            self._gains_applied = (preset.name, gains)
             self.loop.add_listener(self.telemetry.on_tick)
             if s.foxglove_port is not None:
                 try:

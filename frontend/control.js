@@ -37,6 +37,8 @@ export class ControlPanel {
     this.app = app;
     this.gains = null;
     this.bounds = {};                          // {name: {min, max, unit, reason, min_exclusive}} from the service
+    this.presetInfo = {};                      // {name: {description, source, schedule_payloads_kg, covers_payload}}
+    this.payloadKg = null;                     // the robot model's declared payload, kg (0: none)
     for (const b of $$("#mode-switch button")) {
       b.addEventListener("click", async () => {
         try {
@@ -56,6 +58,7 @@ export class ControlPanel {
     }
     const sel = $("#gain-preset");
     sel.replaceChildren(...app.config.gain_presets.map((p) => h("option", { value: p, text: p })));
+    sel.addEventListener("change", () => this.describePreset());
     $("#gain-preset-apply").addEventListener("click", async () => {
       try {
         if (!sel.value) return;
@@ -65,10 +68,27 @@ export class ControlPanel {
         this.showWarnings(r);
       } catch { /* reported */ }
     });
+    $("#payload-declare").addEventListener("click", () => this.declarePayload());
     $("#gains-apply").addEventListener("click", () => this.apply());
     $("#gains-reload").addEventListener("click", () => this.load());
     app.frameListeners.push((s) => this.onFrame(s));
     this.load();
+  }
+
+  /** PUT /api/robot/payload with the entered mass (kg; 0 clears it); the model line and the gains follow. */
+  async declarePayload() {
+    const text = $("#payload-kg").value.trim();
+    const mass = Number(text);
+    if (text === "" || !Number.isFinite(mass)) {
+      this.app.log("error", `payload: "${text}" is not a mass in kg`);
+      return;
+    }
+    try {
+      const r = await this.app.call("PUT", "/api/robot/payload", { mass_kg: mass }, { what: "payload" });
+      $("#robot-model").textContent = r.robot_model;
+      this.app.log("info", `payload declared: ${mass > 0 ? `${fmtBound(mass)} kg` : "none"}; gains in use ${r.gains_in_use}`);
+      await this.load();
+    } catch { /* reported */ }
   }
 
   onVisible(visible) {
@@ -83,16 +103,46 @@ export class ControlPanel {
       return;                                   // the service is starting
     }
     this.bounds = r.bounds && typeof r.bounds === "object" ? r.bounds : {};
+    this.presetInfo = r.preset_info && typeof r.preset_info === "object" ? r.preset_info : {};
+    this.payloadKg = Number.isFinite(r.payload_kg) ? r.payload_kg : null;
     this.render(r.gains);
-    // show the preset the gains in use are, if they are one
-    const same = Object.entries(r.presets).find(([, g]) => JSON.stringify(g) === JSON.stringify(r.gains));
+    // every preset on offer now (gain files may have been added since the page loaded)
     const sel = $("#gain-preset");
-    $$("#gain-preset option[data-custom]").forEach((o) => o.remove());
-    if (same) sel.value = same[0];
+    const names = Object.keys(r.presets);
+    sel.replaceChildren(...names.map((p) => h("option", { value: p, text: this.presetInfo[p]?.schedule_payloads_kg ? `${p} (schedule)` : p })));
+    // the preset the gains in use are (an older service sends no in_use: compare the values)
+    const inUse = typeof r.in_use === "string" ? r.in_use
+      : (Object.entries(r.presets).find(([, g]) => JSON.stringify(g) === JSON.stringify(r.gains)) || ["custom"])[0];
+    if (names.includes(inUse)) sel.value = inUse;
     else {
       sel.prepend(h("option", { value: "", text: "(custom)", "data-custom": "1", disabled: true }));
       sel.value = "";
     }
+    $("#gains-in-use").textContent = inUse;
+    $("#gains-payload").textContent = this.payloadKg === null ? "–" : this.payloadKg > 0 ? `${fmtBound(this.payloadKg)} kg` : "none";
+    if (this.payloadKg !== null && document.activeElement !== $("#payload-kg")) $("#payload-kg").value = String(this.payloadKg);
+    const errors = Array.isArray(r.preset_errors) ? r.preset_errors.filter((e) => typeof e === "string") : [];
+    $("#gain-preset-errors").replaceChildren(...errors.map((e) => h("div.gain-file-error", { text: `not offered: ${e}` })));
+    this.describePreset();
+  }
+
+  /** Under the preset list: the selected preset's description, file and schedule (and at what payload). */
+  describePreset() {
+    const name = $("#gain-preset").value;
+    const info = (this.presetInfo || {})[name];
+    const parts = [];
+    if (info) {
+      if (info.description) parts.push(info.description);
+      const kg = info.schedule_payloads_kg;
+      if (Array.isArray(kg) && kg.length) {
+        const at = this.payloadKg === null ? ""
+          : `; applied at ${this.payloadKg > 0 ? `the declared ${fmtBound(this.payloadKg)} kg` : "0 kg (no payload declared)"}` +
+            (info.covers_payload === false ? ", outside them: the nearest end's gains" : "");
+        parts.push(`schedule at payloads ${kg.map(fmtBound).join(", ")} kg${at}`);
+      }
+      parts.push(info.source ? `file ${info.source}` : "built in");
+    }
+    $("#gain-preset-note").textContent = parts.join(" · ");
   }
 
   render(gains) {

@@ -1,10 +1,81 @@
-// Jobs (moves, paths, experiments): progress, cancel, results (an experiment's tables and plots);
-// recordings to download.
+// Jobs (moves, paths, experiments, calibration, gain tuning): progress, cancel, results (an
+// experiment's tables and plots, a tune's best objective per trial and its report); recordings to download.
 import { get } from "./api.js";
 import { $, fmt, fmtBytes, fmtTime, h } from "./util.js";
 
 const MODE_COLOURS = { open: "#d62728", single: "#ff7f0e", dual: "#1f77b4" };
 const ANGLES = ["α1", "β1", "α2", "β2", "α3", "β3", "α4", "β4", "α5", "β5", "α6", "β6"];
+
+const SVG = "http://www.w3.org/2000/svg";
+const LOAD_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b"];
+
+function svg(tag, attrs = {}, ...children) {
+  const el = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs)) if (v !== undefined && v !== null) el.setAttribute(k, v);
+  for (const c of children) if (c) el.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return el;
+}
+
+/** "1, 2 3" -> [1, 2, 3]; null when an entry is not a number. */
+export function numberList(text) {
+  const parts = String(text).split(/[\s,;]+/).filter((t) => t !== "");
+  const values = parts.map(Number);
+  return values.every(Number.isFinite) ? values : null;
+}
+
+/** A tune's trials (history: {load_kg, number, state, value, best}) as an SVG: the best objective so
+ * far per trial on a log scale (one line per payload), each trial's value a dot (pruned grey),
+ * infeasible trials a red cross along the top. */
+export function tunePlot(history, { width = 320, height = 120 } = {}) {
+  const W = width, H = height, L = 38, R = 6, T = 8, B = 18;
+  const root = svg("svg", { class: "tune-plot", viewBox: `0 0 ${W} ${H}`, width: W, height: H, role: "img",
+                            "aria-label": "best objective so far per trial (log scale)" });
+  const finite = (v) => typeof v === "number" && Number.isFinite(v) && v > 0;
+  const shown = history.filter((e) => e.state !== "infeasible" && finite(e.value)).map((e) => e.value)
+    .concat(history.filter((e) => finite(e.best)).map((e) => e.best));
+  if (!history.length) {
+    root.append(svg("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "muted" }, "no trial yet"));
+    return root;
+  }
+  let lo = shown.length ? Math.log10(Math.min(...shown)) : 0, hi = shown.length ? Math.log10(Math.max(...shown)) : 1;
+  if (hi - lo < 0.1) { lo -= 0.05; hi += 0.05; }
+  const pad = 0.05 * (hi - lo);
+  lo -= pad; hi += pad;
+  const n = history.length;
+  const x = (i) => L + (n === 1 ? (W - L - R) / 2 : (i * (W - L - R)) / (n - 1));
+  const y = (v) => T + (H - T - B) * (1 - (Math.log10(v) - lo) / (hi - lo));
+  root.append(svg("rect", { x: L, y: T, width: W - L - R, height: H - T - B, class: "frame" }));
+  for (const v of [10 ** hi, 10 ** ((lo + hi) / 2), 10 ** lo]) {
+    root.append(svg("text", { x: L - 3, y: y(v) + 3, "text-anchor": "end", class: "tick" }, v.toPrecision(3)));
+  }
+  root.append(svg("text", { x: L, y: H - 4, class: "tick" }, "1"),
+              svg("text", { x: W - R, y: H - 4, "text-anchor": "end", class: "tick" }, `trial ${n}`));
+  const loads = [...new Set(history.map((e) => e.load_kg))];
+  loads.forEach((load, k) => {
+    const pts = history.map((e, i) => [i, e]).filter(([, e]) => e.load_kg === load && finite(e.best))
+      .map(([i, e]) => `${x(i).toFixed(1)},${y(e.best).toFixed(1)}`);
+    if (pts.length) root.append(svg("polyline", { points: pts.join(" "), class: "best", stroke: LOAD_COLOURS[k % 5] }));
+  });
+  history.forEach((e, i) => {
+    if (e.state === "infeasible" || e.state === "failed") {
+      const cx = x(i), cy = T + 4;
+      root.append(svg("path", { d: `M${cx - 3},${cy - 3}L${cx + 3},${cy + 3}M${cx - 3},${cy + 3}L${cx + 3},${cy - 3}`,
+                                class: e.state === "failed" ? "failed" : "infeasible" },
+                      svg("title", {}, `trial ${e.number}: ${e.state}`)));
+    } else if (finite(e.value)) {
+      root.append(svg("circle", { cx: x(i).toFixed(1), cy: y(e.value).toFixed(1), r: 2.2, class: e.state },
+                      svg("title", {}, `trial ${e.number}: ${e.state} ${e.value.toPrecision(4)}`)));
+    }
+  });
+  return root;
+}
+
+/** The plot of a tune's trials with what its marks mean (and which line is which payload). */
+function tuneFigure(history, loads) {
+  const lines = loads.length > 1 ? loads.map((kg, k) => h("span", { style: `color:${LOAD_COLOURS[k % 5]}`, text: `— ${kg} kg` })) : [];
+  return h("div.tune-figure", {}, tunePlot(history),
+    h("div.hint", {}, "best objective so far per trial (log scale, lower is better); ● a trial's value (grey: pruned), × infeasible ", ...lines));
+}
 
 /** A calibration's residual RMS per cable (18 values, m) as labelled bars, in µm. */
 export function cableResiduals(rms) {
@@ -16,6 +87,11 @@ export function cableResiduals(rms) {
       h("span.bar-value", { text: `${fmt(v * 1e6, 1)} µm` }))));
 }
 
+/** An objective value: 4 significant digits. */
+function fmtObjective(v) {
+  return typeof v === "number" && Number.isFinite(v) ? v.toPrecision(4) : "–";
+}
+
 export class JobsPanel {
   constructor(app) {
     this.app = app;
@@ -24,6 +100,7 @@ export class JobsPanel {
     this.rendered = new Map();        // job id -> signature of what is drawn
     $("#exp-run").addEventListener("click", () => this.runExperiment());
     $("#cal-run").addEventListener("click", () => this.runCalibration());
+    $("#tune-run").addEventListener("click", () => this.runTune());
     this.poll();
     // a job listing carries every result (plans, experiments): ask for it sparingly
     setInterval(() => this.poll(), 2500);
@@ -64,7 +141,9 @@ export class JobsPanel {
   renderJob(job) {
     const active = job.state === "queued" || job.state === "running";
     const kind = job.kind === "tip_path" ? `tip path (${job.params.action})` : job.kind === "move_to" ? "move to"
-      : job.kind === "calibrate" ? `calibration (${job.params.poses} poses)` : `${job.kind} ${job.params.protocol || ""}`;
+      : job.kind === "calibrate" ? `calibration (${job.params.poses} poses)`
+      : job.kind === "tune" ? `tune ${job.params.name} (${job.params.trials} trials${job.params.loads && job.params.loads.length > 1 ? ` × ${job.params.loads.length} loads` : ""})`
+      : `${job.kind} ${job.params.protocol || ""}`;
     const head = h("div.job-head", {},
       h("span.job-kind", { text: kind, title: kind }), h(`span.chip.${job.state}`, { text: job.state }),
       active ? h("button.btn", { "data-needs": "lease", text: "Cancel", onclick: () => this.cancel(job.id) }) : null,
@@ -74,7 +153,8 @@ export class JobsPanel {
     const msg = job.error || job.message;
     li.append(h(`div.job-msg${job.error ? ".bad" : ""}`, {},
       h("span.job-id", { text: `${job.id} · ${fmtTime(job.created)}`, title: `by ${job.operator || "?"}` }), msg || ""));
-    if (this.open.has(job.id)) li.append(this.renderResult(job));
+    if (active && job.kind === "tune") li.append(this.tuneLive(job));
+    else if (this.open.has(job.id)) li.append(this.renderResult(job));
     return li;
   }
 
@@ -118,6 +198,8 @@ export class JobsPanel {
         cableResiduals(r.cable_residual_rms),
         h("div.hint", {}, "Load it: ", h("code", { text: r.use })),
         h("pre", { text: r.report || "" }));
+    } else if (job.kind === "tune") {
+      this.tuneResult(job, box);
     } else if (job.kind === "experiment") {
       if (r.results && r.results.protocols) {
         for (const [protocol, data] of Object.entries(r.results.protocols)) box.append(this.experimentPlot(protocol, data));
@@ -169,6 +251,65 @@ export class JobsPanel {
       }, [x, ...modes.map((m) => series[m])], plotEl);
     });
     return div;
+  }
+
+  /** A running tune: trial k of N, the best so far, the last trial's state (and why), the plot. */
+  tuneLive(job) {
+    const r = job.result || {};
+    const box = h("div.tune-live");
+    const best = Object.entries(r.best || {});
+    const last = r.last;
+    box.append(h("div.tune-status", {},
+      h("span", { text: r.stage === "comparing" ? "comparing on held-out robots" : `trial ${r.finished ?? 0} of ${r.trials ?? job.params.trials * (job.params.loads || [0]).length}` }),
+      h("span", { text: best.length ? `best ${best.map(([kg, b]) => `${fmtObjective(b.value)} (trial ${b.number}${best.length > 1 ? `, ${kg} kg` : ""})`).join(", ")}`
+                                    : "best: none feasible yet" })));
+    if (last) {
+      box.append(h(`div.tune-last.${last.state}`, { text: `last: trial ${last.number} ${last.state}` +
+        (last.state !== "infeasible" && last.value !== null ? ` ${fmtObjective(last.value)}` : "") + (last.reason ? ` — ${last.reason}` : "") }));
+    }
+    box.append(tuneFigure(r.history || [], r.loads_kg || job.params.loads || []));
+    return box;
+  }
+
+  tuneResult(job, box) {
+    const r = job.result;
+    const name = r.preset || job.params.name;
+    if (job.state === "succeeded") {
+      const best = Object.entries(r.best || {});
+      box.append(h("div.tune-done", {}, "preset ", h("strong", { text: name }), " is now in the Control panel's list"),
+        h("dl.stats.wide", {},
+          h("dt", { text: "best objective" }), h("dd", { text: best.map(([kg, b]) => `${fmtObjective(b.value)} (trial ${b.number}${best.length > 1 ? `, ${kg} kg` : ""})`).join(", ") || "–" }),
+          h("dt", { text: "trials" }), h("dd", { text: `${r.finished} of ${r.trials}` }),
+          h("dt", { text: "preset file" }), h("dd", { text: r.preset_file || "–" }),
+          h("dt", { text: "report" }), h("dd", { text: r.report_dir || "–" })));
+    } else if (r.resume) {
+      box.append(h("div.hint", { text: r.resume }));
+    }
+    box.append(tuneFigure(r.history || [], r.loads_kg || job.params.loads || []));
+    if (job.state !== "succeeded") return;
+    box.append(r.table ? h("pre.tune-table", { text: r.table })
+      : h("div.hint", { text: "No held-out comparison (compare was off)." }));
+    for (const [kg, url] of Object.entries(r.report_pngs || (r.report_png ? { "": r.report_png } : {}))) {
+      box.append(h("img.tune-report", { src: `${url}${url.includes("?") ? "&" : "?"}v=${job.finished}`, alt: `report plot of tune ${name}${kg ? ` at ${kg} kg` : ""}` }));
+    }
+  }
+
+  async runTune() {
+    const seeds = numberList($("#tune-seeds").value), loads = numberList($("#tune-loads").value);
+    if (!seeds || !loads) {
+      this.app.notify(`${!seeds ? "seeds" : "loads (kg)"}: give numbers separated by commas`, "bad");
+      return;
+    }
+    const body = {
+      name: $("#tune-name").value.trim(), trials: Number($("#tune-trials").value), seeds, loads,
+      ideal: $("#tune-ideal").checked, short: $("#tune-short").checked, compare: $("#tune-compare").checked,
+    };
+    try {
+      const job = await this.app.call("POST", "/api/jobs/tune", body, { what: "tune" });
+      this.app.log("info", `tune ${body.name} (${body.trials} trials) submitted as job ${job.id}`);
+      this.open.add(job.id);                       // its result shows when it is done
+      this.poll(true);
+    } catch { /* reported */ }
   }
 
   async runCalibration() {

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from backend.jobs.model import Job, JobState  # noqa: F401 - the API's job models are the domain's
 from backend.wire import Snapshot  # the streamed messages are one schema for the wire
@@ -71,7 +71,7 @@ class RobotInfo(BaseModel):
     link_lengths: list[float] = Field(description="l_0..l_6, m")
     loop_rate_hz: float
     modes: list[str]
-    gain_presets: list[str]
+    gain_presets: list[str] = Field(description="built-in gain presets and the gain files' in data_dir/gains")
     driver: str
 
 
@@ -155,7 +155,8 @@ class GainsModel(Request):
 class GainsRequest(Request):
     """Either a preset by name, or gains (fields left out keep their current values)."""
 
-    preset: str | None = Field(None, description="gain preset name (see GET /api/gains)")
+    preset: str | None = Field(None, max_length=200, description="gain preset name: built-in, or a gain file's in "
+                               "data_dir/gains (see GET /api/gains); a schedule is applied at the declared payload")
     gains: GainsModel | None = None
 
     @model_validator(mode="after")
@@ -173,9 +174,44 @@ class GainBoundOut(BaseModel):
     reason: str = Field(description="why the bound is where it is (docs/control.md, 'Gain bounds')")
 
 
+class GainPresetInfo(BaseModel):
+    description: str = ""
+    source: str | None = Field(None, description="the gain file it was read from; null for a built-in preset")
+    schedule_payloads_kg: list[float] | None = Field(None, description="a schedule's payload masses, kg (its "
+                                                     "gains are interpolated between them); null: fixed gains")
+    covers_payload: bool | None = Field(None, description="a schedule: whether the declared payload lies within "
+                                        "its payloads (else the nearest end's gains apply); null: fixed gains")
+
+
+class PayloadRequest(Request):
+    """What the arm carries at its tip, declared to the controller's model (mass 0: nothing)."""
+
+    mass_kg: float = Field(ge=0.0, le=2.0, description="kg; 0 clears the payload")
+    com_m: Point3 | None = Field(None, description="its centre of mass in Link_6's frame, m (None: at the tip O_m7)")
+    inertia_kgm2: Annotated[list[Point3], Field(min_length=3, max_length=3)] | None = Field(
+        None, description="its inertia about that centre in Link_6's axes, kg m^2, 3 rows (None: a point mass)")
+
+
+class PayloadResponse(BaseModel):
+    payload_kg: float = Field(ge=0.0, description="the declared payload mass, kg (0: none)")
+    robot_model: str = Field(description="the controller's robot model, as the Control panel shows it")
+    gains_in_use: str = Field(description="the preset the gains in use are (a schedule is read again at the new "
+                              "payload), or 'custom'")
+    gains: dict[str, Any] = Field(description="the gains in use")
+
+
 class GainsResponse(BaseModel):
     gains: dict[str, Any] = Field(description="the gains in use")
-    presets: dict[str, dict[str, Any]]
+    in_use: str = Field(description="the preset the gains in use are (the one last applied, the start-up "
+                        "preset at first), or 'custom' after values were set")
+    payload_kg: float = Field(ge=0.0, description="the payload mass the robot model declares, kg (0: none); "
+                              "schedule presets are read at it")
+    presets: dict[str, dict[str, Any]] = Field(description="built-in presets and the gain files in data_dir/gains, "
+                                               "by name: their gains at the declared payload")
+    preset_info: dict[str, GainPresetInfo] = Field(default_factory=dict, description="each preset's description, "
+                                                   "source file and schedule")
+    preset_errors: list[str] = Field(default_factory=list, description="gain files in data_dir/gains that do "
+                                     "not load (or whose name is taken), and why; they are not offered")
     bounds: dict[str, GainBoundOut] = Field(default_factory=dict, description="what each gain may be: values "
                                             "outside are refused (422)")
     warnings: list[str] = Field(default_factory=list, description="combinations beyond the measured dynamic "
@@ -280,7 +316,9 @@ class ExperimentRequest(Request):
     mode: Literal["open", "single", "dual", "all"] = "all"
     seed: int = Field(0, ge=0, le=2**31 - 1)
     preset: Literal["prototype", "ideal", "prototype-load"] = "prototype"
-    gains: Literal["tuned", "paper"] = "tuned"
+    gains: str = Field("tuned", min_length=1, max_length=200, description="gain preset: built-in, or a gain "
+                       "file's in data_dir/gains (GET /api/gains lists them; a schedule is read at the payload the "
+                       "robot model declares)")
     timeout_s: float | None = Field(None, gt=0.0, le=86400.0)
 
 
@@ -294,6 +332,64 @@ class CalibrateRequest(Request):
                                              "need many poses: false fits per disc only, for fewer than ~100)")
     settle_s: float = Field(1.5, ge=0.2, le=30.0, description="s held at each pose before averaging")
     average_s: float = Field(0.5, ge=0.1, le=30.0, description="s of readings averaged at each pose")
+
+
+Seed = Annotated[int, Field(ge=0, le=2**31 - 1)]
+PayloadKg = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, description="payload at the tip, kg")]
+#: gain presets built into the service: a tune may not write a file of the same name
+BUILT_IN_PRESETS = ("tuned", "paper")
+
+
+class TuneJobRequest(Request):
+    """``csr tune`` as a job: search control gains on simulated robots (never the live one), write
+    the best as a gains preset (data_dir/gains/NAME.toml) and a report (data_dir/tuning/NAME/)."""
+
+    name: str = Field("auto-tuned", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+                      description="the preset written and the study's name: the same name resumes the study")
+    trials: int = Field(60, ge=1, le=500, description="trials the study (of each load) should have")
+    seeds: Annotated[list[Seed], Field(min_length=1, max_length=8)] = Field(
+        [1, 2, 3], description="as-built seeds of the simulated robots searched on")
+    loads: Annotated[list[PayloadKg], Field(min_length=1, max_length=5)] = Field(
+        [0.0], description="payloads at the tip, kg: one study each; several write a schedule by payload")
+    ideal: bool = Field(True, description="also search on the least-damped ideal plant (the stability check)")
+    short: bool = Field(False, description="a short protocol (one case, 2 s): for trying it, not for gains to use")
+    compare: bool = Field(True, description="compare the result with tuned and paper on the held-out seeds")
+    held_out: Annotated[list[Seed], Field(max_length=8)] = Field(
+        [21, 22, 23], description="seeds of the comparison: none of the search's seeds")
+    sampler: Literal["cmaes", "tpe"] = "cmaes"
+    seed: Seed = Field(0, description="the sampler's seed")
+    workers: int | None = Field(None, ge=1, le=64, description="CPUs of the local Ray (default: all but one, "
+                                "leaving one to the control loop; at most the machine's)")
+
+    @field_validator("name")
+    @classmethod
+    def _not_built_in(cls, name: str) -> str:
+        if name in BUILT_IN_PRESETS:
+            raise ValueError(f"{name!r} is a built-in preset's name; choose another")
+        return name
+
+    @field_validator("seeds", "held_out")
+    @classmethod
+    def _distinct_seeds(cls, seeds: list[int]) -> list[int]:
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds must differ, got {seeds}")
+        return seeds
+
+    @field_validator("loads")
+    @classmethod
+    def _distinct_loads(cls, loads: list[float]) -> list[float]:
+        if len(set(loads)) != len(loads):
+            raise ValueError(f"loads must differ, got {loads} kg")
+        return loads
+
+    @field_validator("held_out")
+    @classmethod
+    def _disjoint(cls, held_out: list[int], info: ValidationInfo) -> list[int]:
+        overlap = sorted(set(held_out) & set(info.data.get("seeds") or ()))
+        if overlap:
+            raise ValueError(f"held_out seeds {overlap} are also in seeds: the comparison must be on robots "
+                             f"the search never saw")
+        return held_out
 
 
 # ============================================================================ recordings

@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from backend.cli import calibrate, experiment, export, serve
+from backend.cli import calibrate, experiment, export, serve, tune
 
-SUBCOMMANDS = (serve, experiment, calibrate, export)
+SUBCOMMANDS = (serve, experiment, calibrate, tune, export)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,7 +22,8 @@ def configure(parser: argparse.ArgumentParser):
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
     parser.add_argument("--seed", type=int, default=0, help="seed of the as-built robot and its sensors")
     parser.add_argument("--preset", default="prototype", help="simulator preset (prototype, ideal)")
-    parser.add_argument("--gains", default="tuned", help="controller gain preset (tuned, paper)")
+    parser.add_argument("--gains", default="tuned", help="controller gains: a preset (tuned, paper, or a gain "
+                        "file's name in the data dir's gains/) or a gain file (.toml, e.g. csr tune's)")
     parser.add_argument("--robot-params", metavar="FILE",
                         help="the controller's robot model (RobotParams TOML, e.g. a calibration's); default nominal")
 
@@ -32,8 +33,12 @@ def configure(parser: argparse.ArgumentParser):
 
         from model.params import RobotParams
 
+        from backend.config import default_data_dir
+        from model.gain_files import resolve_gains
+
         robot = RobotParams.from_toml(args.robot_params) if args.robot_params else None
-        settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed, gains=args.gains, robot=robot)
+        gains = resolve_gains(args.gains, default_data_dir() / "gains")
+        settings = runner.ExperimentSettings(preset=args.preset, seed=args.seed, gains=gains, robot=robot)
         modes = runner.modes_for(args.mode)
         protocols = PROTOCOLS if args.protocol == "all" else (args.protocol,)
         started = time.monotonic()

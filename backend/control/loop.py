@@ -27,7 +27,7 @@ from dataclasses import replace
 from typing import Callable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from backend.control.reference import HoldReference, SetpointMove, TrajectoryReference
 from backend.control.snapshot import LoopState, LoopStats, Snapshot, frozen
@@ -36,7 +36,7 @@ from backend.control.timing import TickTiming
 from model import dynamics, kinematics
 from model.control import CableController, ControlMode
 from model.gains import GAIN_PRESETS, ControlGains
-from model.params import N_CABLES, RobotParams
+from model.params import N_CABLES, Payload, RobotParams
 from model.profiles import PEAK_RATE, min_jerk
 
 # A tick advances the references by at most this many periods: a longer stall delays them.
@@ -53,7 +53,20 @@ class LoopConfig(BaseModel):
 
     rate_hz: float = Field(500.0, gt=0.0, le=5000.0, description="control rate")
     mode: ControlMode = ControlMode.DUAL
-    gains: str = Field("tuned", description="gain preset: " + ", ".join(GAIN_PRESETS))
+    gains: ControlGains | str = Field("tuned", description="the gains at start: the gains themselves, or a "
+                                      "built-in preset's name (" + ", ".join(GAIN_PRESETS) + ")")
+
+    @field_validator("gains")
+    @classmethod
+    def _known_preset(cls, value):
+        if isinstance(value, str) and value not in GAIN_PRESETS:
+            raise ValueError(f"unknown gain preset {value!r}; use one of {', '.join(GAIN_PRESETS)} or give the gains")
+        return value
+
+    @property
+    def start_gains(self) -> ControlGains:
+        """The gains the loop starts with."""
+        return self.gains if isinstance(self.gains, ControlGains) else GAIN_PRESETS[self.gains]
     max_joint_rate: float = Field(0.35, gt=0.0, description="rad/s, operator setpoint moves")
     max_joint_accel: float = Field(1.5, gt=0.0, description="rad/s^2, operator setpoint moves")
     max_cable_speed: float = Field(0.03, gt=0.0, description="m/s of cable at the motors; moves and "
@@ -90,7 +103,7 @@ class ControlLoop:
         self.params = params
         self.config = config or LoopConfig()
         self.period = 1.0 / self.config.rate_hz
-        self.controller = CableController(params, GAIN_PRESETS[self.config.gains], self.config.mode)
+        self.controller = CableController(params, self.config.start_gains, self.config.mode)
         self.supervisor = Supervisor(params, self.config.supervisor, period=self.period)
         self._zero_lengths = kinematics.cable_zero_lengths(params)
         self._sensor_fix = params.sensor_calibration     # the sensors' known errors, inverted on every read
@@ -333,6 +346,26 @@ class ControlLoop:
 
     def set_gains(self, gains: ControlGains) -> None:
         self._post(lambda: self.controller.set_gains(gains))
+
+    def set_payload(self, payload: Payload | None) -> RobotParams:
+        """Declare what the arm carries at its tip (None: nothing): the inverse dynamics and the
+        pretension rule count it from the next tick. Refused (:class:`LoopCommandError`, nothing
+        changed) when the static tensions it needs at the reference pose exceed T_max. Returns
+        the robot model with it."""
+        params = self.params.model_copy(update={"payload": payload})
+        angles = np.asarray(self.snapshot.desired_angles if self.snapshot is not None else np.zeros((6, 2)))
+        tensions = dynamics.static_tensions(angles, params).tensions
+        if tensions.max() > params.max_tension:
+            j = int(np.argmax(tensions))
+            raise LoopCommandError(f"payload {payload.mass:g} kg: holding the reference pose needs "
+                                   f"C{j + 1} = {tensions[j]:.0f} N, above T_max = {params.max_tension:g} N")
+
+        def apply():
+            self.params = params
+            self.controller.params = params
+
+        self._post(apply)
+        return params
 
     @property
     def last_reference_id(self) -> int:

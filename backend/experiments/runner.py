@@ -22,6 +22,8 @@ from backend.control.loop import ControlLoop, LoopConfig
 from backend.control.supervisor import SupervisorLimits
 from backend.experiments.protocols import MODES, SteadyCase, steady_cases
 from model.control import ControlMode
+from model.gain_files import GainPreset, resolve_gains
+from model.gains import ControlGains
 from model.params import RobotParams
 
 
@@ -30,7 +32,9 @@ class ExperimentSettings:
     preset: str = "prototype"
     seed: int = 0
     rate_hz: float = 500.0
-    gains: str = "tuned"
+    #: a preset name (built-in), a gain file's path, or the gains themselves (a schedule is
+    #: read at the controller's declared payload)
+    gains: "str | ControlGains | GainPreset" = "tuned"
     start_settle: float = 1.5      # s of start-up tensioning and settling before moving
     settle: float = 2.5            # s after the move ends
     average: float = 0.5           # s of sensor samples averaged at the end
@@ -40,6 +44,8 @@ class ExperimentSettings:
     slack_trip: bool = False
     #: the controller's robot model (a calibrated one); None: the nominal model
     robot: RobotParams | None = None
+    #: sections of the simulator's preset to override, e.g. ``{"load": {"tip_mass": 0.1}}``
+    sim_updates: dict | None = None
 
 
 @dataclass
@@ -57,14 +63,24 @@ def make_loop(mode: str, settings: ExperimentSettings, params: RobotParams | Non
     from drivers.sim.driver import SimDriver
 
     params = params or settings.robot or RobotParams()
-    driver = SimDriver.from_preset(settings.preset, seed=settings.seed)
+    driver = SimDriver.from_preset(settings.preset, seed=settings.seed, **(settings.sim_updates or {}))
     driver.connect(owner="experiment")
-    config = LoopConfig(rate_hz=settings.rate_hz, mode=ControlMode(mode), gains=settings.gains,
+    config = LoopConfig(rate_hz=settings.rate_hz, mode=ControlMode(mode),
                         max_joint_rate=settings.max_joint_rate,
                         supervisor=SupervisorLimits(slack_trip=settings.slack_trip))
     loop = ControlLoop(driver, params, config)
+    loop.controller.set_gains(gains_for(settings.gains, params))
     loop.activate()
     return driver, loop
+
+
+def gains_for(spec: "str | ControlGains | GainPreset", params: RobotParams) -> ControlGains:
+    """The gains ``spec`` names for a controller with the robot model ``params``: a schedule is
+    read at its declared payload (0 kg without one)."""
+    if isinstance(spec, ControlGains):
+        return spec
+    preset = spec if isinstance(spec, GainPreset) else resolve_gains(spec)
+    return preset.for_payload(params.payload.mass if params.payload is not None else 0.0)
 
 
 class ExperimentAborted(RuntimeError):

@@ -8,9 +8,12 @@ validated by the caller (the HTTP routes' request models) and are stored as JSON
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -429,7 +432,7 @@ def experiment(ctx: JobContext):
     out = out_dir / f"{ctx.job.id}.json"
     cmd = [sys.executable, "-m", "backend.cli", "experiment", p["protocol"], "--mode", p.get("mode", "all"),
            "--seed", str(p.get("seed", 0)), "--preset", p.get("preset", "prototype"),
-           "--gains", p.get("gains", "tuned"), "--json", str(out)]
+           "--gains", p.get("gains_file") or p.get("gains", "tuned"), "--json", str(out)]
     if rt.settings.robot_params is not None:            # the service's robot model, calibrated or not
         cmd += ["--robot-params", str(rt.settings.robot_params)]
     total = max(1, _experiment_steps(p["protocol"], p.get("mode", "all")))
@@ -487,6 +490,267 @@ def experiment(ctx: JobContext):
     return result
 
 
+# ============================================================================ tune
+#: s a cancelled tune gets after SIGINT to cancel its trials, store its study and stop its Ray
+#: (2-4 s here), then after SIGTERM (which interrupts it at once)
+TUNE_GRACE_S, TUNE_TERM_S = 20.0, 5.0
+#: history entries kept per job: the console plots them (each trial is a few seconds at least)
+TUNE_HISTORY_MAX = 2500
+#: niceness added to the tune and its Ray (they inherit it): its workers take every CPU they get,
+#: and the simulated robot and the drivers' processes run at normal priority (0: as the server)
+TUNE_NICE = 10
+#: a tune's name (its preset's and its study's): never a path
+TUNE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
+def tune_command(p: dict) -> list[str]:
+    """``csr tune --json-progress`` for the job's parameters (a :class:`TuneJobRequest`'s)."""
+    numbers = lambda values: ",".join(str(v) for v in values)  # noqa: E731
+    cpus = os.cpu_count() or 1
+    # by default a CPU is left to the control loop; never more workers than CPUs (they would only queue)
+    workers = min(int(p.get("workers") or max(1, cpus - 1)), cpus)
+    cmd = [sys.executable, "-m", "backend.cli", "tune", "--json-progress", "--name", p["name"],
+           "--trials", str(int(p.get("trials", 60))), "--seeds=" + numbers(p.get("seeds", [1, 2, 3])),
+           "--loads=" + numbers(float(m) for m in p.get("loads", [0.0])),
+           "--held-out=" + numbers(p.get("held_out", [21, 22, 23])), "--sampler", p.get("sampler", "cmaes"),
+           "--seed", str(int(p.get("seed", 0))), "--workers", str(int(workers))]
+    if not p.get("ideal", True):
+        cmd.append("--no-ideal")
+    if not p.get("compare", True):
+        cmd.append("--no-compare")
+    if p.get("short"):
+        cmd.append("--short")
+    return cmd
+
+
+def _process_group(pgid: int) -> list[int]:
+    """Pids of the processes still in process group ``pgid`` (Linux /proc; [] elsewhere)."""
+    out = []
+    for entry in Path("/proc").iterdir() if Path("/proc").is_dir() else ():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if len(fields) > 2 and int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(entry.name))
+    return out
+
+
+def _stop_tune(proc: subprocess.Popen, grace: float, *, term: float = TUNE_TERM_S, linger: float = 5.0) -> None:
+    """SIGINT (csr tune stops at its next check: the study stays resumable, Ray stops); after
+    ``grace`` s SIGTERM (a second signal interrupts it at once), after ``term`` s more SIGKILL;
+    what is left of its process group (its Ray) ``linger`` s later, SIGKILL."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        pass
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(term)
+        except subprocess.TimeoutExpired:
+            pass
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    # its Ray (gcs_server, raylet) runs in its process group: nothing of it may stay behind
+    deadline = time.monotonic() + linger
+    while _process_group(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if _process_group(proc.pid):
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+class _TuneProgress:
+    """The job's view of ``csr tune``'s JSON lines: trials finished, best so far, the history."""
+
+    def __init__(self, ctx: JobContext):
+        p = ctx.params
+        self.ctx = ctx
+        self.loads = [float(m) for m in p.get("loads", [0.0])]
+        self.per_load = int(p.get("trials", 60))
+        self.total = self.per_load * len(self.loads)
+        self.compare = bool(p.get("compare", True))
+        self.finished: dict[float, int] = {}
+        self.best: dict[str, dict] = {}          # load (kg, as text) -> best value and trial
+        self.history: list[dict] = []
+        self.last: dict | None = None
+        self.done: dict | None = None
+        self.stage = "starting Ray"
+        self.lock = threading.Lock()
+
+    def fraction(self) -> float:
+        k = sum(min(n, self.per_load) for n in self.finished.values())
+        return (0.85 if self.compare else 0.98) * k / max(1, self.total)
+
+    def live(self) -> dict:
+        """What the console shows while the tune runs (the job's result until it ends)."""
+        k = sum(min(n, self.per_load) for n in self.finished.values())
+        return {"running": True, "trials": self.total, "trials_per_load": self.per_load, "finished": k,
+                "loads_kg": self.loads, "best": self.best, "last": self.last, "history": self.history,
+                "stage": self.stage}
+
+    def trial(self, event: dict) -> None:
+        load = float(event.get("load_kg") or 0.0)
+        value, best = event.get("value"), event.get("best")
+        entry = {"load_kg": load, "number": event.get("number"), "state": event.get("state"), "value": value,
+                 "best": best}
+        with self.lock:
+            self.finished[load] = int(event.get("finished") or 0)
+            if best is not None:
+                self.best[f"{load:g}"] = {"value": best, "number": event.get("best_number")}
+            self.last = {**entry, "reason": str(event.get("reason") or "")[:300]}
+            self.history.append(entry)
+            del self.history[:-TUNE_HISTORY_MAX]
+            k = sum(min(n, self.per_load) for n in self.finished.values())
+            where = f" at {load:g} kg" if len(self.loads) > 1 else ""
+            text = f"trial {k} of {self.total}{where}: {entry['state']}"
+            text += f"; best {best:.4g} (trial {event.get('best_number')})" if best is not None else "; none feasible yet"
+            self.stage = "searching"
+            self.write(text)
+
+    def note(self, text: str) -> None:
+        """A human progress line of ``csr tune`` (stderr): what it does between trials."""
+        with self.lock:
+            if text.startswith("held-out comparison") or text.startswith("with "):
+                self.stage = "comparing"
+                self.write(text, 0.85 if text.startswith("held-out") else 0.92)
+            elif text.startswith("Ray ready") or text.startswith("study "):
+                self.stage = "searching"
+                self.write(text)
+            elif text.startswith("gains written"):
+                self.stage = "writing the report"
+                self.write(text + "; writing the report")
+
+    def write(self, message: str, fraction: float | None = None) -> None:
+        self.ctx.runner.store.update(self.ctx.job.id, message=message[:300], result=self.live(),
+                                     progress=max(self.fraction(), fraction or 0.0))
+
+
+def tune(ctx: JobContext):
+    """Run ``csr tune --json-progress`` in a subprocess on simulated robots (never the live one),
+    with the service's data dir, so the preset lands in the console's list. A cancel sends it
+    SIGINT: it stops its Ray and leaves the study resumable (the same name resumes it)."""
+    rt = ctx.runtime
+    p = ctx.params
+    if not TUNE_NAME.fullmatch(str(p.get("name", ""))):
+        raise JobFailed(f"not a tune name: {p.get('name')!r}")
+    data_dir = Path(rt.settings.data_dir).resolve()
+    report_dir = data_dir / "tuning" / p["name"]
+    report_dir.mkdir(parents=True, exist_ok=True)
+    log = report_dir / f"job-{ctx.job.id}.log"
+    state = _TuneProgress(ctx)
+    state.write("starting Ray")
+    env = {**os.environ, "CSR_DATA_DIR": str(data_dir)}
+    tail: list[str] = []
+    with open(log, "w") as log_file:
+        # a session of its own: its Ray is in its process group, and a Ctrl-C at the server's
+        # terminal reaches the server (which cancels the job) and not the tune directly
+        proc = subprocess.Popen(tune_command(p), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
+                                cwd=str(Path(__file__).resolve().parents[2]), env=env, start_new_session=True)
+        try:                                  # before it starts its Ray (seconds of imports away)
+            os.setpriority(os.PRIO_PROCESS, proc.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + TUNE_NICE))
+        except (OSError, AttributeError):
+            pass
+
+        def read_stdout():
+            for line in proc.stdout:
+                try:
+                    event = json.loads(line)
+                except ValueError:
+                    continue
+                if not isinstance(event, dict):
+                    continue
+                if event.get("event") == "trial":
+                    state.trial(event)
+                elif event.get("event") == "done":
+                    state.done = event
+
+        def read_stderr():
+            for line in proc.stderr:
+                log_file.write(line)
+                log_file.flush()
+                line = line.rstrip()
+                tail.append(line)
+                del tail[:-20]
+                m = _PROGRESS_LINE.search(line)
+                if m:
+                    state.note(m.group("what").strip())
+
+        readers = [threading.Thread(target=f, name=f"tune-{ctx.job.id}-{f.__name__}", daemon=True)
+                   for f in (read_stdout, read_stderr)]
+        for t in readers:
+            t.start()
+        try:
+            while proc.poll() is None:
+                if ctx.cancelled.is_set():
+                    if ctx.abort_reason:         # the server shuts down: its lanes get 10 s
+                        _stop_tune(proc, 5.0, term=2.0, linger=1.0)
+                    else:
+                        _stop_tune(proc, TUNE_GRACE_S)
+                    break
+                time.sleep(0.1)
+        finally:
+            if proc.poll() is None:
+                _stop_tune(proc, 2.0, term=2.0, linger=1.0)
+            for t in readers:
+                t.join(timeout=5.0)
+    with state.lock:
+        live = state.live()
+    live["running"] = False
+    if ctx.cancelled.is_set() and not (proc.returncode == 0 and state.done is not None):
+        resumable = proc.returncode == 130
+        live.update(resumable=resumable, exit_code=proc.returncode,
+                    resume=(f"the study is stored: submit a tune named {p['name']} again to resume it" if resumable
+                            else f"csr tune did not stop on SIGINT (exit {proc.returncode}): its last trials may "
+                                 f"be lost; the same name still resumes the stored ones"))
+        ctx.runner.store.update(ctx.job.id, result=live)
+        ctx.check()
+    if proc.returncode != 0 or state.done is None:
+        live["exit_code"] = proc.returncode
+        ctx.runner.store.update(ctx.job.id, result=live)
+        errors = [line.split("error:", 1)[1].strip() for line in tail if line.startswith("csr tune: error:")]
+        if errors:
+            raise JobFailed(errors[-1])
+        if proc.returncode == 130:
+            raise JobFailed(f"csr tune was interrupted; the same name resumes it (log: {log})")
+        raise JobFailed(f"csr tune exited with {proc.returncode}: " + " | ".join(tail[-3:]))
+    done = state.done
+    loads = live["loads_kg"]
+    url = f"/api/jobs/{ctx.job.id}/report.png"
+    result = {**live, "preset": done.get("preset", p["name"]), "preset_file": done.get("preset_file"),
+              "report_dir": done.get("report_dir"), "table": done.get("table") or "",
+              "comparison": done.get("comparison") or {}, "report_png": url, "log_file": str(log),
+              "report_pngs": ({f"{m:g}": f"{url}?load_kg={m:g}" for m in loads} if len(loads) > 1 else {"": url}),
+              "stage": "done", "use": f"the Control panel's gain presets list {p['name']}; or "
+                                      f"csr experiment all --gains {p['name']}"}
+    return jsonable(result)
+
+
+def tune_report_png(data_dir: Path, name: str, loads: list[float], load_kg: float | None) -> Path | None:
+    """The report plot of tune ``name`` (of ``load_kg``'s study when it had several loads), or None."""
+    if not TUNE_NAME.fullmatch(name or ""):
+        return None                                 # never a path: no separators, no '..'
+    directory = (Path(data_dir) / "tuning" / name).resolve()
+    if len(loads) <= 1:
+        candidates = ["report.png"]
+    elif load_kg is None:
+        candidates = [f"report-{max(loads):g}kg.png"]
+    else:
+        candidates = [f"report-{load_kg:g}kg.png"]
+    for file in candidates:
+        path = (directory / file).resolve()
+        if path.parent == directory and path.is_file():
+            return path
+    return None
+
+
 # kind -> (lane or lane(params), handler)
 HANDLERS = {
     "move_to": ("robot", move_to),
@@ -494,4 +758,5 @@ HANDLERS = {
     "experiment": ("compute", experiment),
     "retract": ("robot", retract),
     "calibrate": ("robot", calibrate),
+    "tune": ("compute", tune),
 }

@@ -18,7 +18,7 @@ class JobState(str, Enum):
 
 class Job(BaseModel):
     id: str
-    kind: str = Field(description="move_to, tip_path, experiment")
+    kind: str = Field(description="move_to, tip_path, retract, calibrate, experiment, tune")
     params: dict[str, Any]
     state: JobState
     progress: float = Field(description="0..1")

@@ -43,6 +43,8 @@ class LoopSpec:
     driver: str                           # "sim" (the device below), "can", or "module:factory"
     loop_config: dict                     # LoopConfig fields
     robot_params: str | None = None       # TOML path of the controller's model (None: nominal)
+    payload_declared: bool = False        # the payload was declared since: ``payload`` replaces the file's
+    payload: dict | None = None           # model.params.Payload fields (None: nothing at the tip)
     sim_device: object | None = None      # drivers.sim.device.DeviceSpec when driver == "sim"
     can_config: dict | None = None        # driver == "can": the CanConfig to open (else from the settings)
     settings: dict = field(default_factory=dict)    # the service's settings (CAN config, factories)
@@ -96,7 +98,7 @@ class LoopHost:
     # ------------------------------------------------------------------ start
     def start(self) -> None:
         from backend.control.loop import ControlLoop, LoopConfig
-        from model.params import RobotParams
+        from model.params import Payload, RobotParams
         from model.warmup import compile_kernels
 
         realtime.die_with_parent(self.report)
@@ -108,6 +110,9 @@ class LoopHost:
         self.report.memory_locked, self.report.refused = lock.memory_locked, lock.refused
         self.report.kernel_model, self.report.kernel = realtime.kernel_preemption()
         params = RobotParams.from_toml(self.spec.robot_params) if self.spec.robot_params else RobotParams()
+        if self.spec.payload_declared:
+            params = params.model_copy(update={"payload": None if self.spec.payload is None
+                                               else Payload(**self.spec.payload)})
         compile_kernels(params)                                            # cached: milliseconds
         # the one full collection, before the driver's threads run (a CAN bus is live from connect)
         realtime.freeze_garbage(self.report)
@@ -254,7 +259,7 @@ class LoopHost:
 
 #: What the command channel may call on the loop: its command methods, and a few properties.
 LOOP_PROPERTIES = frozenset({"gains", "last_reference_id", "tensioning"})
-LOOP_METHODS = frozenset({"set_mode", "set_gains", "set_joint_target", "run_trajectory", "hold", "estop",
+LOOP_METHODS = frozenset({"set_mode", "set_gains", "set_payload", "set_joint_target", "run_trajectory", "hold", "estop",
                           "explain_estop", "reset", "trip"}) | LOOP_PROPERTIES
 
 

@@ -297,8 +297,18 @@ class LoopProcess:
         self._call("set_mode", getattr(mode, "value", mode))
 
     def set_gains(self, gains: ControlGains) -> None:
+        """Set the loop's gains; a new loop process after a reset starts with them too."""
         self._call("set_gains", gains)
         self._gains = gains
+        self.spec = replace(self.spec, loop_config={**self.spec.loop_config, "gains": gains.model_dump(mode="json")})
+
+    def set_payload(self, payload) -> RobotParams:
+        """Declare the payload (see ``ControlLoop.set_payload``); a new loop process after a
+        reset starts with it too."""
+        self.params = self._call("set_payload", payload)
+        self.spec = replace(self.spec, payload_declared=True,
+                            payload=None if payload is None else payload.model_dump(mode="json"))
+        return self.params
 
     @property
     def gains(self) -> ControlGains:
@@ -307,9 +317,7 @@ class LoopProcess:
                 self._gains = self._call("gains")
             except LoopUnavailable:
                 if self._gains is None:
-                    from model.gains import GAIN_PRESETS
-
-                    self._gains = GAIN_PRESETS[self.config.gains]
+                    self._gains = self.config.start_gains
         return self._gains
 
     @property

@@ -2,8 +2,9 @@
 
 The schema is the app's own (``create_app().openapi()``, the same the server serves at
 /openapi.json); every operation is called with the token and a fresh control lease, with a
-bounded number of generated requests. The experiment endpoint is left out (each call would
-start a minutes-long subprocess); its validation is tested in test_service.py.
+bounded number of generated requests. The experiment and tune endpoints are left out (each
+call would start a minutes-long subprocess); their validation is tested in test_service.py and
+test_tune_job.py.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ CONFIG = schemathesis.Config.from_dict({"phases": {"coverage": {"enabled": False
                                         "generation": {"max-examples": 20}})
 schema = schemathesis.openapi.from_dict(create_app(Settings(viser=False, foxglove_port=None)).openapi(),
                                         config=CONFIG)
-schema = schema.exclude(path="/api/jobs/experiment")
+schema = schema.exclude(path="/api/jobs/experiment").exclude(path="/api/jobs/tune")
 
 
 @pytest.fixture(scope="module")

@@ -19,12 +19,14 @@ from starlette.requests import ClientDisconnect
 from backend.api.deps import Operator, RuntimeDep, get_runtime, require_robot_free, require_running
 from backend.api.guard import StrictJsonRoute, brief_errors, parse_json_strict
 from backend.auth import bearer_token, token_matches
-from backend.api.schemas import (CommandResponse, EstopRequest, GainsRequest, GainsResponse, JointTargetRequest,
-                                 ModeRequest, TipTargetRequest)
+from backend.api.schemas import (CommandResponse, EstopRequest, GainPresetInfo, GainsRequest, GainsResponse,
+                                 JointTargetRequest, ModeRequest, PayloadRequest, PayloadResponse,
+                                 TipTargetRequest)
 from backend.control.loop import LoopCommandError
-from backend.runtime import ESTOP_CONFIRM_WAIT
-from model.gains import GAIN_PRESETS, ControlGains, gain_bounds_json, gain_warnings
+from backend.runtime import ESTOP_CONFIRM_WAIT, UnknownGainPreset
+from model.gains import ControlGains, gain_bounds_json, gain_warnings
 from model.kinematics import KinematicsError, check_table_within_travel
+from model.params import Payload
 from model.tip_ik import solve_tip_ik
 
 router = APIRouter(prefix="/api", tags=["commands"], route_class=StrictJsonRoute)
@@ -144,7 +146,7 @@ async def _estop_reason(request: Request) -> tuple[str | None, str | None]:
 @router.post("/commands/reset", response_model=CommandResponse, summary="clear an e-stop or a protective stop")
 def reset(runtime: RuntimeDep, lease: Operator) -> CommandResponse:
     """Resumes from the measured state once the cause is gone (driver faults still present keep it stopped)."""
-    runtime.loop.reset()
+    runtime.loop.reset()        # a new loop process starts with the start-up gains (its LoopConfig's)
     return _ok(runtime, "reset requested")
 
 
@@ -152,28 +154,45 @@ def _gains_dict(gains: ControlGains) -> dict:
     return gains.model_dump(mode="json")
 
 
-def _gains_response(gains: ControlGains, warnings: list[str] | None = None) -> GainsResponse:
-    return GainsResponse(gains=_gains_dict(gains), presets={k: _gains_dict(v) for k, v in GAIN_PRESETS.items()},
-                         bounds=gain_bounds_json(), warnings=warnings or [])
+def _preset_info(preset, payload: float) -> GainPresetInfo:
+    schedule = preset.schedule
+    return GainPresetInfo(description=preset.description, source=None if preset.path is None else str(preset.path),
+                          schedule_payloads_kg=None if schedule is None else list(schedule.payloads),
+                          covers_payload=None if schedule is None else schedule.covers(payload))
+
+
+def _gains_response(runtime, gains: ControlGains) -> GainsResponse:
+    """The gains in use, what they are (a preset's name or custom), the presets at the declared
+    payload, each preset's description and schedule, the gain files that do not load, the bounds."""
+    presets, errors = runtime.gain_presets()
+    payload = runtime.payload_kg
+    info = {name: _preset_info(p, payload) for name, p in presets.items()}
+    return GainsResponse(gains=_gains_dict(gains), in_use=runtime.gains_in_use(gains, presets), payload_kg=payload,
+                         presets={k: _gains_dict(p.for_payload(payload)) for k, p in presets.items()},
+                         preset_info=info, preset_errors=errors, bounds=gain_bounds_json(),
+                         warnings=gain_warnings(gains, rate_hz=runtime.loop.config.rate_hz))
 
 
 @router.get("/gains", response_model=GainsResponse, summary="the gains in use, the presets and the bounds")
 def get_gains(runtime: RuntimeDep) -> GainsResponse:
-    gains = runtime.loop.gains
-    return _gains_response(gains, gain_warnings(gains, rate_hz=runtime.loop.config.rate_hz))
+    """``presets``: the built-in ones and the gain files in ``data_dir/gains`` (a schedule's gains
+    at the declared payload ``payload_kg``); ``preset_errors``: the gain files that do not load."""
+    return _gains_response(runtime, runtime.loop.gains)
 
 
 @router.put("/gains", response_model=GainsResponse, summary="set the gains (a preset or values)",
-            responses={422: {"description": "invalid gains: the message names the gain, the value and the bound"}})
+            responses={422: {"description": "invalid gains: the message names the gain, the value and the bound; "
+                             "an unknown preset: the message names it, the presets there are and the gain "
+                             "files that do not load"}})
 def put_gains(body: GainsRequest, runtime: RuntimeDep, lease: Operator) -> GainsResponse:
     """Values outside their bounds (see ``bounds`` in ``GET /api/gains``) are refused and nothing
-    changes; ``warnings`` name accepted combinations beyond the measured dynamic limits."""
+    changes; ``warnings`` name accepted combinations beyond the measured dynamic limits. A
+    schedule preset is applied at the payload the robot model declares (0 kg without one)."""
     if body.preset is not None:
-        if body.preset not in GAIN_PRESETS:
-            raise HTTPException(422,
-                                [{"loc": ["body", "preset"], "type": "value_error",
-                                  "msg": f"unknown gain preset {body.preset!r}; use one of {', '.join(GAIN_PRESETS)}"}])
-        gains = GAIN_PRESETS[body.preset]
+        try:
+            gains = runtime.use_gain_preset(body.preset)
+        except UnknownGainPreset as exc:
+            raise HTTPException(422, [{"loc": ["body", "preset"], "type": "value_error", "msg": str(exc)}]) from None
     else:
         merged = {**runtime.loop.gains.model_dump(), **body.gains.model_dump(exclude_none=True)}
         try:
@@ -181,5 +200,33 @@ def put_gains(body: GainsRequest, runtime: RuntimeDep, lease: Operator) -> Gains
         except ValidationError as exc:
             raise HTTPException(422, brief_errors([{**e, "loc": ("body", "gains", *e.get("loc", ()))}
                                                    for e in exc.errors()])) from None
-    runtime.loop.set_gains(gains)
-    return _gains_response(gains, gain_warnings(gains, rate_hz=runtime.loop.config.rate_hz))
+        runtime.set_gains(gains)
+    return _gains_response(runtime, gains)
+
+
+@router.put("/robot/payload", response_model=PayloadResponse, summary="declare what the arm carries at its tip",
+            responses={422: {"description": "not a real body (the message names the field), or a payload whose "
+                             "static tensions at the reference pose exceed T_max"}})
+def put_payload(body: PayloadRequest, runtime: RuntimeDep, lease: Operator) -> PayloadResponse:
+    """The controller's inverse dynamics count the payload from the next tick (the cables' tension
+    references, and so their preload, change with it); a schedule preset in use is read again at
+    the new mass. ``mass_kg = 0`` clears it. Nothing changes when it is refused."""
+    if body.mass_kg == 0.0:
+        if body.com_m is not None or body.inertia_kgm2 is not None:
+            raise HTTPException(422, [{"loc": ["body", "mass_kg"], "type": "value_error",
+                                       "msg": "com_m and inertia_kgm2 describe a payload: give its mass_kg > 0"}])
+        payload = None
+    else:
+        fields = {"mass": body.mass_kg, "com": None if body.com_m is None else tuple(body.com_m)}
+        if body.inertia_kgm2 is not None:
+            fields["inertia"] = tuple(tuple(row) for row in body.inertia_kgm2)
+        try:
+            payload = Payload(**fields)
+        except ValidationError as exc:
+            names = {"mass": "mass_kg", "com": "com_m", "inertia": "inertia_kgm2"}
+            raise HTTPException(422, [{"loc": ["body", names.get(str(e["loc"][0]), "inertia_kgm2") if e["loc"] else
+                                               "inertia_kgm2"], "type": "value_error",
+                                       "msg": e["msg"].removeprefix("Value error, ")} for e in exc.errors()]) from None
+    gains = runtime.declare_payload(payload)
+    return PayloadResponse(payload_kg=runtime.payload_kg, robot_model=runtime.params.describe(),
+                           gains_in_use=runtime.gains_in_use(gains), gains=_gains_dict(gains))

@@ -42,7 +42,8 @@ class ConsoleConfig(BaseModel):
     telemetry_rate_hz: float
     max_joint_rate: float = Field(description="rad/s of operator moves")
     modes: list[str]
-    gain_presets: list[str]
+    gain_presets: list[str] = Field(description="built-in gain presets and the gain files' in data_dir/gains "
+                                    "(GET /api/gains has their gains)")
     scene_modes: list[str]
     scene_path: str | None = Field(description="where the 3D scene is served on this port (a view; "
                                    "POST /api/console/scene-session for one that acts); null: no scene")
@@ -202,7 +203,6 @@ def _scene(runtime) -> SceneState:
 @router.get("/config", response_model=ConsoleConfig, summary="limits and settings of the console")
 def get_config(runtime: RuntimeDep) -> ConsoleConfig:
     from model.control import ControlMode
-    from model.gains import GAIN_PRESETS
     from model.params import ANGLE_NAMES
 
     p, loop = runtime.params, runtime.loop
@@ -212,7 +212,7 @@ def get_config(runtime: RuntimeDep) -> ConsoleConfig:
         table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
         pretension=p.pretension, max_tension=t_max, min_tension=t_min, loop_rate_hz=loop.config.rate_hz,
         telemetry_rate_hz=runtime.settings.telemetry_rate_hz, max_joint_rate=loop.config.max_joint_rate,
-        modes=[m.value for m in ControlMode], gain_presets=list(GAIN_PRESETS), scene_modes=list(MODES),
+        modes=[m.value for m in ControlMode], gain_presets=list(runtime.gain_presets()[0]), scene_modes=list(MODES),
         scene_path=None if runtime.scene is None else "/scene/",
         teleop_timeout_s=teleop_of(runtime).timeout, driver=runtime.settings.driver,
         robot_model=p.describe(),

@@ -1,5 +1,5 @@
 """Jobs: move-to, tip-following path (plan, preview, execute), retract along it, calibration of the
-live robot, the section 6 experiments.
+live robot, the section 6 experiments, tuning the gains (``csr tune``) with its report plot.
 
 Submitting answers 202 with the job (id, state ``queued``); poll ``GET /api/jobs/{id}`` for
 its state, progress and result. Jobs on the robot run one at a time in submission order;
@@ -13,12 +13,14 @@ from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi.responses import FileResponse
 
 from backend.api.guard import StrictJsonRoute
 from backend.api.deps import Operator, RuntimeDep, require_running
 from backend.api.schemas import (CalibrateRequest, ExperimentRequest, Job, JobList, JobState, MoveToRequest,
-                                 RetractRequest, TipPathRequest)
+                                 RetractRequest, TipPathRequest, TuneJobRequest)
 from backend.control.loop import LoopCommandError
+from backend.jobs.kinds import tune_report_png
 from model import kinematics
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], route_class=StrictJsonRoute)
@@ -83,7 +85,27 @@ def calibrate(body: CalibrateRequest, runtime: RuntimeDep, lease: Operator) -> J
 @router.post("/experiment", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
              summary="run a section 6 experiment (on fresh simulated robots, not the live one)")
 def experiment(body: ExperimentRequest, runtime: RuntimeDep, lease: Operator) -> Job:
-    return _submit(runtime, "experiment", body.model_dump(mode="json"), lease.operator)
+    presets, errors = runtime.gain_presets()
+    if body.gains not in presets:
+        from backend.runtime import unknown_preset_message
+
+        raise HTTPException(422, [{"loc": ["body", "gains"], "type": "value_error",
+                                   "msg": unknown_preset_message(body.gains, presets, errors)}])
+    params = body.model_dump(mode="json")
+    path = presets[body.gains].path
+    if path is not None:                    # a gain file's: the subprocess reads it by path
+        params["gains_file"] = str(path)
+    return _submit(runtime, "experiment", params, lease.operator)
+
+
+@router.post("/tune", response_model=Job, status_code=status.HTTP_202_ACCEPTED,
+             summary="tune the control gains (csr tune: Optuna on Ray, on fresh simulated robots, not the live "
+                     "one); write a gains preset and a report")
+def tune(body: TuneJobRequest, runtime: RuntimeDep, lease: Operator) -> Job:
+    """The preset goes to data_dir/gains/NAME.toml (then in ``GET /api/gains``), the report to
+    data_dir/tuning/NAME/. The result, while it runs too: trials finished, the best so far and
+    every trial's state and value (``history``). A cancel stops it resumable: the same name resumes."""
+    return _submit(runtime, "tune", body.model_dump(mode="json"), lease.operator)
 
 
 @router.get("", response_model=JobList, summary="list jobs, newest first")
@@ -99,6 +121,25 @@ def get_job(job_id: JobId, runtime: RuntimeDep) -> Job:
     if job is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
     return job
+
+
+@router.get("/{job_id}/report.png", summary="a finished tune job's report plot (PNG)", response_class=FileResponse,
+            responses={200: {"content": {"image/png": {}}}})
+def tune_report(job_id: JobId, runtime: RuntimeDep,
+                load_kg: Annotated[float | None, Query(ge=0.0, le=1.0, description="the study of this payload, "
+                                                       "kg, when the tune had several (default: the heaviest)")] = None
+                ) -> FileResponse:
+    job = runtime.store.get(job_id)
+    if job is None or job.kind != "tune":
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no tune job {job_id}")
+    if job.state is not JobState.SUCCEEDED:          # a later tune of the same name may have written one
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"tune job {job_id} is {job.state.value}: no report plot")
+    loads = [float(m) for m in job.params.get("loads") or [0.0]]
+    path = tune_report_png(runtime.settings.data_dir, str(job.params.get("name", "")), loads, load_kg)
+    if path is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"tune job {job_id} has no report plot"
+                            + (f" of {load_kg:g} kg" if load_kg is not None else "") + " (yet)")
+    return FileResponse(path, media_type="image/png", headers={"Cache-Control": "no-cache"})
 
 
 @router.post("/{job_id}/cancel", response_model=Job, summary="cancel a queued or running job")

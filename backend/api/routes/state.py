@@ -16,7 +16,6 @@ from backend.api.schemas import LeaseInfo, LoopTiming, RobotInfo, StateResponse
 from backend.telemetry import snapshot_message
 from backend.wire import TelemetryRate
 from model.control import ControlMode
-from model.gains import GAIN_PRESETS
 from model.params import ANGLE_NAMES
 
 router = APIRouter(tags=["state"], route_class=StrictJsonRoute)
@@ -49,7 +48,7 @@ def get_robot(runtime: RuntimeDep) -> RobotInfo:
     return RobotInfo(angle_names=list(ANGLE_NAMES), joint_limits=p.joint_limit_array().tolist(),
                      table_travel=list(p.table_travel), link_lengths=p.link_length_array().tolist(),
                      loop_rate_hz=runtime.loop.config.rate_hz, modes=[m.value for m in ControlMode],
-                     gain_presets=list(GAIN_PRESETS), driver=runtime.settings.driver)
+                     gain_presets=list(runtime.gain_presets()[0]), driver=runtime.settings.driver)
 
 
 @router.get("/api/state/timing", response_model=LoopTiming, summary="period error of the control loop")
