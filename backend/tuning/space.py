@@ -20,7 +20,7 @@ The objective of a trial is robust: the **worst** over the robots of
 the sensed angles: :meth:`Objective.robot_value` says why), where the
 tension penalty grows linearly, up to ``tension_weight``, as the smallest tension margin above
 T_min falls from ``tension_floor_n`` to nothing. A trial on which any robot stopped (slack or overload) or swung is infeasible
-(:data:`INFEASIBLE_VALUE`, never the best).
+(:data:`INFEASIBLE_VALUE` and more, never the best).
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ from model.gains import GAIN_BOUNDS, ControlGains
 from model.params import N_CABLES, N_JOINTS, cable_joint
 
 DEFAULT_SPACE = Path(__file__).with_name("default_space.toml")
-#: the value an infeasible trial gets: far above any feasible one, so no sampler prefers it
+#: the least value an infeasible trial gets (plus up to 100, less the longer its robots lasted):
+#: far above any feasible one, so no sampler prefers it
 INFEASIBLE_VALUE = 1000.0
 #: joint (0-based) of each cable (18,)
 _CABLE_JOINT = np.array([cable_joint(j) - 1 for j in range(N_CABLES)])
@@ -91,7 +92,10 @@ class Objective:
         """(objective, feasible, why not) of a trial's robot results: the worst robot's score."""
         bad = [r for r in results if not r.feasible]
         if bad:
-            return INFEASIBLE_VALUE, False, f"{bad[0].robot}: {bad[0].reason}"
+            # ranked among themselves by how long they lasted, so that a sampler among nothing
+            # but infeasible trials still learns which way stability lies
+            lasted = min(r.sim_s for r in bad)
+            return INFEASIBLE_VALUE + 100.0 / (1.0 + lasted), False, f"{bad[0].robot}: {bad[0].reason}"
         return max(self.robot_value(r) for r in results), True, ""
 
 

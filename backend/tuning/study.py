@@ -226,7 +226,8 @@ def run_study(config: StudyConfig, progress: Callable[[TrialRecord, list[TrialRe
                         gains = config.space.gains(values)
                     except ValueError as exc:
                         ran += 1
-                        _tell_infeasible(study, trial, f"invalid gains: {exc}", [], 0.0, progress)
+                        _tell_infeasible(study, trial, f"invalid gains: {exc}", [], 0.0, progress,
+                                         value=INFEASIBLE_VALUE + 100.0)
                         continue
                     payload = gains.model_dump(mode="json")
                     refs = {remote.remote(payload, r, config.protocol): r for r in robots}
@@ -247,7 +248,7 @@ def run_study(config: StudyConfig, progress: Callable[[TrialRecord, list[TrialRe
                         _cancel(flight)
                         del running[number]
                         ran += 1
-                        _tell_infeasible(study, flight.trial, reason, robots_json, wall, progress)
+                        _tell_infeasible(study, flight.trial, reason, robots_json, wall, progress, value=value)
                     elif flight.refs and best is not None and value > best.value:
                         _cancel(flight)
                         del running[number]
@@ -302,9 +303,9 @@ def _set_attrs(trial, robots_json: list, wall: float, *, feasible: bool | None =
         trial.set_user_attr("reason", reason)
 
 
-def _tell_infeasible(study, trial, reason: str, robots_json: list, wall: float, progress) -> None:
+def _tell_infeasible(study, trial, reason: str, robots_json: list, wall: float, progress, *, value: float) -> None:
     _set_attrs(trial, robots_json, wall, feasible=False, reason=reason)
-    study.tell(trial, INFEASIBLE_VALUE)
+    study.tell(trial, value)
     _report(study, trial.number, progress)
 
 

@@ -123,8 +123,11 @@ def tune(request: TuneRequest, data_dir: Path, *, progress: Callable[[str], None
             if should_stop is not None and should_stop():
                 raise InterruptedError("tuning stopped; run it again with the same name to resume")
             if studies[load].best is None:
-                raise ValueError(f"study {label}: no feasible gains in {request.trials} trials; widen or move the "
-                                 f"search space (every trial's reason is in {storage})")
+                first = next((t for t in studies[load].trials if t.number == 0), None)
+                start = f"; its start (trial 0) was infeasible too: {first.reason}" if first and first.reason else ""
+                raise ValueError(f"study {label}: no feasible gains in {request.trials} trials{start}; start the "
+                                 f"search from gains that hold this robot (the space's base or [start]), or widen "
+                                 f"it (every trial's reason is in {storage})")
         preset = _preset(request, studies, storage)
         preset_path = preset.write(Path(data_dir) / "gains" / f"{request.name}.toml")
         say(f"gains written to {preset_path}")

@@ -82,7 +82,7 @@ def test_an_unstable_trial_is_infeasible_never_the_best(tmp_path):
     study.enqueue_trial({"k_pp": 0.006})
     outcome = run_study(config, workers=2)
     first = next(t for t in outcome.trials if t.number == 0)
-    assert first.state == "infeasible" and first.value == INFEASIBLE_VALUE
+    assert first.state == "infeasible" and first.value >= INFEASIBLE_VALUE
     assert "ideal#0" in first.reason and ("slack" in first.reason or "swing" in first.reason), first.reason
     assert outcome.best is not None and outcome.best.number != 0
     assert outcome.best.params["k_pp"] == pytest.approx(0.006)
