@@ -181,7 +181,7 @@ def _compare(request: TuneRequest, preset: GainPreset, result: TuneResult, say, 
     tables = [reports.comparison_table({k: v for k, v in result.summaries.items() if "kg" not in k})]
     if heavy > 0:
         tables.append(reports.comparison_table({k: v for k, v in result.summaries.items() if "kg" in k},
-                                               reference=f"tuned (undeclared) +{heavy:g} kg"))
+                                               reference=f"tuned (declared) +{heavy:g} kg"))
     result.table = "\n\n".join(tables)
     say(f"compared in {time.monotonic() - started:.0f} s")
 

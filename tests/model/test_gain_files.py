@@ -93,3 +93,12 @@ def test_experiments_take_a_gain_file_and_read_a_schedule_at_the_declared_payloa
     loaded = RobotParams(payload=Payload(mass=0.05))
     assert gains_for(str(path), loaded).k_pp == pytest.approx(0.010)
     assert np.allclose(gains_for(HEAVY, loaded).arrays()["k_pp"], 0.012)
+
+
+def test_the_gain_files_shipped_in_docs_load():
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parents[2] / "docs" / "gains"
+    presets = gain_library(docs)
+    assert {"proto-b", "sched"} <= set(presets)
+    assert presets["sched"].schedule.payloads == (0.0, 0.05, 0.1)
