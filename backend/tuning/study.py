@@ -15,7 +15,9 @@ robot (:func:`backend.tuning.evaluate.evaluate`), and tells Optuna each trial's 
 
 The study lives in an Optuna storage (SQLite under the data dir by default, an RDB URL for a
 cluster). Run again with the same name and storage, it resumes: the trials an interruption left
-running are marked failed and run again first, and only the missing trials are asked for.
+running are marked failed and run again first, and only the missing trials are asked for. So
+one command at a time drives a study (a second would take the first's running trials for
+interrupted ones); a cluster scales it by its CPUs, not by more commands.
 
 :func:`ray_session` starts a local Ray (one worker per CPU) and stops it again, leaving no process
 behind, or joins a cluster at ``address``.
