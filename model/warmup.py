@@ -37,6 +37,7 @@ def compile_kernels(params: RobotParams | None = None) -> float:
         kinematics.play_shortening(angles, np.zeros(6))             # E_fir of an as-built robot
         kinematics.world_joint_centres(angles, table, p)
         dynamics.inverse_dynamics(angles, angles, angles, p)
+        dynamics.static_tensions(angles, p)                          # a (read-only) pose with zero rates
         solve_tip_ik(tip + np.array([-0.004, 0.0, 0.004]), angles, p)
         plan_tip_path([tip + np.array([table + 0.03, 0.0, 0.0])], angles, table, p)
     steered = SteeredPath(straight, table, p)                         # follow-the-leader teleoperation

@@ -353,7 +353,9 @@ class ControlLoop:
         changed) when the static tensions it needs at the reference pose exceed T_max. Returns
         the robot model with it."""
         params = self.params.model_copy(update={"payload": payload})
-        angles = np.asarray(self.snapshot.desired_angles if self.snapshot is not None else np.zeros((6, 2)))
+        # a writable copy: the snapshot's arrays are read-only, and numba would compile the kernel
+        # anew for that mix (seconds, in the command thread)
+        angles = np.array(self.snapshot.desired_angles if self.snapshot is not None else np.zeros((6, 2)))
         tensions = dynamics.static_tensions(angles, params).tensions
         if tensions.max() > params.max_tension:
             j = int(np.argmax(tensions))
