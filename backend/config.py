@@ -28,6 +28,8 @@ def default_data_dir() -> Path:
     """The data dir the command-line tools use: ``CSR_DATA_DIR`` as ``csr serve`` reads it, else
     ``var/`` in the checkout (:attr:`Settings.data_dir`'s default)."""
     return Path(os.environ.get("CSR_DATA_DIR") or REPO_ROOT / "var")
+
+
 LOOPBACK_NAMES = ("localhost",)
 MIN_REMOTE_TOKEN_LENGTH = 16        # characters of a token that guards a non-loopback bind
 
@@ -123,32 +125,13 @@ class Settings(BaseSettings):
     def _known_gains(self) -> "Settings":
         """``gains``: a built-in preset, a gain file's preset in ``data_dir/gains``, or a gain
         file's path (.toml) whose name no other preset has; a file that does not load is named."""
-        from model.gain_files import load_gain_file
+        from model.gain_files import resolve_gains
 
-        spec, directory = self.gains, self.data_dir / "gains"
-        if spec in GAIN_PRESETS:
-            return self
-        names, broken = {k: "a built-in preset" for k in GAIN_PRESETS}, []
-        for path in sorted(directory.glob("*.toml")) if directory.is_dir() else ():
+        if self.gains not in GAIN_PRESETS:
             try:
-                names.setdefault(load_gain_file(path).name, path)
-            except ValueError as exc:
-                broken.append(str(exc))
-        if spec.endswith(".toml") or "/" in spec:
-            if not Path(spec).is_file():
-                raise ValueError(f"gains: gain file {spec}: no such file")
-            try:
-                name = load_gain_file(spec).name
+                resolve_gains(self.gains, self.gains_dir)
             except ValueError as exc:
                 raise ValueError(f"gains: {exc}") from None
-            other = names.get(name)
-            if other is not None and (not isinstance(other, Path) or other.resolve() != Path(spec).resolve()):
-                raise ValueError(f"gains: gain file {spec}: the name {name!r} is taken by {other}; rename one")
-            return self
-        if spec not in names:
-            raise ValueError(f"gains: unknown gain preset {spec!r}; use one of {', '.join(names)} (built-in, or "
-                             f"a gain file's name in {directory}) or a gain file's path (.toml)"
-                             + (f"; gain files that do not load: {'; '.join(broken)}" if broken else ""))
         return self
 
     @field_validator("robot_params")
@@ -232,11 +215,6 @@ class Settings(BaseSettings):
     def gains_dir(self) -> Path:
         """Gain files (``csr tune``'s presets, :mod:`model.gain_files`) the console offers."""
         return self.data_dir / "gains"
-
-    @property
-    def tuning_dir(self) -> Path:
-        """``csr tune``'s studies (SQLite), reports and plots."""
-        return self.data_dir / "tuning"
 
     @property
     def token_path(self) -> Path:

@@ -22,7 +22,6 @@ import logging
 import sys
 import threading
 import time
-from pathlib import Path
 
 from backend.auth import LeaseManager, load_or_create_token
 from backend.console_state import ConsoleState
@@ -38,8 +37,8 @@ from backend.jobs.store import JobStore
 from backend.recording import FoxgloveLive, Recorder
 from backend.scene import ConsoleScene, SceneSessions
 from backend.telemetry import TelemetryHub
-from model.gain_files import GainPreset, builtin_presets, gain_library, load_gain_file
-from model.gains import GAIN_PRESETS, ControlGains
+from model.gain_files import GainPreset, gain_library, resolve_gains, unknown_preset_message
+from model.gains import ControlGains
 from model.params import Payload, RobotParams
 from model.warmup import compile_kernels
 
@@ -50,19 +49,6 @@ CUSTOM_GAINS = "custom"          # what ``Runtime.gains_in_use`` says of gains s
 
 class UnknownGainPreset(ValueError):
     """No preset of that name (the message names it, the presets there are, the broken files)."""
-
-
-def load_gain_presets(directory: Path | None) -> tuple[dict[str, GainPreset], list[str]]:
-    """The built-in presets and every gain file in ``directory`` that loads, by name, and the
-    messages of those that do not: one broken file does not hide the others."""
-    errors: list[str] = []
-    return gain_library(directory, errors=errors), errors
-
-
-def unknown_preset_message(name: str, presets, errors: list[str]) -> str:
-    """Why ``name`` is no preset: the ones there are, and the gain files that did not load."""
-    text = f"unknown gain preset {name!r}; use one of {', '.join(presets)}"
-    return text + (f" (gain files that do not load: {'; '.join(errors)})" if errors else "")
 
 
 def make_driver(settings: Settings):
@@ -127,7 +113,8 @@ class Runtime:
     def gain_presets(self) -> tuple[dict[str, GainPreset], list[str]]:
         """The presets on offer (built-in, the gain files of ``settings.gains_dir``, the start-up
         preset if it came from a file elsewhere), and the messages of the files that do not load."""
-        presets, errors = load_gain_presets(self.settings.gains_dir)
+        errors: list[str] = []
+        presets = gain_library(self.settings.gains_dir, errors=errors)
         start = self.startup_gains
         if start is not None and start.name not in presets:
             presets[start.name] = start
@@ -173,23 +160,6 @@ class Runtime:
             return gains
         return self.loop.gains
 
-    def _resolve_startup_gains(self) -> GainPreset:
-        """The preset ``settings.gains`` names: built-in, a gain file in ``gains_dir``, or a path."""
-        spec = self.settings.gains
-        if spec in GAIN_PRESETS:
-            return builtin_presets()[spec]
-        presets, errors = load_gain_presets(self.settings.gains_dir)
-        if spec.endswith(".toml") or "/" in spec:
-            preset = load_gain_file(spec)
-            other = presets.get(preset.name)
-            if other is not None and (other.path is None or other.path.resolve() != Path(spec).resolve()):
-                raise ValueError(f"gains: gain file {spec}: the name {preset.name!r} is taken by "
-                                 f"{other.path or 'a built-in preset'}; rename one")
-            return preset
-        if spec not in presets:
-            raise ValueError(f"gains: {unknown_preset_message(spec, presets, errors)}")
-        return presets[spec]
-
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Runtime":
         s = self.settings
@@ -203,7 +173,7 @@ class Runtime:
             except Exception as exc:  # noqa: BLE001 - the kernels then compile on first use
                 self.warnings.append(f"kernel warm-up failed: {exc!r}")
             self._freeze_garbage(full=True)    # the big collection, before any real-time thread runs
-            preset = self.startup_gains = self._resolve_startup_gains()
+            preset = self.startup_gains = resolve_gains(s.gains, s.gains_dir)   # checked by Settings
             gains = preset.for_payload(self.payload_kg)     # a schedule at the declared payload
             # the loop starts with them (a built-in preset by name, so a new loop process has it too)
             config = LoopConfig(rate_hz=s.loop_rate_hz, mode=s.control_mode, spin_s=s.loop_spin_s,

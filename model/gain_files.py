@@ -18,6 +18,7 @@ panel's preset list read them. An optional ``[provenance]`` table says where the
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,8 @@ from model.gains import GAIN_NAMES, GAIN_PRESETS, ControlGains
 
 #: payload points checked between two schedule entries: every interpolated set must be valid
 _CHECK_POINTS = 16
+#: a preset name that ``csr tune`` writes as ``NAME.toml``: never a path
+PRESET_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 @dataclass(frozen=True)
@@ -208,13 +211,27 @@ def gain_library(directory: str | Path | None, *, errors: list[str] | None = Non
     return presets
 
 
+def unknown_preset_message(name: str, presets, errors: list[str]) -> str:
+    """Why ``name`` is no preset: the ones there are, and the gain files that did not load."""
+    text = f"unknown gain preset {name!r}; use one of {', '.join(presets)}"
+    return text + (f" (gain files that do not load: {'; '.join(errors)})" if errors else "")
+
+
 def resolve_gains(spec: str, directory: str | Path | None = None) -> GainPreset:
-    """A preset by name (built-in, or a file in ``directory``), or a gain file by path."""
+    """A preset by name (built-in, or a file in ``directory``), or a gain file by path whose name
+    no other preset has. ValueError names what is wrong; a gain file in ``directory`` that does
+    not load hides no other and is named when ``spec`` is unknown."""
+    errors: list[str] = []
+    presets = gain_library(directory, errors=errors)
     if spec.endswith(".toml") or "/" in spec:
         if not Path(spec).is_file():
             raise ValueError(f"gain file {spec}: no such file")
-        return load_gain_file(spec)
-    presets = gain_library(directory)
+        preset = load_gain_file(spec)
+        other = presets.get(preset.name)
+        if other is not None and (other.path is None or other.path.resolve() != Path(spec).resolve()):
+            raise ValueError(f"gain file {spec}: the name {preset.name!r} is taken by "
+                             f"{other.path or 'a built-in preset'}; rename one")
+        return preset
     if spec not in presets:
-        raise ValueError(f"unknown gain preset {spec!r}; use one of {', '.join(presets)} or a gain file (.toml)")
+        raise ValueError(unknown_preset_message(spec, presets, errors) + "; or give a gain file's path (.toml)")
     return presets[spec]

@@ -13,6 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from backend.jobs.model import Job, JobState  # noqa: F401 - the API's job models are the domain's
 from backend.wire import Snapshot  # the streamed messages are one schema for the wire
+from model.gain_files import PRESET_NAME
+from model.gains import GAIN_PRESETS
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Row = Annotated[list[Finite], Field(min_length=2, max_length=2)]
@@ -336,15 +338,13 @@ class CalibrateRequest(Request):
 
 Seed = Annotated[int, Field(ge=0, le=2**31 - 1)]
 PayloadKg = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, description="payload at the tip, kg")]
-#: gain presets built into the service: a tune may not write a file of the same name
-BUILT_IN_PRESETS = ("tuned", "paper")
 
 
 class TuneJobRequest(Request):
     """``csr tune`` as a job: search control gains on simulated robots (never the live one), write
     the best as a gains preset (data_dir/gains/NAME.toml) and a report (data_dir/tuning/NAME/)."""
 
-    name: str = Field("auto-tuned", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+    name: str = Field("auto-tuned", pattern=PRESET_NAME.pattern,
                       description="the preset written and the study's name: the same name resumes the study")
     trials: int = Field(60, ge=1, le=500, description="trials the study (of each load) should have")
     seeds: Annotated[list[Seed], Field(min_length=1, max_length=8)] = Field(
@@ -364,23 +364,17 @@ class TuneJobRequest(Request):
     @field_validator("name")
     @classmethod
     def _not_built_in(cls, name: str) -> str:
-        if name in BUILT_IN_PRESETS:
+        if name in GAIN_PRESETS:
             raise ValueError(f"{name!r} is a built-in preset's name; choose another")
         return name
 
-    @field_validator("seeds", "held_out")
+    @field_validator("seeds", "held_out", "loads")
     @classmethod
-    def _distinct_seeds(cls, seeds: list[int]) -> list[int]:
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"seeds must differ, got {seeds}")
-        return seeds
-
-    @field_validator("loads")
-    @classmethod
-    def _distinct_loads(cls, loads: list[float]) -> list[float]:
-        if len(set(loads)) != len(loads):
-            raise ValueError(f"loads must differ, got {loads} kg")
-        return loads
+    def _distinct(cls, values: list, info: ValidationInfo) -> list:
+        if len(set(values)) != len(values):
+            unit = " kg" if info.field_name == "loads" else ""
+            raise ValueError(f"{'loads' if unit else 'seeds'} must differ, got {values}{unit}")
+        return values
 
     @field_validator("held_out")
     @classmethod

@@ -298,10 +298,8 @@ def compare_dual_loop(settings: runner.ExperimentSettings, calibrated: RobotPara
             finally:
                 loop.stop()
                 driver.close()
-            t, e = np.asarray(times) - times[0], np.asarray(errors)
-            end = e[t >= t[-1] - 0.5].mean(axis=0)
-            outside = np.flatnonzero(np.abs(e - end).reshape(len(t), -1).max(axis=1) > SETTLE_BAND_DEG)
-            settle[name].append(0.0 if not len(outside) else float(t[min(outside[-1] + 1, len(t) - 1)]))
+            settled, end = runner.settling_time(np.asarray(times), np.asarray(errors), SETTLE_BAND_DEG)
+            settle[name].append(settled)
             final[name].append(float(np.abs(end).max()))
         if progress:
             progress(f"dual loop, {name} model, continuous motion")

@@ -196,6 +196,56 @@ def _continuous_setup(params, paper_continuous_path):
     return np.asarray(out), np.zeros((6, 2)), 0.0
 
 
+@dataclass(frozen=True)
+class Followed:
+    """A trajectory as followed: ``times`` (N,) s from its start; ``desired``, ``measured`` (the
+    sensors) and ``true`` (the plant) angles (N, 6, 2) rad; the ``last`` snapshot."""
+
+    times: np.ndarray
+    desired: np.ndarray
+    measured: np.ndarray
+    true: np.ndarray
+    last: object
+
+
+def follow_trajectory(loop, driver, times, angles, table, *, on_truth=None) -> Followed:
+    """Move to the trajectory's start, rest 0.5 s, follow it and 1 s beyond, recording every tick
+    in lockstep; ``on_truth(driver.truth())`` every tick of it. Raises :class:`ExperimentAborted`
+    if the robot stops before the trajectory starts (not after: the caller judges the last
+    snapshot)."""
+    on_tick = None if on_truth is None else (lambda _snap: on_truth(driver.truth()))
+    move_and_wait(loop, angles[0], table=float(table[0]), on_tick=on_tick)
+    check_running(loop.run_for(0.5, on_tick=on_tick))
+    loop.run_trajectory(times, angles, table)
+    rec_t, rec_d, rec_m, rec_q = [], [], [], []
+
+    def collect(snap):
+        truth = driver.truth()
+        rec_t.append(snap.time)
+        rec_d.append(snap.desired_angles)
+        rec_m.append(snap.measured_angles)
+        rec_q.append(truth.angles)
+        if on_truth is not None:
+            on_truth(truth)
+
+    loop.run_for(loop.period)
+    last = loop.run_for(float(times[-1]) + 1.0, on_tick=collect)
+    return Followed(np.asarray(rec_t) - rec_t[0], np.asarray(rec_d), np.asarray(rec_m), np.asarray(rec_q), last)
+
+
+def settling_time(times: np.ndarray, errors: np.ndarray, band: float, average: float = 0.5) -> tuple[float, np.ndarray]:
+    """(settling time s, final errors) of ``errors`` (N, ...) deg sampled at ``times`` (N,) s
+    from the end of a move: the final errors are the mean over the last ``average`` s, and the
+    robot has settled once every error stays within ``band`` deg of them."""
+    t = np.asarray(times) - times[0]
+    e = np.asarray(errors).reshape(len(t), -1)
+    end = e[t >= t[-1] - average].mean(axis=0)
+    outside = np.flatnonzero(np.abs(e - end).max(axis=1) > band)
+    if not len(outside):
+        return 0.0, end
+    return float(t[min(outside[-1] + 1, len(t) - 1)]), end
+
+
 def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
                    progress: Callable[[str], None] | None = None) -> ContinuousResult:
     params = settings.robot or RobotParams()
@@ -212,26 +262,11 @@ def run_continuous(modes: tuple[str, ...], settings: ExperimentSettings,
         driver, loop = make_loop(mode, settings, params)
         try:
             home(loop, settings)
-            move_and_wait(loop, angles[0], table=float(table[0]))
-            check_running(loop.run_for(0.5))
-            loop.run_trajectory(times, angles, table)
-            rec_t, rec_d, rec_m, rec_q = [], [], [], []
-
-            def collect(snap):
-                rec_t.append(snap.time)
-                rec_d.append(snap.desired_angles)
-                rec_m.append(snap.measured_angles)
-                rec_q.append(driver.truth().angles)
-
-            loop.run_for(loop.period, on_tick=None)
-            loop.run_for(float(times[-1]) + 1.0, on_tick=collect)
+            run = follow_trajectory(loop, driver, times, angles, table)
         finally:
             loop.stop()
             driver.close()
-        t = np.asarray(rec_t) - rec_t[0]
-        d = np.degrees(np.asarray(rec_d))
-        m = np.degrees(np.asarray(rec_m))
-        q = np.degrees(np.asarray(rec_q))
+        t, d, m, q = run.times, np.degrees(run.desired), np.degrees(run.measured), np.degrees(run.true)
         measured[mode], true[mode] = m, q
         ise[mode], ise_true[mode] = integral_square_error(t, d, m), integral_square_error(t, d, q)
         desired_rec, t_rec = d, t

@@ -25,6 +25,8 @@ from backend.control.reference import synchronised_duration
 from backend.control.snapshot import LoopState
 from backend.jobs.runner import JobCancelled, JobContext, JobFailed
 from backend.telemetry import jsonable
+from backend.tuning.tune import report_dir, report_png_name
+from model.gain_files import PRESET_NAME
 from model.profiles import PEAK_RATE, min_jerk
 
 POLL = 0.02   # s between looks at the snapshot while a job waits for the robot
@@ -499,8 +501,6 @@ TUNE_HISTORY_MAX = 2500
 #: niceness added to the tune and its Ray (they inherit it): its workers take every CPU they get,
 #: and the simulated robot and the drivers' processes run at normal priority (0: as the server)
 TUNE_NICE = 10
-#: a tune's name (its preset's and its study's): never a path
-TUNE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 def tune_command(p: dict) -> list[str]:
@@ -538,24 +538,25 @@ def _process_group(pgid: int) -> list[int]:
     return out
 
 
+def _exited(proc: subprocess.Popen, timeout: float) -> bool:
+    """Whether ``proc`` ends within ``timeout`` s."""
+    try:
+        proc.wait(timeout)
+        return True
+    except subprocess.TimeoutExpired:
+        return False
+
+
 def _stop_tune(proc: subprocess.Popen, grace: float, *, term: float = TUNE_TERM_S, linger: float = 5.0) -> None:
     """SIGINT (csr tune stops at its next check: the study stays resumable, Ray stops); after
     ``grace`` s SIGTERM (a second signal interrupts it at once), after ``term`` s more SIGKILL;
     what is left of its process group (its Ray) ``linger`` s later, SIGKILL."""
     proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(grace)
-    except subprocess.TimeoutExpired:
-        pass
-    if proc.poll() is None:
+    if not _exited(proc, grace):
         proc.terminate()
-        try:
-            proc.wait(term)
-        except subprocess.TimeoutExpired:
-            pass
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
+        if not _exited(proc, term):
+            proc.kill()
+            proc.wait()
     # its Ray (gcs_server, raylet) runs in its process group: nothing of it may stay behind
     deadline = time.monotonic() + linger
     while _process_group(proc.pid) and time.monotonic() < deadline:
@@ -639,12 +640,12 @@ def tune(ctx: JobContext):
     SIGINT: it stops its Ray and leaves the study resumable (the same name resumes it)."""
     rt = ctx.runtime
     p = ctx.params
-    if not TUNE_NAME.fullmatch(str(p.get("name", ""))):
+    if not PRESET_NAME.match(str(p.get("name", ""))):
         raise JobFailed(f"not a tune name: {p.get('name')!r}")
     data_dir = Path(rt.settings.data_dir).resolve()
-    report_dir = data_dir / "tuning" / p["name"]
-    report_dir.mkdir(parents=True, exist_ok=True)
-    log = report_dir / f"job-{ctx.job.id}.log"
+    directory = report_dir(data_dir, p["name"])
+    directory.mkdir(parents=True, exist_ok=True)
+    log = directory / f"job-{ctx.job.id}.log"
     state = _TuneProgress(ctx)
     state.write("starting Ray")
     env = {**os.environ, "CSR_DATA_DIR": str(data_dir)}
@@ -735,20 +736,11 @@ def tune(ctx: JobContext):
 
 def tune_report_png(data_dir: Path, name: str, loads: list[float], load_kg: float | None) -> Path | None:
     """The report plot of tune ``name`` (of ``load_kg``'s study when it had several loads), or None."""
-    if not TUNE_NAME.fullmatch(name or ""):
+    if not PRESET_NAME.match(name or ""):
         return None                                 # never a path: no separators, no '..'
-    directory = (Path(data_dir) / "tuning" / name).resolve()
-    if len(loads) <= 1:
-        candidates = ["report.png"]
-    elif load_kg is None:
-        candidates = [f"report-{max(loads):g}kg.png"]
-    else:
-        candidates = [f"report-{load_kg:g}kg.png"]
-    for file in candidates:
-        path = (directory / file).resolve()
-        if path.parent == directory and path.is_file():
-            return path
-    return None
+    directory = report_dir(data_dir, name).resolve()
+    path = (directory / report_png_name(max(loads) if load_kg is None and loads else load_kg, loads)).resolve()
+    return path if path.parent == directory and path.is_file() else None
 
 
 # kind -> (lane or lane(params), handler)

@@ -136,20 +136,6 @@ class RobotResult:
         return cls(**{k: (np.nan if v is None else v) for k, v in data.items()})
 
 
-def settling_time(times: np.ndarray, errors: np.ndarray, band: float = SETTLE_BAND_DEG,
-                  average: float = 0.5) -> tuple[float, np.ndarray]:
-    """(settling time s, final errors) of ``errors`` (N, ...) deg sampled at ``times`` (N,) s
-    from the end of a move: the final errors are the mean over the last ``average`` s, and the
-    robot has settled once every error stays within ``band`` of them."""
-    t = np.asarray(times) - times[0]
-    e = np.asarray(errors).reshape(len(t), -1)
-    end = e[t >= t[-1] - average].mean(axis=0)
-    outside = np.flatnonzero(np.abs(e - end).max(axis=1) > band)
-    if not len(outside):
-        return 0.0, end
-    return float(t[min(outside[-1] + 1, len(t) - 1)]), end
-
-
 def evaluate(gains: ControlGains | dict, robot: Robot, protocol: Protocol = Protocol()) -> RobotResult:
     """Run ``protocol`` on ``robot`` in dual loop with ``gains``; never raises on the robot's
     behaviour (a stop is an infeasible result, with its reason)."""
@@ -162,9 +148,11 @@ def evaluate(gains: ControlGains | dict, robot: Robot, protocol: Protocol = Prot
     low, high = [np.inf], [0.0]
     result = RobotResult(robot.label, True)
 
-    def track(_snap=None):
-        t = driver.truth().tensions
-        low[0], high[0] = min(low[0], float(t.min())), max(high[0], float(t.max()))
+    def note(truth):
+        low[0], high[0] = min(low[0], float(truth.tensions.min())), max(high[0], float(truth.tensions.max()))
+
+    def track(_snap):
+        note(driver.truth())
 
     try:
         runner.check_running(loop.run_for(settings.start_settle))   # tensioning up: not yet scored
@@ -179,13 +167,14 @@ def evaluate(gains: ControlGains | dict, robot: Robot, protocol: Protocol = Prot
             times, err = [], []
 
             def watch(snap, case=case):
+                truth = driver.truth()
                 times.append(snap.time)
-                err.append(np.degrees(driver.truth().angles) - case.reference_deg)
-                track()
+                err.append(np.degrees(truth.angles) - case.reference_deg)
+                note(truth)
 
             runner.check_running(loop.run_for(protocol.settle_window, on_tick=watch))
             t, e = np.asarray(times), np.asarray(err).reshape(len(times), -1)
-            settle, end = settling_time(t, e, average=protocol.average)
+            settle, end = runner.settling_time(t, e, SETTLE_BAND_DEG, average=protocol.average)
             last = e[t >= t[-1] - 1.0]
             swing = float((last.max(axis=0) - last.min(axis=0)).max())
             if swing > UNSTABLE_SWING_DEG:
@@ -199,8 +188,7 @@ def evaluate(gains: ControlGains | dict, robot: Robot, protocol: Protocol = Prot
         if errors:
             result.steady_error_deg, result.settling_s = max(errors), max(settles)
         if protocol.continuous:
-            result.ise_deg2s, result.ise_sensed_deg2s = _continuous(loop, driver, params, protocol, track)
-        result.min_tension_n, result.max_tension_n = low[0], high[0]
+            result.ise_deg2s, result.ise_sensed_deg2s = _continuous(loop, driver, params, protocol, note)
         return result
     except runner.ExperimentAborted as exc:
         result.feasible, result.reason = False, f"stopped: {exc}"
@@ -213,27 +201,15 @@ def evaluate(gains: ControlGains | dict, robot: Robot, protocol: Protocol = Prot
         driver.close()
 
 
-def _continuous(loop, driver, params: RobotParams, protocol: Protocol, track) -> tuple[float, float]:
+def _continuous(loop, driver, params: RobotParams, protocol: Protocol, note) -> tuple[float, float]:
     """Follow the tip-following motion; the ISE (deg^2 s, all 12 summed) of the true angles and
     of the sensed ones."""
     times, angles, table = runner.continuous_trajectory(params)
     if protocol.continuous_s is not None:
         keep = times <= protocol.continuous_s
         times, angles, table = times[keep], angles[keep], table[keep]
-    runner.move_and_wait(loop, angles[0], table=float(table[0]), on_tick=track)
-    runner.check_running(loop.run_for(0.5, on_tick=track))
-    loop.run_trajectory(times, angles, table)
-    rec_t, rec_d, rec_q, rec_m = [], [], [], []
-
-    def collect(snap):
-        rec_t.append(snap.time)
-        rec_d.append(snap.desired_angles)
-        rec_m.append(snap.measured_angles)
-        rec_q.append(driver.truth().angles)
-        track()
-
-    loop.run_for(loop.period)
-    runner.check_running(loop.run_for(float(times[-1]) + 1.0, on_tick=collect))
-    t, d = np.asarray(rec_t) - rec_t[0], np.degrees(rec_d)
-    return (float(runner.integral_square_error(t, d, np.degrees(rec_q)).sum()),
-            float(runner.integral_square_error(t, d, np.degrees(rec_m)).sum()))
+    run = runner.follow_trajectory(loop, driver, times, angles, table, on_truth=note)
+    runner.check_running(run.last)
+    d = np.degrees(run.desired)
+    return (float(runner.integral_square_error(run.times, d, np.degrees(run.true)).sum()),
+            float(runner.integral_square_error(run.times, d, np.degrees(run.measured)).sum()))

@@ -266,8 +266,7 @@ def run_study(config: StudyConfig, progress: Callable[[TrialRecord, list[TrialRe
                         ran += 1
                         _set_attrs(flight.trial, robots_json, wall, feasible=True)
                         study.tell(flight.trial, value)
-                        best = best_record(records(study))
-                        _report(study, number, progress)
+                        best = best_record(_report(study, number, progress))
                     else:
                         flight.trial.report(value, step=len(flight.results))
         except BaseException:
@@ -311,7 +310,9 @@ def _tell_infeasible(study, trial, reason: str, robots_json: list, wall: float, 
     _report(study, trial.number, progress)
 
 
-def _report(study, number: int, progress) -> None:
+def _report(study, number: int, progress) -> list[TrialRecord]:
+    """Every finished trial (read once), after telling ``progress`` of trial ``number``."""
+    trials = records(study)
     if progress is not None:
-        trials = records(study)
         progress(next(t for t in trials if t.number == number), trials)
+    return trials

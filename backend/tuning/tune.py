@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
@@ -23,11 +22,10 @@ from typing import Callable
 from backend.tuning import report as reports
 from backend.tuning.evaluate import Protocol, Robot
 from backend.tuning.space import DEFAULT_SPACE, load_space
-from backend.tuning.study import StudyConfig, StudyOutcome, TrialRecord, ray_session, run_study
-from model.gain_files import GainPreset, GainSchedule
-from model.gains import PAPER_GAINS, TUNED_GAINS
+from backend.tuning.study import StudyConfig, StudyOutcome, TrialRecord, best_record, ray_session, run_study
+from model.gain_files import PRESET_NAME, GainPreset, GainSchedule
+from model.gains import GAIN_PRESETS, PAPER_GAINS, TUNED_GAINS
 
-PRESET_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 #: as-built seeds the search uses by default, and the held-out ones the report compares on
 SEARCH_SEEDS = (1, 2, 3)
 HELD_OUT_SEEDS = (21, 22, 23)
@@ -58,7 +56,7 @@ class TuneRequest:
         if not PRESET_NAME.match(self.name):
             raise ValueError(f"preset name {self.name!r}: use letters, digits, '.', '_' or '-' (up to 64), "
                              f"starting with a letter or digit")
-        if self.name in ("tuned", "paper"):
+        if self.name in GAIN_PRESETS:
             raise ValueError(f"preset name {self.name!r} is a built-in preset's; choose another")
         if not self.seeds and not self.ideal:
             raise ValueError("give at least one search robot (seeds, or the ideal plant)")
@@ -85,6 +83,16 @@ class TuneResult:
     table: str = ""
 
 
+def report_dir(data_dir: Path, name: str) -> Path:
+    """Where tune ``name`` keeps its study and report: ``data_dir/tuning/<name>``."""
+    return Path(data_dir) / "tuning" / name
+
+
+def report_png_name(load: float, loads) -> str:
+    """The report plot's file name of ``load``'s study among ``loads``."""
+    return "report.png" if len(loads) <= 1 else f"report-{load:g}kg.png"
+
+
 def study_label(name: str, load: float, loads: tuple[float, ...]) -> str:
     return name if len(loads) == 1 else f"{name}@{load:g}kg"
 
@@ -97,9 +105,9 @@ def tune(request: TuneRequest, data_dir: Path, *, progress: Callable[[str], None
     (``should_stop``, KeyboardInterrupt) leaves the studies resumable and writes nothing."""
     say = progress or (lambda text: None)
     space = load_space(request.space, Path(data_dir) / "gains")
-    report_dir = Path(data_dir) / "tuning" / request.name
-    report_dir.mkdir(parents=True, exist_ok=True)
-    storage = request.storage or f"sqlite:///{report_dir / 'study.sqlite3'}"
+    directory = report_dir(data_dir, request.name)
+    directory.mkdir(parents=True, exist_ok=True)
+    storage = request.storage or f"sqlite:///{directory / 'study.sqlite3'}"
     studies: dict[float, StudyOutcome] = {}
     with ray_session(request.address, request.workers) as cpus:
         say(f"Ray ready: {cpus} CPUs")
@@ -111,7 +119,7 @@ def tune(request: TuneRequest, data_dir: Path, *, progress: Callable[[str], None
                                  storage, label)
 
             def trial_done(record: TrialRecord, trials: list[TrialRecord], load=load):
-                best = reports_best(trials)
+                best = best_record(trials)
                 say(f"  {label} trial {record.number}: {record.state}"
                     + (f" {record.value:.3f}" if record.value is not None and record.state != "infeasible" else "")
                     + (f" ({record.reason})" if record.reason else "")
@@ -131,17 +139,11 @@ def tune(request: TuneRequest, data_dir: Path, *, progress: Callable[[str], None
         preset = _preset(request, studies, storage)
         preset_path = preset.write(Path(data_dir) / "gains" / f"{request.name}.toml")
         say(f"gains written to {preset_path}")
-        result = TuneResult(preset_path, report_dir, studies)
+        result = TuneResult(preset_path, directory, studies)
         if request.compare:
             _compare(request, preset, result, say, should_stop)
     _write_report(request, result, space_path=request.space or str(DEFAULT_SPACE), storage=storage)
     return result
-
-
-def reports_best(trials: list[TrialRecord]):
-    from backend.tuning.study import best_record
-
-    return best_record(trials)
 
 
 def _preset(request: TuneRequest, studies: dict[float, StudyOutcome], storage: str) -> GainPreset:
@@ -201,7 +203,7 @@ def _write_report(request: TuneRequest, result: TuneResult, *, space_path: str, 
             "trials_per_minute": outcome.trials_per_minute,
             "median_trial_s": statistics.median(per_trial) if per_trial else None,
             "states": {s: sum(t.state == s for t in outcome.trials) for s in ("complete", "pruned", "infeasible", "failed")}}
-        reports.plot(result.report_dir / ("report.png" if len(result.studies) == 1 else f"report-{load:g}kg.png"),
+        reports.plot(result.report_dir / report_png_name(load, result.studies),
                      outcome.trials, importance, result.summaries if load == max(result.studies) else None,
                      title=f"csr tune {outcome.name}")
     data = {"name": request.name, "preset_file": str(result.preset_path), "space": space_path, "storage": storage,

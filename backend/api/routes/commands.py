@@ -223,10 +223,11 @@ def put_payload(body: PayloadRequest, runtime: RuntimeDep, lease: Operator) -> P
         try:
             payload = Payload(**fields)
         except ValidationError as exc:
-            names = {"mass": "mass_kg", "com": "com_m", "inertia": "inertia_kgm2"}
-            raise HTTPException(422, [{"loc": ["body", names.get(str(e["loc"][0]), "inertia_kgm2") if e["loc"] else
-                                               "inertia_kgm2"], "type": "value_error",
-                                       "msg": e["msg"].removeprefix("Value error, ")} for e in exc.errors()]) from None
+            # the body's names; an error of the whole payload is its inertia's (the only cross-check)
+            names = {"mass": "mass_kg", "com": "com_m"}
+            raise HTTPException(422, [{"loc": ["body", names.get(e["loc"][0] if e["loc"] else "", "inertia_kgm2")],
+                                       "type": "value_error", "msg": e["msg"].removeprefix("Value error, ")}
+                                      for e in exc.errors()]) from None
     gains = runtime.declare_payload(payload)
     return PayloadResponse(payload_kg=runtime.payload_kg, robot_model=runtime.params.describe(),
                            gains_in_use=runtime.gains_in_use(gains), gains=_gains_dict(gains))

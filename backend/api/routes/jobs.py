@@ -87,7 +87,7 @@ def calibrate(body: CalibrateRequest, runtime: RuntimeDep, lease: Operator) -> J
 def experiment(body: ExperimentRequest, runtime: RuntimeDep, lease: Operator) -> Job:
     presets, errors = runtime.gain_presets()
     if body.gains not in presets:
-        from backend.runtime import unknown_preset_message
+        from model.gain_files import unknown_preset_message
 
         raise HTTPException(422, [{"loc": ["body", "gains"], "type": "value_error",
                                    "msg": unknown_preset_message(body.gains, presets, errors)}])
