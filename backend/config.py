@@ -79,6 +79,12 @@ class Settings(BaseSettings):
                                        "others. None: any CPU (pinning both real-time processes to CPUs of their "
                                        "own leaves a software-rendering browser on the same machine no CPU free "
                                        "of them, and it crawls)")
+    cpu_wake_latency_us: int | None = Field(0, ge=0, le=1_000_000, description="while the loop process "
+                                            "runs, idle CPUs wake within this (µs; Linux PM QoS, "
+                                            "/dev/cpu_dma_latency, root only; 0: they poll rather than halt); "
+                                            "None: the kernel's choice. A halted CPU of a virtual machine "
+                                            "takes ~0.1 ms to wake, which a loop sleeping between ticks pays "
+                                            "at every tick; this costs power, not CPU time")
     loop_spin_s: float = Field(0.0, ge=0.0, le=2e-3, description="s before each tick the loop stops sleeping "
                                "and waits on the clock (0: sleep only). Waking a halted CPU costs ~0.1 ms on a "
                                "virtual machine; spinning buys that back for this fraction of a CPU's time")
@@ -95,6 +101,10 @@ class Settings(BaseSettings):
     move_timeout_s: float = Field(120.0, gt=0.0, description="longest a move-to or path job may take "
                                   "before it fails, s")
     # --- telemetry and recordings
+    ws_compression: bool = Field(False, description="per-message deflate on the WebSocket routes (telemetry, "
+                                 "the scene through the API port). Off: deflating each 4.5 KB telemetry "
+                                 "frame once per client nearly doubled the frames' latency with 20 clients "
+                                 "on 2 cores; on: 2.8x less traffic (1.7 KB a frame), for a slow link")
     telemetry_rate_hz: float = Field(50.0, gt=0.0, le=500.0, description="WebSocket telemetry rate, Hz "
                                      "(a client may ask for less with ?rate=)")
     recording_rate_hz: float = Field(100.0, gt=0.0, le=1000.0, description="rate of the snapshots written "

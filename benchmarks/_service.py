@@ -37,6 +37,10 @@ REPO = Path(__file__).resolve().parents[1]
 BARE_LOOP = r"""
 import gc, json, os, sys, time
 rate, seconds, priority, spin = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+wake_us = int(sys.argv[5])
+if wake_us >= 0:           # the CPU wake-up limit the service's loop process holds (PM QoS)
+    qos = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    os.write(qos, wake_us.to_bytes(4, sys.byteorder, signed=True))
 try:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     policy = f"SCHED_FIFO {priority}"
@@ -84,12 +88,17 @@ def cpu_hogs(count: int):
             p.wait()
 
 
-def bare_loop(rate_hz: float, seconds: float, priority: int = 80, hogs: int = 0, spin: float = 0.0) -> dict:
+def bare_loop(rate_hz: float, seconds: float, priority: int = 80, hogs: int = 0, spin: float = 0.0,
+              wake_latency_us: int | None = None) -> dict:
     """The bare ``SCHED_FIFO`` loop's period error (s): p50, p99, max, and its scheduling policy.
     It sleeps until ``spin`` s before each tick, then waits on the clock (the service's loop:
-    ``LoopConfig.spin_s``, 0 by default: it only sleeps)."""
+    ``LoopConfig.spin_s``, 0 by default: it only sleeps). ``wake_latency_us``: it holds that CPU
+    wake-up limit while it runs, as the service's loop process does (``cpu_wake_latency_us``;
+    None: the kernel's choice)."""
+    wake = -1 if wake_latency_us is None else wake_latency_us
     with cpu_hogs(hogs):
-        out = subprocess.run([sys.executable, "-c", BARE_LOOP, str(rate_hz), str(seconds), str(priority), str(spin)],
+        out = subprocess.run([sys.executable, "-c", BARE_LOOP, str(rate_hz), str(seconds), str(priority), str(spin),
+                              str(wake)],
                              capture_output=True, text=True, check=True, timeout=seconds + 60)
     data = json.loads(out.stdout)
     err = period_errors(data["stamps"], 1.0 / rate_hz)

@@ -6,7 +6,8 @@ Run: ``.venv/bin/python -m benchmarks.bench_service [--seconds 15] [--loop-rate 
 Prints, side by side on this machine:
 
 - **bare**: a bare Python loop at ``SCHED_FIFO`` priority at the loop rate (the limit here),
-  alone and with two CPU hogs beside it;
+  alone and with two CPU hogs beside it (the baseline of the verdict), and alone holding the CPU
+  wake-up limit the service's loop process holds (``cpu_wake_latency_us``, 0 by default);
 - **the service** (``csr serve``, default settings: the simulated prototype robot in dual
   loop, its loop in a real-time process of its own), in each phase of ``--seconds``:
 
@@ -114,12 +115,14 @@ def main() -> None:
           f"{args.clients} WebSocket clients {where}")
     bare = bare_loop(rate, args.seconds, args.priority)
     bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
+    bare_wake = bare_loop(rate, args.seconds, args.priority, wake_latency_us=0)
     print(f"{'':30} {'period error, ms':^23} {'compute':>7} {'late':>6} {'overr.':>6} {'drops':>6} "
           f"{'latency':>7} {'service':>7} {'ratio':>7}")
     print(f"{'':30} {'p50':>7} {'p99':>7} {'max':>7} {'p99 ms':>7} {'':6} {'':6} {'':6} {'p99 ms':>7} "
           f"{'p99 ms':>7} {'to bare':>7}")
     print(row(f"bare loop ({bare['policy']})", bare, None))
     print(row("bare loop + 2 CPU hogs", bare_hogs, None))
+    print(row("bare loop, CPU wake <= 0 us", bare_wake, None))
     reference = bare_hogs["error_p99"]
 
     phases: dict[str, dict] = {}
@@ -130,7 +133,8 @@ def main() -> None:
         health = server.get("/api/health")
         rt = (health.get("loop_process") or {}).get("realtime") or {}
         print(f"{'':30} (service loop: {rt.get('policy')} {rt.get('priority')}, memory locked "
-              f"{rt.get('memory_locked')}, refused: {rt.get('refused') or 'nothing'})")
+              f"{rt.get('memory_locked')}, CPU wake limit {rt.get('cpu_wake_latency_us')} us, "
+              f"refused: {rt.get('refused') or 'nothing'})")
 
         before = Counters.read(server)
         time.sleep(args.seconds)

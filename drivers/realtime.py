@@ -1,6 +1,6 @@
 """Real-time settings of the processes that drive the robot (the loop process, the simulated and
-emulated devices): scheduling priority, CPU affinity, locked memory, the garbage collector, and a
-death signal from the parent. Each is tried; what the OS refuses is
+emulated devices): scheduling priority, CPU affinity, locked memory, a limit on how long an idle
+CPU takes to wake, the garbage collector, and a death signal from the parent. Each is tried; what the OS refuses is
 reported (:class:`RealtimeReport`), never fatal: the loop then runs at normal priority and says so.
 """
 
@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 PR_SET_PDEATHSIG = 1
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"   # Linux PM QoS: the longest wake-up an idle CPU may take
 PARENT_DEATH_SIGNAL = signal.SIGUSR1     # what the kernel sends a child when its parent dies
 
 
@@ -29,6 +30,7 @@ class RealtimeReport:
     priority: int = 0
     cpus: list[int] = field(default_factory=list)
     memory_locked: bool = False
+    cpu_wake_latency_us: int | None = None    # the PM QoS limit held while the process runs (None: none)
     gc: str = "automatic"
     parent_death_signal: bool = False
     kernel_model: str = ""           # the kernel's preemption model (kernel_preemption's first value)
@@ -83,6 +85,27 @@ def apply(priority: int | None, policy: str = "fifo", cpus: list[int] | None = N
         except OSError as exc:
             report.refused.append(f"locking memory refused ({exc.strerror or exc}: raise RLIMIT_MEMLOCK)")
     return report
+
+
+def limit_cpu_wake_latency(report: RealtimeReport, microseconds: int | None,
+                           device: str = CPU_LATENCY_QOS) -> int | None:
+    """Ask the kernel (PM QoS) to keep every CPU's wake-up from idle under ``microseconds`` for as
+    long as this process lives; 0: idle CPUs poll rather than halt. Waking a halted CPU costs
+    ~0.1 ms on a virtual machine, and more from a deep C-state on bare metal: a loop that sleeps
+    between its ticks pays it at every tick. The request holds while the returned file descriptor
+    is open and ends with the process however it ends; None when not asked for, or refused (said
+    in ``report.refused``). It costs power, not CPU time: a CPU polls only when nothing else runs."""
+    if microseconds is None:
+        return None
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        report.refused.append(f"CPU wake-up latency limit refused ({exc.strerror or exc} on {device}: run as "
+                              f"root); idle CPUs may halt between ticks, and waking them makes ticks late")
+        return None
+    os.write(fd, int(microseconds).to_bytes(4, sys.byteorder, signed=True))
+    report.cpu_wake_latency_us = int(microseconds)
+    return fd
 
 
 def _read_text(path: str) -> str | None:

@@ -57,7 +57,8 @@ def configure(parser: argparse.ArgumentParser):
         app = create_app(settings, on_stopped=lambda rt: print(
             "csr serve: stopped cleanly (drives disabled, recordings closed, threads joined)", flush=True))
         config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                                lifespan="on", timeout_graceful_shutdown=5, ws_max_size=1 << 20)
+                                lifespan="on", timeout_graceful_shutdown=5, ws_max_size=1 << 20,
+                                ws_per_message_deflate=settings.ws_compression)
         class Server(uvicorn.Server):
             async def startup(self, sockets=None):
                 await super().startup(sockets)

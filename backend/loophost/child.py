@@ -51,6 +51,7 @@ class LoopSpec:
     priority: int = 80                    # SCHED_FIFO priority of the loop thread (0: normal)
     cpus: tuple[int, ...] = ()            # CPUs of the loop thread (empty: any)
     lock_memory: bool = True
+    cpu_wake_latency_us: int | None = 0   # the PM QoS limit held while the loop runs (None: none)
     first_tick: int = 1
     report_path: str | None = None        # JSON written at exit: why, and how the robot was left
 
@@ -89,6 +90,7 @@ class LoopHost:
         self.driver = None
         self._estops_seen = self.ring.estop_requests
         self._truth = None
+        self._wake_latency_fd: int | None = None     # held open: the CPU wake-up limit lasts while it is
         self.server_lost_at: float | None = None     # monotonic s
         self.exit_reason: str | None = None
         self.drives_off_at: float | None = None
@@ -108,6 +110,7 @@ class LoopHost:
         # so that no process of another CPU can preempt it while it holds the interpreter lock)
         lock = realtime.apply(None, cpus=list(self.spec.cpus) or None, lock_memory=self.spec.lock_memory)
         self.report.memory_locked, self.report.refused = lock.memory_locked, lock.refused
+        self._wake_latency_fd = realtime.limit_cpu_wake_latency(self.report, self.spec.cpu_wake_latency_us)
         self.report.kernel_model, self.report.kernel = realtime.kernel_preemption()
         params = RobotParams.from_toml(self.spec.robot_params) if self.spec.robot_params else RobotParams()
         if self.spec.payload_declared:
@@ -235,6 +238,9 @@ class LoopHost:
             before_report()
         self._write_report()
         self.ring.close()
+        if self._wake_latency_fd is not None:
+            os.close(self._wake_latency_fd)
+            self._wake_latency_fd = None
 
     def _write_report(self) -> None:
         if not self.spec.report_path:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 import time
 
 import httpx
@@ -235,6 +236,15 @@ def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
             assert (realtime["kernel_model"], realtime["kernel"]) == (model, sentence)
             if realtime["policy"] != "other" and model in ("none", "voluntary"):
                 assert any(sentence in w for w in before["warnings"]), before["warnings"]
+            # idle CPUs are kept from halting while the loop runs, or the health says why not
+            from drivers.realtime import CPU_LATENCY_QOS
+            if os.access(CPU_LATENCY_QOS, os.W_OK):
+                assert realtime["cpu_wake_latency_us"] == 0
+                with open(CPU_LATENCY_QOS, "rb") as qos:
+                    assert int.from_bytes(qos.read(4), sys.byteorder, signed=True) == 0
+            else:
+                assert realtime["cpu_wake_latency_us"] is None
+                assert any("CPU wake-up latency limit refused" in r for r in realtime["refused"])
             os.kill(srv.proc.pid, signal.SIGSTOP)
             time.sleep(2.0)
             os.kill(srv.proc.pid, signal.SIGCONT)

@@ -80,3 +80,14 @@ def test_the_console_s_wire_module_is_generated_from_the_schema():
         "frontend/wire.js is stale: run `python -m backend.wire --js frontend/wire.js`")
     fields = WIRE_MODELS["Snapshot"].model_fields
     assert f'Snapshot: {json.dumps(list(fields))}' in path.read_text()
+
+
+def test_telemetry_is_not_deflated_unless_the_settings_ask(server):
+    """A client offers per-message deflate (browsers do); the service declines it by default
+    (``ws_compression``): deflating every frame once per client cost more latency than the
+    bytes it saved on a LAN."""
+    with telemetry(server) as ws:
+        offered = ws.request.headers.get("Sec-WebSocket-Extensions") or ""
+        assert "permessage-deflate" in offered
+        assert ws.response.headers.get("Sec-WebSocket-Extensions") is None
+        assert json.loads(ws.recv(timeout=5))["tick"] > 0
