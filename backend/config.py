@@ -82,7 +82,7 @@ class Settings(BaseSettings):
     cpu_wake_latency_us: int | None = Field(0, ge=0, le=1_000_000, description="while the loop process "
                                             "runs, idle CPUs wake within this (µs; Linux PM QoS, "
                                             "/dev/cpu_dma_latency, root only; 0: they poll rather than halt); "
-                                            "None: the kernel's choice. A halted CPU of a virtual machine "
+                                            "\"off\" (None): the kernel's choice. A halted CPU of a virtual machine "
                                             "takes ~0.1 ms to wake, which a loop sleeping between ticks pays "
                                             "at every tick; this costs power, not CPU time")
     loop_spin_s: float = Field(0.0, ge=0.0, le=2e-3, description="s before each tick the loop stops sleeping "
@@ -174,6 +174,14 @@ class Settings(BaseSettings):
                 raise ValueError(f"allowed_hosts: {name!r} is not a host name (give names like "
                                  f"'robot.lab', without scheme or port)")
         return [n.lower() for n in value]
+
+    @field_validator("cpu_wake_latency_us", mode="before")
+    @classmethod
+    def _wake_limit_off(cls, value):
+        """``off`` (or ``none``, or empty) from the environment or a TOML file: no limit."""
+        if isinstance(value, str) and value.strip().lower() in ("", "off", "none", "null"):
+            return None
+        return value
 
     @field_validator("driver")
     @classmethod

@@ -71,3 +71,16 @@ def test_the_kernel_holds_the_cpu_wake_limit_while_its_descriptor_is_open():
     finally:
         os.close(fd)
     assert _current_wake_limit_us() == before
+
+
+def test_the_wake_limit_setting_can_be_turned_off_from_the_environment(monkeypatch):
+    from backend.config import Settings
+
+    assert Settings().cpu_wake_latency_us == 0
+    monkeypatch.setenv("CSR_CPU_WAKE_LATENCY_US", "off")
+    assert Settings().cpu_wake_latency_us is None
+    monkeypatch.setenv("CSR_CPU_WAKE_LATENCY_US", "20")
+    assert Settings().cpu_wake_latency_us == 20
+    monkeypatch.setenv("CSR_CPU_WAKE_LATENCY_US", "-1")
+    with pytest.raises(ValueError, match="cpu_wake_latency_us"):
+        Settings()
