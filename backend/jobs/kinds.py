@@ -219,6 +219,9 @@ def tip_path(ctx: JobContext):
     if np.abs(np.asarray(now.desired_angles) - plan.angles[0]).max() > 1e-6 or not now.reference_done:
         raise JobFailed("the robot moved while the path was planned; submit it again")
     timeout = float(p.get("timeout_s") or max(rt.settings.move_timeout_s, 2.0 * plan.duration + 10.0))
+    if getattr(rt, "recorder", None) is not None:          # the recording's /csr/scene: path and obstacles
+        rt.recorder.set_scene(plan.path.point(np.linspace(0.0, plan.path.length, 200)),
+                              [(o.center, o.radius) for o in _obstacles(p)])
     try:
         ref_id = loop.run_trajectory(plan.times, plan.angles, plan.table)
     except LoopCommandError as exc:

@@ -11,8 +11,9 @@ statistics, attachment and metadata indexes), the summary offsets, the footer an
 The next checkpoint writes over that tail, starting at the same offset. Each tail is at least
 as long as the one before, so the file only grows and is never truncated (checked on every
 write). Between two checkpoints the file on disk is therefore a complete, indexed MCAP file as
-of the last one. The tail grows with the recording (~100 bytes a chunk, ~0.7 MB an hour) and
-is written again at every checkpoint.
+of the last one. The tail grows with the recording (a chunk index of ~80 bytes plus 10 per
+channel in the chunk: ~140 bytes a chunk with the Foxglove channels, ~1 MB an hour) and is
+written again at every checkpoint.
 
 - *The server process dies* (SIGKILL, OOM killer, segfault, ``os._exit``): whatever the
   process wrote is in the kernel's page cache, and the file reads as it was at the last
@@ -39,12 +40,11 @@ is written again at every checkpoint.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 import zlib
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import lz4.frame
 from mcap.data_stream import RecordBuilder
@@ -53,10 +53,10 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
                           McapRecord, Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics,
                           SummaryOffset)
 
-from backend.recording.channels import channel_schemas
+from backend.recording.channels import ChannelSpec, recording_channels
 
 MAGIC = b"\x89MCAP0\r\n"
-CHUNK_SIZE = 256 * 1024        # uncompressed bytes; 0.5 s of snapshots at 100 Hz are ~180 kB
+CHUNK_SIZE = 512 * 1024        # uncompressed bytes; 0.5 s of a recording at 100 Hz is ~400 kB (~150 kB of snapshots)
 
 
 def _record(record: McapRecord) -> bytes:
@@ -327,13 +327,15 @@ class CheckpointWriter:
 
 
 class McapFile:
-    """One recording being written: the recording channels and the ``csr`` metadata record, on
-    disk as a complete MCAP file from the start. Checkpoints come when :meth:`flush_if_due` finds
-    ``flush_s`` elapsed, and when a chunk fills. Not thread-safe (the :class:`Recorder` serialises
-    calls)."""
+    """One recording being written: its channels and the ``csr`` metadata record, on disk as a
+    complete MCAP file from the start. ``channels``: the :class:`~backend.recording.channels.ChannelSpec`
+    of each (default: the snapshot and the events); a schema several channels share is written
+    once. Checkpoints come when :meth:`flush_if_due` finds ``flush_s`` elapsed, and when a chunk
+    fills. Not thread-safe (the :class:`Recorder` serialises calls)."""
 
     def __init__(self, path: Path, metadata: Mapping[str, object], *, flush_s: float = 0.5,
-                 chunk_size: int = CHUNK_SIZE, clock: Callable[[], float] = time.monotonic):
+                 chunk_size: int = CHUNK_SIZE, clock: Callable[[], float] = time.monotonic,
+                 channels: Sequence[ChannelSpec] | None = None):
         self.path = Path(path)
         self.flush_s = flush_s
         self._clock = clock
@@ -341,10 +343,14 @@ class McapFile:
         try:
             self._writer = CheckpointWriter(self._file, chunk_size=chunk_size)
             self._channels: dict[str, int] = {}
-            for topic, (name, schema) in channel_schemas().items():
-                sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
-                self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
-                                                                      schema_id=sid)
+            schemas: dict[tuple[str, str, bytes], int] = {}
+            for spec in recording_channels(foxglove=False) if channels is None else channels:
+                key = (spec.schema_name, spec.schema_encoding, spec.schema_data)
+                if key not in schemas:
+                    schemas[key] = self._writer.register_schema(name=spec.schema_name, encoding=spec.schema_encoding,
+                                                                data=spec.schema_data)
+                self._channels[spec.topic] = self._writer.register_channel(
+                    topic=spec.topic, message_encoding=spec.message_encoding, schema_id=schemas[key])
             self._writer.add_metadata("csr", {k: str(v) for k, v in metadata.items()})
             self._writer.checkpoint()
         except BaseException:

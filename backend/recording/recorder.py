@@ -1,4 +1,5 @@
-"""The recorder: the loop's snapshots and events to the current recording, in a thread of its own."""
+"""The recorder: the loop's snapshots and events to the current recording, in a thread of its own,
+with the channels of Foxglove's conventions beside them (:mod:`backend.recording.foxglove_messages`)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,12 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from backend.auth import make_private
-from backend.recording.channels import EVENT_TOPIC, SNAPSHOT_TOPIC
+from backend.recording import foxglove_messages as fox
+from backend.recording.channels import (ANGLES_TOPIC, CABLES_TOPIC, EVENT_TOPIC, ROBOT_DESCRIPTION_TOPIC, SCENE_TOPIC,
+                                        SNAPSHOT_TOPIC, TENSIONS_TOPIC, TF_TOPIC, recording_channels)
 from backend.recording.integrity import is_complete, repair
 from backend.recording.mcap_file import McapFile
 from backend.telemetry import snapshot_message
@@ -18,20 +23,31 @@ from backend.wire import Event
 #: the metadata record naming the controller's robot model: ``model`` (in words) and ``params``
 #: (the RobotParams as JSON)
 ROBOT_MODEL_METADATA = "robot_model"
+#: Hz: ``/csr/cables`` comes with every ``round(rate_hz / cables_rate_hz)``-th recorded snapshot
+#: (the costliest message: 144 points); ``/tf``, ``/csr/angles`` and ``/csr/tensions`` with every one
+CABLES_RATE_HZ = 25.0
 
 
 class Recorder:
     """Writes the loop's snapshots to the current recording, in its own thread.
 
     Jobs call :meth:`begin` / :meth:`end`; outside jobs a recording starts when the reference
-    starts moving and ends ``motion_idle_s`` after it stopped (``record_motion``).
+    starts moving and ends ``motion_idle_s`` after it stopped (``record_motion``). With the robot
+    model, every file (and the live server) also has the channels of Foxglove's conventions:
+    ``/robot_description`` once per file, ``/tf``, ``/csr/angles`` and ``/csr/tensions`` with
+    every snapshot, ``/csr/cables`` at :data:`CABLES_RATE_HZ`, ``/csr/scene`` (:meth:`set_scene`)
+    when it changes and once at the start of a file.
     """
 
     def __init__(self, loop, directory: Path, *, rate_hz: float = 100.0, flush_s: float = 0.5,
-                 record_motion: bool = True, motion_idle_s: float = 1.5, live=None, robot_params=None):
+                 record_motion: bool = True, motion_idle_s: float = 1.5, live=None, robot_params=None,
+                 foxglove_channels: bool = True, tension_window=None, cables_rate_hz: float = CABLES_RATE_HZ):
         """``robot_params``: the controller's robot model, written into every file (metadata
         ``robot_model``) so that a recording says what its corrected readings were corrected by
-        (``csr calibrate --from-recording`` turns them back into the raw ones)."""
+        (``csr calibrate --from-recording`` turns them back into the raw ones), and the URDF and
+        kinematics of the Foxglove channels (``foxglove_channels``; without the model, or False:
+        only the snapshot and the events). ``tension_window()``: (T_min, T_max) N of the cables'
+        colours (default: the loop's supervisor limits, as the console's)."""
         self.loop = loop
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
@@ -41,6 +57,12 @@ class Recorder:
         self.motion_idle_s = motion_idle_s
         self.live = live                       # a FoxgloveLive or None
         self.robot_params = robot_params
+        self.foxglove_channels = bool(foxglove_channels and robot_params is not None)
+        self._channels = recording_channels(self.foxglove_channels)
+        self._tension_window = tension_window
+        self._cables_every = max(1, int(round(rate_hz / cables_rate_hz)))
+        self._cables_due = 0                   # recorded snapshots until the next /csr/cables
+        self._scene: tuple | None = None       # (path (N, 3) m or None, [(centre, radius m)]) last set
         self._lock = threading.Lock()
         self._file: McapFile | None = None
         self._name: str | None = None          # the current recording's, set before its file exists
@@ -55,6 +77,8 @@ class Recorder:
         self._every = 1                        # ticks between two recorded snapshots
         self.recorded = 0
         self.dropped = 0                       # ring records lost before the recorder read them
+        if self.foxglove_channels and live is not None:
+            live.latch(ROBOT_DESCRIPTION_TOPIC, fox.robot_description(robot_params), time.time_ns())
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
@@ -110,20 +134,47 @@ class Recorder:
         with self._lock:
             self._event(kind, message, self._job)
 
+    def set_scene(self, path_points=None, obstacles=()) -> None:
+        """The scene the robot moves in, for ``/csr/scene``: the tip path ``path_points`` (N, 3) m
+        in the world frame (None: none) and the obstacles, each (centre (3,) m, radius m).
+        Written now (to the open file and the live server) and at the start of every later file."""
+        path = None if path_points is None else np.array(path_points, dtype=float).reshape(-1, 3)
+        scene = (path, [(tuple(float(v) for v in c), float(r)) for c, r in obstacles])
+        with self._lock:
+            self._scene = scene
+            try:
+                self._write_scene(time.time_ns())
+            except Exception as exc:  # noqa: BLE001 - a full disk must not fail the caller's job
+                try:
+                    self._close()
+                except Exception:  # noqa: BLE001 - the file stays as its last checkpoint left it
+                    pass
+                print(f"csr: recording stopped: {exc!r}", flush=True)
+
     # ------------------------------------------------------------------ internals (lock held)
     def _open(self, name: str, kind: str, metadata: dict) -> None:
         self._name = name
         try:
-            self._file = McapFile(self.directory / name, {"kind": kind, **metadata}, flush_s=self.flush_s)
+            self._file = McapFile(self.directory / name, {"kind": kind, **metadata}, flush_s=self.flush_s,
+                                  channels=self._channels)
             if self.robot_params is not None:
                 self._file.add_metadata(ROBOT_MODEL_METADATA, {
                     "model": self.robot_params.describe(),
                     "params": self.robot_params.model_dump_json(exclude_none=True)})
+            if self.foxglove_channels:
+                now = time.time_ns()
+                self._file.write(ROBOT_DESCRIPTION_TOPIC, now, fox.robot_description(self.robot_params))
+                if self._scene is not None:
+                    self._file.write(SCENE_TOPIC, now, fox.scene(*self._scene, now))
         except BaseException:
+            if self._file is not None:
+                self._file.close()
+                self._file = None
             self._name = None
             raise
         self._kind = kind
         self._still_since = None
+        self._cables_due = 0
 
     def _close(self) -> None:
         if self._file is not None:
@@ -142,6 +193,52 @@ class Recorder:
             self._file.write(EVENT_TOPIC, now, data)
         if self.live is not None:
             self.live.log(EVENT_TOPIC, data, now)
+
+    def _write_scene(self, stamp: int) -> None:
+        if not self.foxglove_channels or self._scene is None:
+            return
+        data = fox.scene(*self._scene, stamp)
+        if self.live is not None:
+            self.live.latch(SCENE_TOPIC, data, stamp)
+        if self._file is not None:
+            self._file.write(SCENE_TOPIC, stamp, data)
+
+    def tension_window(self) -> tuple[float, float]:
+        """(T_min, T_max) N of the cables' colours: ``tension_window()`` if given, else the loop's
+        supervisor limits (T_max defaulting to the robot's), else the supervisor's defaults."""
+        window = self._tension_window() if self._tension_window is not None else None
+        if window is not None:
+            return window
+        limits = getattr(self.loop, "limits", None)
+        if limits is None:
+            from backend.control.supervisor import SupervisorLimits
+
+            limits = SupervisorLimits()
+        return limits.min_tension, limits.max_tension or self.robot_params.max_tension
+
+    def _record_foxglove(self, snap, stamp: int, live: bool) -> None:
+        """The Foxglove channels' messages of one snapshot, to the open file and (``live``) to
+        the live server's subscribed channels; each built only if someone takes it."""
+        params = self.robot_params
+        self._emit(TF_TOPIC, stamp, live, fox.transforms, snap, params, stamp)
+        self._emit(ANGLES_TOPIC, stamp, live, fox.angles, snap)
+        self._emit(TENSIONS_TOPIC, stamp, live, fox.tensions, snap)
+        self._cables_due -= 1
+        if self._cables_due <= 0 and self._emit(CABLES_TOPIC, stamp, live, fox.cables, snap, params,
+                                                self.tension_window(), stamp):
+            self._cables_due = self._cables_every
+
+    def _emit(self, topic: str, stamp: int, live: bool, build, *args) -> bool:
+        """``build(*args)`` on ``topic`` if the file is open or a live client subscribes; whether it was."""
+        to_live = live and self.live.wants(topic)
+        if self._file is None and not to_live:
+            return False
+        data = build(*args)
+        if to_live:
+            self.live.log(topic, data, stamp)
+        if self._file is not None:
+            self._file.write(topic, stamp, data)
+        return True
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
@@ -211,9 +308,12 @@ class Recorder:
             if need_live:
                 self.live.log(SNAPSHOT_TOPIC, data, stamp)
             self.recorded += 1
+            if self._file is not None:
+                self._file.write(SNAPSHOT_TOPIC, stamp, data)
+            if self.foxglove_channels:
+                self._record_foxglove(snap, stamp, need_live)
             if self._file is None:
                 return
-            self._file.write(SNAPSHOT_TOPIC, stamp, data)
             if self._kind == "motion":
                 if moving:
                     self._still_since = None

@@ -41,15 +41,21 @@ def test_a_job_recording_is_listed_downloadable_and_readable(server, op):
     schemas = {s.name: s for s in summary.schemas.values()}
     assert schemas["csr.Snapshot"].encoding == "jsonschema"
     assert {c.topic: c.message_encoding for c in summary.channels.values()} == {
-        "/csr/snapshot": "json", "/csr/events": "json"}
+        "/csr/snapshot": "json", "/csr/events": "json", "/robot_description": "json", "/tf": "protobuf",
+        "/csr/cables": "protobuf", "/csr/scene": "protobuf", "/csr/angles": "json", "/csr/tensions": "json"}
     snaps = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/csr/snapshot"])]
     assert len(snaps) > 20
     assert snaps[-1]["state"] == "running" and len(snaps[-1]["desired_angles"]) == 6
     events = [json.loads(m.data)["kind"] for _, ch, m in reader.iter_messages(topics=["/csr/events"])]
     assert events[0] == "job.start" and events[-1] == "job.end"
-    # every message fits the JSON Schema its channel declares in the file (backend/wire.py's)
-    validators = {s.id: jsonschema_rs.validator_for(json.loads(s.data)) for s in summary.schemas.values()}
+    # every JSON message fits the JSON Schema its channel declares in the file (backend/wire.py's and
+    # backend/recording/foxglove_messages.py's; the protobuf ones: tests/backend/test_foxglove_channels.py)
+    validators = {s.id: jsonschema_rs.validator_for(json.loads(s.data)) for s in summary.schemas.values()
+                  if s.encoding == "jsonschema"}
+    assert len(validators) == 5            # snapshot, event, URDF string, angles, tensions
     for schema, channel, message in reader.iter_messages():
+        if schema.id not in validators:
+            continue
         errors = [e.message for e in validators[schema.id].iter_errors(json.loads(message.data))]
         assert not errors, (channel.topic, errors[:3])
     assert any(md.name == "csr" for md in reader.iter_metadata())
