@@ -397,3 +397,49 @@ class Recording(BaseModel):
 
 class RecordingList(BaseModel):
     recordings: list[Recording]
+
+
+class ReplayChunk(BaseModel):
+    start_s: float = Field(description="its first message, s from the recording's first snapshot")
+    end_s: float = Field(description="its last message, s from the recording's first snapshot")
+    messages: int = Field(description="messages in it (every topic)")
+
+
+class ReplayEvent(BaseModel):
+    t_s: float = Field(description="s from the recording's first snapshot (negative if logged before it)")
+    kind: str = Field(description="e.g. 'job.start', 'job.end', 'state'")
+    message: str
+    job: str | None = Field(None, description="id of the job it belongs to")
+
+
+class ReplayIndex(BaseModel):
+    """What a recording holds, for replaying it (``GET /api/recordings/{name}/replay``); times relative
+    to the first snapshot are what ``/replay/frames`` takes."""
+
+    name: str
+    start_time: float = Field(description="log time of the first /csr/snapshot message, s since the epoch")
+    end_time: float = Field(description="log time of the last /csr/snapshot message, s since the epoch")
+    duration_s: float = Field(description="end_time - start_time, s")
+    snapshots: int = Field(description="/csr/snapshot messages")
+    rate_hz: float | None = Field(description="their median rate, 1/s (null with a single one)")
+    chunks: list[ReplayChunk] = Field(description="the file's chunks (the unit a seek reads), in file order")
+    events: list[ReplayEvent] = Field(description="the /csr/events messages, in time order")
+    topics: dict[str, int] = Field(description="messages per topic (every channel of the file, 0 for one without)")
+    complete: bool = Field(description="a whole MCAP file (summary, indexes and last chunk intact)")
+    truncated: bool = Field(description="its summary could not be used (a torn file): it was read in order, "
+                                        "and replays, up to its last whole chunk")
+    active: bool = Field(description="the recorder is still writing it: it is readable up to its last "
+                                     "checkpoint (0.5 s ago at most), and grows")
+
+
+class ReplayFrame(Snapshot):
+    """A recorded snapshot as the live telemetry frame (joint centres and tension classes included)."""
+
+    t_s: float = Field(description="s from the recording's first snapshot")
+
+
+class ReplayFrames(BaseModel):
+    frames: list[ReplayFrame] = Field(description="the snapshots in [start_s, end_s], at most rate_hz a second "
+                                      "of recording time, in time order (none past the end)")
+    start_s: float = Field(description="the window asked for, s from the recording's first snapshot")
+    end_s: float

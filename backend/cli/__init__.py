@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from backend.cli import calibrate, experiment, export, serve, tune
+from backend.cli import calibrate, experiment, export, recording, serve, tune
 
-SUBCOMMANDS = (serve, experiment, calibrate, tune, export)
+SUBCOMMANDS = (serve, experiment, calibrate, tune, export, recording)
 
 
 def build_parser() -> argparse.ArgumentParser:
