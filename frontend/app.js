@@ -1,5 +1,6 @@
 // The operator console: header (e-stop, state, lease, connection, sign-in), the embedded viser
-// 3D scene, the live dashboard and the side panels. Plain ES modules, no build step.
+// 3D scene, the live dashboard and the side panels, and the replay of a recording in the
+// dashboard and the 3D view (replay.js). Plain ES modules, no build step.
 import { ApiError, Telemetry, get, post, del, request, session } from "./api.js";
 import { Dashboard } from "./dashboard.js";
 import { JointsPanel } from "./joints.js";
@@ -7,6 +8,7 @@ import { PathPanel } from "./path.js";
 import { TeleopPanel } from "./teleop.js";
 import { ControlPanel } from "./control.js";
 import { JobsPanel } from "./jobs.js";
+import { ReplayMode } from "./replay.js";
 import { $, $$, fmtTime, h } from "./util.js";
 
 const LOG_MAX = 300;
@@ -34,6 +36,7 @@ class App {
       joints: new JointsPanel(this), path: new PathPanel(this), teleop: new TeleopPanel(this),
       control: new ControlPanel(this), jobs: new JobsPanel(this),
     };
+    this.replay = new ReplayMode(this);
     this.setupHeader();
     this.setupTabs();
     this.setupKeyboard();
@@ -135,6 +138,7 @@ class App {
     return centres ? centres[centres.length - 1] : [0.7, 0, 0];
   }
 
+  /** A live frame: the header and the alarms always; the dashboard draws it unless a replay is shown. */
   onFrame(s) {
     this.prev = this.snap;
     this.snap = s;
@@ -218,8 +222,10 @@ class App {
   }
 
   // ---------------------------------------------------------------- log and notices
-  log(level, text) {
-    const li = h(`li.${level}`, {}, h("time", { text: fmtTime(Date.now() / 1000) }), text);
+  /** An entry of the alarm and event log (bad and warn ones in the dashboard's alarms too);
+   *  `replay`: it is about the recording replayed, not the live robot (marked so). */
+  log(level, text, { replay = false } = {}) {
+    const li = h(`li.${level}${replay ? ".replay" : ""}`, {}, h("time", { text: fmtTime(Date.now() / 1000) }), text);
     const log = $("#log");
     log.prepend(li);
     while (log.children.length > LOG_MAX) log.lastChild.remove();
@@ -463,6 +469,7 @@ class App {
       this.showTab("log");
       return;
     }
+    if (this.replay.active) return;                 // no teleoperation keys while a replay is shown
     this.panels.teleop.onKey(ev, true);
   }
 

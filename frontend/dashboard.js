@@ -1,5 +1,7 @@
 // The live dashboard: cable tension bars (T_pre and T_max marked), desired against measured joint
-// angles over a bounded history (uPlot), loop statistics. Fed by telemetry snapshots.
+// angles over a bounded history (uPlot) and the measured angles as numbers, loop statistics. Fed
+// by telemetry snapshots; in replay mode (replay.js) by the recording's frames instead, while the
+// live history keeps growing behind them for the return to live.
 import { $, deg, fmt, h, mm } from "./util.js";
 
 const HISTORY_S = 30;                 // s of angle history kept
@@ -57,6 +59,14 @@ export class TensionBars {
   }
 }
 
+/** Decimals the ticks of an axis need (0.25 s apart: 2; 5 s apart: 0). */
+function stepDigits(vals) {
+  const step = vals.length > 1 ? Math.abs(vals[1] - vals[0]) : 1;
+  let d = 0;
+  while (d < 3 && Math.abs(step * 10 ** d - Math.round(step * 10 ** d)) > 1e-6) d++;
+  return d;
+}
+
 /** Desired (dashed) against measured (solid) angles of the six joints, one chart for alpha or beta. */
 class AngleChart {
   constructor(root, which) {
@@ -68,14 +78,16 @@ class AngleChart {
       series.push({ label: `${which ? "β" : "α"}${i + 1} desired`, stroke: JOINT_COLOURS[i], width: 1, dash: [4, 3],
                     points: { show: false } });
     }
-    this.data = series.map(() => []);
+    this.sets = { live: series.map(() => []), replay: series.map(() => []) };
+    this.data = this.sets.live;        // the set drawn
     const size = this.size();
     this.plot = new uPlot({
       width: size.width, height: size.height, series, legend: { show: false },
       cursor: { drag: { x: false, y: false }, points: { show: false } },
       scales: { x: { time: false }, y: { range: (u, lo, hi) => this.range(lo, hi) } },
       axes: [
-        { size: 16, font: "10px system-ui", ticks: { size: 3 }, values: (u, vals) => vals.map((v) => `${v.toFixed(0)} s`) },
+        { size: 16, font: "10px system-ui", ticks: { size: 3 },
+          values: (u, vals) => vals.map((v) => `${v.toFixed(stepDigits(vals))} s`) },
         { size: 34, font: "10px system-ui", ticks: { size: 3 }, label: which ? "β (deg)" : "α (deg)", labelSize: 12,
           labelFont: "bold 10px system-ui" },
       ],
@@ -94,14 +106,25 @@ class AngleChart {
     return [lo - pad, hi + pad];
   }
 
-  push(t, measured, desired) {
-    this.data[0].push(t);
+  /** Add a sample to a history ("live" or "replay"): t s, angles 6 x [alpha, beta] rad. */
+  push(t, measured, desired, set = "live") {
+    const data = this.sets[set];
+    data[0].push(t);
     for (let i = 0; i < 6; i++) {
-      this.data[1 + 2 * i].push(measured ? deg(measured[i][this.which]) : null);
-      this.data[2 + 2 * i].push(desired ? deg(desired[i][this.which]) : null);
+      data[1 + 2 * i].push(measured ? deg(measured[i][this.which]) : null);
+      data[2 + 2 * i].push(desired ? deg(desired[i][this.which]) : null);
     }
-    const cut = this.data[0].findIndex((x) => x >= t - HISTORY_S);
-    if (cut > 0) for (const a of this.data) a.splice(0, cut);
+    const cut = data[0].findIndex((x) => x >= t - HISTORY_S);
+    if (cut > 0) for (const a of data) a.splice(0, cut);
+  }
+
+  /** Draw this history from now on. */
+  show(set) {
+    this.data = this.sets[set];
+  }
+
+  clear(set) {
+    for (const a of this.sets[set]) a.length = 0;
   }
 
   draw() {
@@ -121,6 +144,14 @@ export class Dashboard {
     this.alpha = new AngleChart($("#chart-alpha"), 0);
     this.beta = new AngleChart($("#chart-beta"), 1);
     $("#angle-legend").replaceChildren(...JOINT_COLOURS.map((c, i) => h("span", { style: `color:${c}`, text: `J${i + 1}` })));
+    // the measured angles as numbers beside each chart, in the joints' colours
+    this.readout = JOINT_COLOURS.map((c, i) => ["a", "b"].map((k) => {
+      const el = h("span", { style: `color:${c}`, dataset: { angle: `${k}${i + 1}` }, text: "–",
+                             title: `${k === "a" ? "α" : "β"}${i + 1} measured, deg` });
+      $(k === "a" ? "#readout-alpha" : "#readout-beta").append(el);
+      return el;
+    }));
+    this.replaying = false;
     this.t0 = null;
     this.lastDraw = 0;
     this.fps = 0;
@@ -129,6 +160,7 @@ export class Dashboard {
     this.latest = null;
   }
 
+  /** A live telemetry frame: counted and kept in the live history; drawn unless a replay is shown. */
   onFrame(s) {
     this.latest = s;
     this._count += 1;
@@ -142,18 +174,63 @@ export class Dashboard {
     const t = s.time - this.t0;
     this.alpha.push(t, s.measured_angles, s.desired_angles);
     this.beta.push(t, s.measured_angles, s.desired_angles);
-    if (now - this.lastDraw < 100) return;           // draw at 10 Hz at most
+    if (this.replaying || now - this.lastDraw < 100) return;           // draw at 10 Hz at most
     this.lastDraw = now;
-    this.bars.update(s.measured_tensions, s.desired_tensions, s.tension_classes);
-    const stamp = $("#tension-stamp");
-    stamp.textContent = `t = ${s.time.toFixed(2)} s`;
-    stamp.dataset.tick = String(s.tick);
-    this.alpha.draw();
-    this.beta.draw();
+    this.render(s, `t = ${s.time.toFixed(2)} s`);
     this.drawStats(s);
   }
 
-  drawStats(s) {
+  render(s, stampText) {
+    this.bars.update(s.measured_tensions, s.desired_tensions, s.tension_classes);
+    const stamp = $("#tension-stamp");
+    stamp.textContent = stampText;
+    stamp.dataset.tick = String(s.tick);
+    this.readout.forEach((pair, i) => pair.forEach((el, k) => {
+      const v = s.measured_angles[i][k];
+      el.textContent = v === null ? "–" : (deg(v) + 0).toFixed(1).replace(/^-(0\.0)$/, "$1");
+      el.dataset.value = v === null ? "" : String(v);
+    }));
+    this.alpha.draw();
+    this.beta.draw();
+  }
+
+  // ---------------------------------------------------------------- replay (replay.js)
+  /** Show the replay's frames from now on (the live ones are only kept). */
+  startReplay() {
+    this.replaying = true;
+    for (const c of [this.alpha, this.beta]) { c.clear("replay"); c.show("replay"); }
+  }
+
+  /**
+   * Replayed frames in time order (each with t_s, s in the recording), the last one shown;
+   * `reset` starts the angle history again (a seek).
+   */
+  replayFrames(frames, { reset = false } = {}) {
+    if (!this.replaying || !frames.length) return;
+    for (const c of [this.alpha, this.beta]) {
+      if (reset) c.clear("replay");
+      for (const f of frames) c.push(f.t_s, f.measured_angles, f.desired_angles, "replay");
+    }
+    const s = frames[frames.length - 1];
+    this.render(s, `at ${s.t_s.toFixed(2)} s`);
+    $("#tension-stamp").dataset.replayT = String(s.t_s);
+    this.drawStats(s, `${s.t_s.toFixed(2)} s`);
+  }
+
+  /** Back to the live frames (the live history kept meanwhile). */
+  endReplay() {
+    this.replaying = false;
+    for (const c of [this.alpha, this.beta]) { c.show("live"); c.clear("replay"); }
+    delete $("#tension-stamp").dataset.replayT;
+    this.lastDraw = 0;
+    if (this.latest) {
+      this.render(this.latest, `t = ${this.latest.time.toFixed(2)} s`);
+      this.drawStats(this.latest);
+    }
+  }
+
+  /** The loop statistics of a frame; `replayAt` (a replayed frame's time) replaces the telemetry rate. */
+  drawStats(s, replayAt = null) {
     const st = s.stats || {};
     const ms = (v) => (v === undefined || v === null ? "–" : (v * 1000).toFixed(2));
     const rows = [
@@ -162,7 +239,7 @@ export class Dashboard {
       ["compute", `${ms(st.compute_p50)} · ${ms(st.compute_p99)}`],
       ["overruns", `${st.overruns ?? "–"}`],
       ["ticks", `${st.ticks ?? s.tick}`],
-      ["telemetry", `${this.fps.toFixed(0)} Hz`],
+      replayAt === null ? ["telemetry", `${this.fps.toFixed(0)} Hz`] : ["replay at", replayAt],
       ["table", `${fmt(mm(s.table_measured), 1)} mm`],
     ];
     $("#loop-stats").replaceChildren(...rows.flatMap(([k, v]) => [h("dt", { text: k }), h("dd", { text: v })]));

@@ -1,5 +1,6 @@
 // Jobs (moves, paths, experiments, calibration, gain tuning): progress, cancel, results (an
-// experiment's tables and plots, a tune's best objective per trial and its report); recordings to download.
+// experiment's tables and plots, a tune's best objective per trial and its report); recordings to
+// download or replay in the dashboard and the 3D view (replay.js).
 import { get } from "./api.js";
 import { $, fmt, fmtBytes, fmtTime, h } from "./util.js";
 
@@ -209,7 +210,8 @@ export class JobsPanel {
       box.append(h("pre", { text: JSON.stringify(r, null, 1).slice(0, 4000) }));
     }
     if (job.recording) {
-      box.append(h("div", {}, "recording: ", h("a", { href: `/api/recordings/${encodeURIComponent(job.recording)}`, download: job.recording, text: job.recording })));
+      box.append(h("div", {}, "recording: ", h("a", { href: `/api/recordings/${encodeURIComponent(job.recording)}`, download: job.recording, text: job.recording }),
+        " ", this.replayButton(job.recording)));
     }
     return box;
   }
@@ -340,9 +342,24 @@ export class JobsPanel {
     } catch {
       return;
     }
-    $("#recordings").replaceChildren(...recs.slice(0, 30).map((r) => h("li", {},
-      h("a", { href: `/api/recordings/${encodeURIComponent(r.name)}`, download: r.name, text: r.name, title: r.name }),
-      h("span.meta", { text: `${fmtBytes(r.size)} · ${fmtTime(r.modified)}${r.active ? " · recording" : ""}` }))));
+    const replaying = this.app.replay?.active ? this.app.replay.name : null;
+    $("#recordings").replaceChildren(...recs.slice(0, 30).map((r) => h(`li${r.name === replaying ? ".replaying" : ""}`,
+      { dataset: { name: r.name } },
+      h("a", { href: `/api/recordings/${encodeURIComponent(r.name)}`, download: r.name, text: r.name, title: `download ${r.name}` }),
+      h("span.meta", { text: `${fmtBytes(r.size)} · ${fmtTime(r.modified)}${r.active ? " · recording" : ""}` }),
+      this.replayButton(r.name))));
     if (!recs.length) $("#recordings").append(h("li.hint", { text: "No recordings yet." }));
+  }
+
+  /** A button that shows the recording in the dashboard and the 3D view (replay mode). */
+  replayButton(name) {
+    return h("button.btn.replay-open", { text: "Replay", dataset: { recording: name },
+      title: `replay ${name} in the dashboard and this console's 3D view (the live robot stays in the header)`,
+      onclick: () => this.app.replay.open(name) });
+  }
+
+  /** Mark the recording being replayed in the list (null: none). */
+  markReplaying(name) {
+    for (const li of $("#recordings").children) li.classList.toggle("replaying", name !== null && li.dataset.name === name);
   }
 }

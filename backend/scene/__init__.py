@@ -2,8 +2,9 @@
 
 - :mod:`~backend.scene.server`: :class:`ConsoleScene`, the viser server and its update thread;
 - :mod:`~backend.scene.build`, :mod:`~backend.scene.inputs`, :mod:`~backend.scene.plan_animation`,
-  :mod:`~backend.scene.cameras`: the parts of :class:`ConsoleScene` (the one-time build, the
-  clients' gestures and their admission, the plan and the trace, the camera presets);
+  :mod:`~backend.scene.cameras`, :mod:`~backend.scene.replay`: the parts of :class:`ConsoleScene`
+  (the one-time build, the clients' gestures and their admission, the plan and the trace, the
+  camera presets, a console's replay drawn for its own views only);
 - :mod:`~backend.scene.geometry` (meshes, colours, line segments) and :mod:`~backend.scene.bodies`
   (the arm as batched meshes): what is drawn;
 - :mod:`~backend.scene.sessions`: :class:`SceneSessions`, the per-console capabilities that

@@ -2,14 +2,16 @@
 
 :class:`Body` is one such drawing (the measured robot, the commanded ghost), placed from a
 :class:`model.kinematics` pose and the table position; its meshes and colours come from
-:mod:`backend.scene.geometry`.
+:mod:`backend.scene.geometry`. :class:`Arm` is the whole arm the scene shows: the measured body,
+the commanded ghost, the cables and the tip, placed from angles and table positions.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from backend.scene.geometry import DISC_COLOUR, LINK_COLOUR, RING_COLOUR, X_AXIS, cylinder_mesh, wxyz_from_matrices
+from backend.scene.geometry import (CABLE_OF_SEGMENT, DISC_COLOUR, GHOST_COLOUR, LINK_COLOUR, NOMINAL_LOW, RING_COLOUR,
+                                    TIP_COLOUR, X_AXIS, cable_segments, cylinder_mesh, wxyz_from_matrices)
 from model.kinematics import pose_from_angles
 
 
@@ -69,3 +71,39 @@ class Body:
             for h in (self.links, self.discs, self.rings):
                 h.visible = value
 
+
+class Arm:
+    """The arm as measured (a :class:`Body`), as commanded (a translucent ghost :class:`Body`), its
+    18 cables coloured by tension and its tip, under one name (``/robot``: the live scene's; a
+    replay draws another, client-scoped)."""
+
+    def __init__(self, scene, name: str, params):
+        self.params = params
+        zero = pose_from_angles(np.zeros((6, 2)), params)
+        self.measured = Body(scene, f"{name}/measured", params)
+        self.ghost = Body(scene, f"{name}/ghost", params, colour=GHOST_COLOUR, opacity=0.22)
+        segs = cable_segments(zero, 0.0)
+        self.cables = scene.add_line_segments(f"{name}/cables", segs, np.tile(NOMINAL_LOW, (len(segs), 2, 1)),
+                                              thickness=2.0, thickness_units="screen")
+        self.tip = scene.add_icosphere(f"{name}/tip", 0.006, TIP_COLOUR, position=tuple(zero.joint_centers[-1]))
+
+    def draw(self, measured_angles, desired_angles, table_measured: float, table_desired: float,
+             colours: np.ndarray, *, ghost: bool, cables: bool):
+        """Place the arm: angles (6, 2) rad, table positions m, ``colours`` (18, 3) of the cables
+        (:func:`~backend.scene.geometry.tension_colours`); the ghost and the cables shown or not.
+        Returns the measured pose, the measured tip and the commanded tip (world frame, m)."""
+        p = self.params
+        measured = pose_from_angles(np.asarray(measured_angles, dtype=float), p)
+        self.measured.update(measured, table_measured)
+        tip = measured.joint_centers[-1] + table_measured * X_AXIS
+        self.tip.position = tuple(tip)
+        self.ghost.visible = ghost
+        desired = pose_from_angles(np.asarray(desired_angles, dtype=float), p)
+        desired_tip = desired.joint_centers[-1] + table_desired * X_AXIS
+        if ghost:
+            self.ghost.update(desired, table_desired)
+        self.cables.visible = cables
+        if cables:
+            self.cables.points = cable_segments(measured, table_measured).astype(np.float32)
+            self.cables.colors = np.repeat(np.asarray(colours)[CABLE_OF_SEGMENT][:, None, :], 2, axis=1)
+        return measured, tip, desired_tip

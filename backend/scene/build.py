@@ -2,19 +2,17 @@
 lines, the teleoperation gizmo and the callbacks (a part of :class:`ConsoleScene`).
 
 :meth:`SceneBuild._build` runs once when the scene starts; it adds every handle the update
-thread then moves (``_measured``, ``_ghost``, ``_cables``, ``_path``, ``_gizmo``, ...) and sets
-the state the scene starts from. :class:`SceneBuild` is a mixin of
-:class:`backend.scene.server.ConsoleScene`.
+thread then moves (``_arm``, ``_path``, ``_gizmo``, ...) and sets the state the scene starts
+from. :class:`SceneBuild` is a mixin of :class:`backend.scene.server.ConsoleScene`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from backend.scene.bodies import Body
-from backend.scene.geometry import (FOLLOW_COLOUR, GHOST_COLOUR, NOMINAL_LOW, PATH_COLOUR, PREVIEW_COLOUR,
-                                    SWEPT_COLOUR, TRACE_COLOUR, TRUTH_COLOUR, backbone_points, cable_segments,
-                                    polyline_segments)
+from backend.scene.bodies import Arm
+from backend.scene.geometry import (FOLLOW_COLOUR, PATH_COLOUR, PREVIEW_COLOUR, SWEPT_COLOUR, TRACE_COLOUR,
+                                    TRUTH_COLOUR, backbone_points, polyline_segments)
 from model.kinematics import pose_from_angles
 
 
@@ -52,18 +50,13 @@ class SceneBuild:
                       opacity=0.5, cast_shadow=False)
         scene.add_box("/table/pillar", (130, 135, 145), (0.03, 0.05, -floor - 0.027),
                       position=(-0.02, 0.0, 0.5 * (floor + 0.027)), cast_shadow=False)
-        # the robot: measured, commanded ghost, truth, cables, frames, tip
-        self._measured = Body(scene, "/robot/measured", p)
-        self._ghost = Body(scene, "/robot/ghost", p, colour=GHOST_COLOUR, opacity=0.22)
+        # the robot: measured, commanded ghost, cables and tip (an Arm), truth, frames
+        self._arm = Arm(scene, "/robot", p)
         zero = pose_from_angles(np.zeros((6, 2)), p)
         self._truth = scene.add_line_segments("/robot/truth", polyline_segments(backbone_points(zero, 0.0)),
                                               TRUTH_COLOUR, thickness=3.0, thickness_units="screen", visible=False)
-        segs = cable_segments(zero, 0.0)
-        self._cables = scene.add_line_segments("/robot/cables", segs, np.tile(NOMINAL_LOW, (len(segs), 2, 1)),
-                                               thickness=2.0, thickness_units="screen")
         self._frames = scene.add_batched_axes("/robot/frames", np.tile([1.0, 0, 0, 0], (8, 1)), np.zeros((8, 3)),
                                               axes_length=0.035, axes_radius=0.0016, visible=False)
-        self._tip = scene.add_icosphere("/robot/tip", 0.006, (30, 60, 160), position=tuple(zero.joint_centers[-1]))
         # path draft, plan, trace, obstacles
         line = {"thickness_units": "screen", "visible": False}
         self._path = scene.add_line_segments("/plan/path", np.zeros((1, 2, 3)), PATH_COLOUR, thickness=4.0, **line)
@@ -109,3 +102,4 @@ class SceneBuild:
         self._latest_plan()
         self._mode = "view"
         self._last_drawn = None
+        self._build_replays()

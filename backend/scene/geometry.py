@@ -21,6 +21,7 @@ LINK_COLOUR = (35, 85, 215)
 DISC_COLOUR = (185, 195, 215)
 RING_COLOUR = (60, 60, 70)
 GHOST_COLOUR = (235, 150, 40)
+TIP_COLOUR = (30, 60, 160)
 SLACK_COLOUR = np.array([70, 130, 255])
 NOMINAL_LOW = np.array([40, 175, 80])
 NOMINAL_HIGH = np.array([225, 205, 40])
@@ -73,13 +74,14 @@ def cylinder_mesh(segments: int = 20, centred: bool = False) -> tuple[np.ndarray
 _CLASS_COLOUR = {"slack": SLACK_COLOUR, "high": HIGH_COLOUR, "overload": OVERLOAD_COLOUR}
 
 
-def tension_colours(tensions: np.ndarray, t_min: float, t_max: float) -> np.ndarray:
+def tension_colours(tensions: np.ndarray, t_min: float, t_max: float, classes=None) -> np.ndarray:
     """RGB (18, 3) uint8 for measured tensions (N), by their :func:`~backend.telemetry.tension_classes`:
-    slack, nominal (green to yellow with the tension up to the high threshold), high, overload."""
+    slack, nominal (green to yellow with the tension up to the high threshold), high, overload.
+    ``classes`` (18 names) are used instead of classifying again when given (a recording's)."""
     t = np.asarray(tensions, dtype=float)
     frac = np.clip(np.nan_to_num(t, nan=0.0) / (HIGH_TENSION_FRACTION * t_max), 0.0, 1.0)[:, None]
     out = NOMINAL_LOW + frac * (NOMINAL_HIGH - NOMINAL_LOW)
-    classes = np.asarray(tension_classes(t, t_min, t_max))
+    classes = np.asarray(tension_classes(t, t_min, t_max) if classes is None else classes)
     for name, colour in _CLASS_COLOUR.items():
         out[classes == name] = colour
     return out.astype(np.uint8)

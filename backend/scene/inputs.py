@@ -30,13 +30,17 @@ class SceneInputs:
         return True
 
     def _may_act(self, event, what: str) -> bool:
-        """Whether the event's client may change something; if not, it is told why (once per gesture)."""
-        if self.sessions.may_control(self._session_of.get(event.client_id)):
+        """Whether the event's client may change something; if not, it is told why (once per gesture).
+        A client that shows a replay (:mod:`backend.scene.replay`) acts on nothing."""
+        replaying = self.shows_replay(event.client_id)
+        if not replaying and self.sessions.may_control(self._session_of.get(event.client_id)):
             return True
         if event.client is not None and getattr(event, "phase", "start") in ("start", None):
             event.client.add_notification(
-                f"{what}: view only", "This 3D view does not act for the control lease: sign in and take "
-                "control in the console.", auto_close_seconds=5.0, color="yellow")
+                f"{what}: view only",
+                "This 3D view shows a replay: leave the replay in the console to act." if replaying else
+                "This 3D view does not act for the control lease: sign in and take control in the console.",
+                auto_close_seconds=5.0, color="yellow")
         return False
 
     # ------------------------------------------------------------------ waypoints

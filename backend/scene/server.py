@@ -32,8 +32,9 @@ the next free port when the requested one is busy: :attr:`ConsoleScene.port` is 
 This module owns :class:`ConsoleScene`: its start, the update thread that draws the robot, its
 cables and the shared state (waypoints, obstacles), and its stop. The rest is in its mixins:
 the build (:mod:`~backend.scene.build`), the clients' gestures and who may make them
-(:mod:`~backend.scene.inputs`), the plan and the trace (:mod:`~backend.scene.plan_animation`)
-and the camera presets (:mod:`~backend.scene.cameras`).
+(:mod:`~backend.scene.inputs`), the plan and the trace (:mod:`~backend.scene.plan_animation`),
+the camera presets (:mod:`~backend.scene.cameras`) and a console's replay of a recording, drawn
+for its own views only (:mod:`~backend.scene.replay`).
 """
 
 from __future__ import annotations
@@ -49,17 +50,18 @@ from backend.console_state import console_of, current_lease_id
 from backend.control.supervisor import SupervisorLimits
 from backend.scene.build import SceneBuild
 from backend.scene.cameras import SceneCameras
-from backend.scene.geometry import (CABLE_OF_SEGMENT, OBSTACLE_COLOUR, WAYPOINT_COLOUR, X_AXIS, backbone_points,
-                                    cable_segments, polyline_segments, tension_colours, wxyz_from_matrices)
+from backend.scene.geometry import (OBSTACLE_COLOUR, WAYPOINT_COLOUR, X_AXIS, backbone_points, polyline_segments,
+                                    tension_colours, wxyz_from_matrices)
 from backend.scene.inputs import SceneInputs, on_raw_connect, on_raw_disconnect
 from backend.scene.plan_animation import PlanAnimation
+from backend.scene.replay import SceneReplay
 from backend.teleop import teleop_of
 from model.kinematics import pose_from_angles
 
 _DEFAULT_T_MIN = SupervisorLimits().min_tension    # N: the supervisor's default, for the colours without a loop
 
 
-class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras):
+class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras, SceneReplay):
     """The console's viser server and the thread that keeps it current; see the module docstring."""
 
     def __init__(self, runtime, host: str, port: int, rate_hz: float = 12.0):
@@ -108,6 +110,7 @@ class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras):
                         self._draw_robot(snap)
                     self._watch_jobs(snap)
                     self._animate()
+                    self._sync_replays()
                 self.frames_drawn += 1
             except Exception:  # noqa: BLE001 - a bad frame must not end the scene
                 import traceback
@@ -137,24 +140,13 @@ class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras):
         return False
 
     def _draw_robot(self, snap) -> None:
-        p = self.params
         view = self.state.view
-        measured = pose_from_angles(np.asarray(snap.measured_angles), p)
         table = float(snap.table_measured)
         self._table.position = (table, 0.0, 0.0)
-        self._measured.update(measured, table)
-        tip = measured.joint_centers[-1] + table * X_AXIS
-        self._tip.position = tuple(tip)
-        self._ghost.visible = view["ghost"]
-        desired = pose_from_angles(np.asarray(snap.desired_angles), p)
-        desired_tip = desired.joint_centers[-1] + float(snap.table_desired) * X_AXIS
-        if view["ghost"]:
-            self._ghost.update(desired, float(snap.table_desired))
-        self._cables.visible = view["cables"]
-        if view["cables"]:
-            colours = tension_colours(snap.measured_tensions, *self._tension_window())[CABLE_OF_SEGMENT]
-            self._cables.points = cable_segments(measured, table).astype(np.float32)
-            self._cables.colors = np.repeat(colours[:, None, :], 2, axis=1)
+        colours = tension_colours(snap.measured_tensions, *self._tension_window()) if view["cables"] else None
+        measured, tip, desired_tip = self._arm.draw(snap.measured_angles, snap.desired_angles, table,
+                                                    float(snap.table_desired), colours, ghost=view["ghost"],
+                                                    cables=view["cables"])
         self._frames.visible = view["frames"]
         if view["frames"]:
             pos = np.vstack([np.zeros((1, 3)), measured.joint_centers]) + table * X_AXIS

@@ -2,15 +2,16 @@
 (tip path draft, obstacles, view flags, scene mode) and teleoperation with a deadman.
 
 Reading is open. Changing the draft, the obstacles or the scene mode, and teleoperating, need
-the token and the control lease; view flags, the preview animation and clearing the trace need
-the token. SI units (m, rad, N, s) like the rest of the API.
+the token and the control lease; view flags, the preview animation, clearing the trace and a
+replay in the 3D views (``PUT /api/console/replay``: it moves nothing, and acts on the views of
+the scene session it names only) need the token. SI units (m, rad, N, s) like the rest of the API.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Path, status
+from fastapi import APIRouter, HTTPException, Path, Query, status
 from pydantic import BaseModel, Field, model_validator
 
 from backend.api.guard import StrictJsonRoute
@@ -18,6 +19,7 @@ from backend.api.deps import Authenticated, Operator, RuntimeDep
 from backend.api.schemas import Point3, Request, SphereObstacle
 from backend.console_state import MODES, ConsoleStateError, console_of, current_lease_id
 from backend.deadman import TeleopRefused
+from backend.scene.replay import ReplayPose
 from backend.teleop import teleop_of
 from backend.courses import CourseError, course_names, load_course
 from backend.teleop_follow import follow_teleop_of
@@ -185,6 +187,48 @@ class FollowStatus(BaseModel):
     last_end: dict[str, Any] | None = Field(None, description="why the last session ended")
 
 
+SceneSessionId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]{16,64}$",
+                                      description="the console's scene session (POST /api/console/scene-session)")]
+ReplayAngle = Annotated[float, Field(ge=-3.2, le=3.2, allow_inf_nan=False, description="rad")]
+ReplayAngles = Annotated[list[Annotated[list[ReplayAngle | None], Field(min_length=2, max_length=2)]],
+                         Field(min_length=6, max_length=6, description="6 rows [alpha_i, beta_i], rad; null: "
+                               "no reading (drawn at the other pose's angle)")]
+ReplayTable = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False, description="m")]
+ReplayTension = Annotated[float, Field(ge=-1e5, le=1e5, allow_inf_nan=False, description="N")]
+
+
+class ReplayFrameBody(Request):
+    """The part of a replayed frame the 3D scene draws: the fields of the recording's frame (a
+    telemetry frame, ``GET /api/recordings/{name}/replay/frames``) of the same names."""
+
+    t_s: Annotated[float, Field(ge=0.0, le=1e7, allow_inf_nan=False)] | None = Field(
+        None, description="time in the recording, s (shown at the replayed tip)")
+    measured_angles: ReplayAngles
+    desired_angles: ReplayAngles
+    table_measured: ReplayTable | None
+    table_desired: ReplayTable | None
+    measured_tensions: Annotated[list[ReplayTension | None], Field(min_length=18, max_length=18,
+                                                                   description="C1 first, N; null: slack")]
+    tension_classes: Annotated[list[Literal["slack", "nominal", "high", "overload"]],
+                               Field(min_length=18, max_length=18)] | None = Field(
+        None, description="the recorded class of each cable (its colour); null: classified from the tensions")
+
+
+class ReplayBody(Request):
+    session: SceneSessionId
+    frame: ReplayFrameBody | None = Field(description="the frame the console shows; null: leave the replay "
+                                                      "(the session's views show the live arm again)")
+
+
+class ReplayState(BaseModel):
+    session: str
+    active: bool = Field(description="the session's views show a replay")
+    t_s: float | None = Field(description="the time in the recording they show, s")
+    clients: int = Field(description="3D views of the session drawing it now")
+    tip: list[float] | None = Field(description="the replayed arm's measured tip as drawn in them, world frame, m")
+    table: float | None = Field(description="the replayed table position drawn, m")
+
+
 def _unprocessable(exc: Exception, loc: str = "body") -> HTTPException:
     return HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
                          [{"loc": [loc], "msg": str(exc), "type": "value_error"}])
@@ -346,6 +390,36 @@ def set_camera(body: CameraBody, runtime: RuntimeDep, _: Authenticated) -> Camer
     if scene is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "the 3D scene is not running (csr serve --no-viser)")
     return CameraResult(view=body.view, clients=scene.set_camera(body.view))
+
+
+# ============================================================================ replay in the 3D views
+def _replay_scene(runtime, session: str):
+    if runtime.scene is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "the 3D scene is not running (csr serve --no-viser)")
+    if runtime.scene_sessions.get(session) is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "no such scene session (the service restarted?): "
+                                                       "ask for a new one")
+    return runtime.scene
+
+
+@router.put("/replay", response_model=ReplayState, summary="show a replayed frame in this console's 3D views",
+            responses={404: {"description": "no 3D scene, or no such scene session"}})
+def put_replay(body: ReplayBody, runtime: RuntimeDep, _: Authenticated) -> ReplayState:
+    """The views of scene session ``session`` (those at ``/scene/s/<session>/``) show the recorded
+    arm of ``frame`` (its measured pose, the commanded ghost, the cables coloured by the recorded
+    tension classes) instead of the live one, and act on nothing; every other view keeps showing
+    the live arm. ``frame: null`` ends it. Moves nothing: no lease needed. The console sends the
+    frame it shows, about 12 a second while it plays."""
+    scene = _replay_scene(runtime, body.session)
+    pose = None if body.frame is None else ReplayPose.of(**body.frame.model_dump())
+    return ReplayState(**scene.set_replay(body.session, pose))
+
+
+@router.get("/replay", response_model=ReplayState, summary="what a scene session's 3D views show of a replay",
+            responses={404: {"description": "no 3D scene, or no such scene session"}})
+def get_replay(session: Annotated[str, Query(pattern=r"^[A-Za-z0-9_\-]{16,64}$", description="scene session id")],
+               runtime: RuntimeDep, _: Authenticated) -> ReplayState:
+    return ReplayState(**_replay_scene(runtime, session).replay_state(session))
 
 
 # ============================================================================ teleoperation
