@@ -105,6 +105,17 @@ def _ms(samples) -> str:
     return f"median {np.median(a):8.2f} ms   p99 {np.percentile(a, 99):8.2f} ms   (n={len(a)})"
 
 
+def _cold_index(path: Path, times: int):
+    """(the index of ``path``, the seconds each of ``times`` builds took with the cache emptied)."""
+    took = []
+    for _ in range(times):
+        replay._cache.clear()
+        t = time.perf_counter()
+        idx = replay.index(path)
+        took.append(time.perf_counter() - t)
+    return idx, took
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="recording length (default 10)")
@@ -118,12 +129,7 @@ def main(argv: list[str] | None = None) -> None:
         n = write_recording(path, args.minutes, foxglove=not args.snapshots_only)
         written = time.perf_counter() - started
         size = path.stat().st_size
-        cold = []
-        for _ in range(5):
-            replay._cache.clear()
-            t = time.perf_counter()
-            idx = replay.index(path)
-            cold.append(time.perf_counter() - t)
+        idx, cold = _cold_index(path, 5)
         cached = []
         for _ in range(200):
             t = time.perf_counter()
@@ -157,12 +163,7 @@ def main(argv: list[str] | None = None) -> None:
             torn.write_bytes(f.read(last.offset + last.length // 2))
         old = time.time() - 3600.0              # a killed server's file, not one being written now
         os.utime(torn, (old, old))
-        sequential = []
-        for _ in range(3):
-            replay._cache.clear()
-            t = time.perf_counter()
-            torn_idx = replay.index(torn)
-            sequential.append(time.perf_counter() - t)
+        torn_idx, sequential = _cold_index(torn, 3)
         assert torn_idx.truncated
         t = time.perf_counter()
         replay.frames(torn, idx.duration_s / 2, idx.duration_s / 2 + 2.0, 25.0)

@@ -72,22 +72,29 @@ def is_complete(path: Path, *, verify: bool = False) -> bool:
         return False
 
 
+def data_records(f, size: int, *, emit_chunks: bool = False) -> Iterator[McapRecord]:
+    """The records of the data section of the open recording ``f`` (``size`` bytes) in file
+    order, up to its DataEnd or to the first record that does not read (a torn end). Chunks are
+    opened, their CRCs checked, unless ``emit_chunks``: then they come as ``Chunk`` records."""
+    f.seek(0)
+    records = StreamReader(f, skip_magic=False, validate_crcs=not emit_chunks, emit_chunks=emit_chunks,
+                           record_size_limit=size).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except Exception:  # noqa: BLE001 - McapError, CRC, struct, lz4 errors...: a torn tail ends the file
+            return
+        if isinstance(record, (DataEnd, Footer)):
+            return
+        yield record
+
+
 def _data_records(path: Path) -> Iterator[McapRecord]:
-    """The records of a recording's data section in file order, chunks opened (and their CRCs
-    checked), up to its DataEnd or to the first record that does not read (a torn end)."""
+    """:func:`data_records` of the recording at ``path``, chunks opened."""
     with open(path, "rb") as f:
-        size = os.fstat(f.fileno()).st_size
-        records = StreamReader(f, skip_magic=False, validate_crcs=True, record_size_limit=size).records
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                return
-            except Exception:  # noqa: BLE001 - McapError, CRC, struct, lz4 errors...: a torn tail ends the file
-                return
-            if isinstance(record, (DataEnd, Footer)):
-                return
-            yield record
+        yield from data_records(f, os.fstat(f.fileno()).st_size)
 
 
 def read_messages(path: Path) -> Iterator[tuple[str, int, dict]]:

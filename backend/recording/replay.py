@@ -52,6 +52,7 @@ from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from backend.control.supervisor import SupervisorLimits
 from backend.recording.channels import EVENT_TOPIC, SNAPSHOT_TOPIC
+from backend.recording.integrity import data_records
 from backend.recording.mcap_file import _DATA_END, _FOOTER_SIZE, MAGIC
 from backend.recording.recorder import ROBOT_MODEL_METADATA
 from backend.telemetry import tension_classes
@@ -462,17 +463,7 @@ def _sequential(f, size: int) -> _Builder:
     """The index's parts from the data section read in order, up to the first record that does
     not read or chunk whose CRC fails (a torn tail ends the file there)."""
     b = _Builder()
-    f.seek(0)
-    records = StreamReader(f, skip_magic=False, emit_chunks=True, record_size_limit=size).records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except Exception:  # noqa: BLE001 - McapError, EndOfFile, struct errors...: a torn tail ends the file
-            break
-        if isinstance(record, (DataEnd, Footer)):
-            break
+    for record in data_records(f, size, emit_chunks=True):
         if isinstance(record, Schema):
             b.schemas.setdefault(record.id, record)
         elif isinstance(record, Channel):

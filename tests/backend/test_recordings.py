@@ -21,6 +21,7 @@ import backend.recording as recording
 from backend.recording import (EVENT_TOPIC, SNAPSHOT_TOPIC, CheckpointWriter, McapFile, is_complete, read_messages,
                                repair)
 from serverproc import wait_job, wait_running
+from tornwrite import caught_checkpoint, page_cuts
 
 
 def test_a_job_recording_is_listed_downloadable_and_readable(server, op):
@@ -219,16 +220,9 @@ def test_a_kill_inside_a_checkpoint_write_leaves_a_torn_file_that_repair_fixes(t
         if i == 59:
             rec.flush_if_due(0.0)
     before = path.read_bytes()
-    writes = []
-    real_write_at = rec._file.write_at
-    rec._file.write_at = lambda buffers, offset: (writes.append((b"".join(buffers), offset)),
-                                                 real_write_at(buffers, offset))
-    rec.checkpoint()
-    rec.close()
-    ((data, offset),) = writes
+    data, offset = caught_checkpoint(rec)
     assert offset < len(before) < offset + len(data)      # over the old tail, and beyond it
-    page = 4096
-    cuts = range((offset // page + 1) * page, offset + len(data), page)
+    cuts = page_cuts(data, offset)
     assert len(cuts) >= 10
     for n, cut in enumerate(cuts):
         torn = bytearray(before)

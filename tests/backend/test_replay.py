@@ -29,6 +29,7 @@ from backend.wire import Event
 from model.kinematics import world_joint_centres
 from model.params import ANGLE_NAMES, RobotParams
 from serverproc import REPO, wait_job, wait_running
+from tornwrite import caught_checkpoint, page_cuts
 
 CSR = str(REPO / ".venv" / "bin" / "csr")
 T0_NS = 1_700_000_000_000_000_000
@@ -425,14 +426,8 @@ def test_every_torn_checkpoint_write_is_seen_and_replayed_up_to_its_last_whole_c
         if k == 59:
             rec.checkpoint()
     before = path.read_bytes()
-    writes = []
-    real_write_at = rec._file.write_at
-    rec._file.write_at = lambda buffers, offset: (writes.append((b"".join(buffers), offset)),
-                                                 real_write_at(buffers, offset))
-    rec.checkpoint()
-    rec.close()
-    ((data, offset),) = writes
-    cuts = range((offset // 4096 + 1) * 4096, offset + len(data), 4096)
+    data, offset = caught_checkpoint(rec)
+    cuts = page_cuts(data, offset)
     assert len(cuts) >= 5
     for n, cut in enumerate(cuts):
         torn = bytearray(before)
