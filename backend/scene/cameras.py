@@ -20,16 +20,20 @@ class SceneCameras:
 
     CAMERA_PRESETS = ("arm", "tip", "top", "side", "travel", "scene")
 
-    def camera_preset(self, name: str) -> tuple[tuple, tuple]:
-        """Camera position and look-at point (world, m) of a preset, from the commanded pose:
-        ``arm`` three-quarter view of the arm, ``tip`` close to the tip, ``top`` from above,
-        ``side`` from -Y, ``travel`` the whole table travel, ``scene`` the arm and every obstacle
-        (the ``arm`` view's direction, far enough back for all of them)."""
-        loop = self.runtime.loop
-        snap = None if loop is None else loop.snapshot
+    def camera_preset(self, name: str, pose: tuple[np.ndarray, float] | None = None) -> tuple[tuple, tuple]:
+        """Camera position and look-at point (world, m) of a preset, from the commanded pose
+        (``pose``: (6, 2) angles in rad and the table in m; None: the live loop's): ``arm``
+        three-quarter view of the arm, ``tip`` close to the tip, ``top`` from above, ``side`` from
+        -Y, ``travel`` the whole table travel, ``scene`` the arm and every obstacle (the ``arm``
+        view's direction, far enough back for all of them)."""
         p = self.params
-        angles = np.zeros((6, 2)) if snap is None else np.asarray(snap.desired_angles)
-        table = p.table_travel[0] if snap is None else float(snap.table_desired)
+        if pose is None:
+            loop = self.runtime.loop
+            snap = None if loop is None else loop.snapshot
+            angles = np.zeros((6, 2)) if snap is None else np.asarray(snap.desired_angles)
+            table = p.table_travel[0] if snap is None else float(snap.table_desired)
+        else:
+            angles, table = np.asarray(pose[0], dtype=float), float(pose[1])
         centres = pose_from_angles(angles, p).joint_centers + table * X_AXIS
         tip = centres[-1]
         mid = np.array([table + 0.5 * float(centres[-1, 0] - table), 0.0, 0.0])
@@ -61,10 +65,14 @@ class SceneCameras:
         return tuple(float(v) for v in position), tuple(float(v) for v in look_at)
 
     def set_camera(self, name: str) -> int:
-        """Move every connected client's camera to a preset; the number of clients moved."""
-        position, look_at = self.camera_preset(name)
-        clients = list(self.server.get_clients().values())
-        for client in clients:
+        """Move every connected client's camera to a preset (a replaying client's to the replayed
+        pose's); the number of clients moved."""
+        live = self.camera_preset(name)
+        clients = self.server.get_clients()
+        for cid, client in clients.items():
+            replayed = self.replay_pose_of(cid)
+            position, look_at = live if replayed is None else self.camera_preset(
+                name, (replayed.desired_angles, replayed.table_desired))
             point_camera(client, position, look_at)
         return len(clients)
 

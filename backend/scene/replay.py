@@ -141,6 +141,14 @@ class SceneReplay:
                     "tip": [float(v) for v in drawn[0].tip] if drawn else None,
                     "table": float(drawn[0].table.position[0]) if drawn else None}
 
+    def replay_pose_of(self, client_id: int) -> ReplayPose | None:
+        """The replayed frame this viser client shows (None: the live arm)."""
+        with self._lock:
+            if client_id not in self._replay_drawings:
+                return None
+            replay = self._replays.get(self._session_of.get(client_id))
+            return None if replay is None else replay.pose
+
     def shows_replay(self, client_id: int) -> bool:
         """Whether this viser client shows a replay (its gestures then act on nothing)."""
         return client_id in self._replay_drawings

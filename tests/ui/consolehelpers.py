@@ -3,6 +3,7 @@ wait for it, bring the robot home, take control, set joint sliders, save screens
 
 from __future__ import annotations
 
+import io
 import time
 import warnings
 
@@ -150,6 +151,24 @@ def take_control(page) -> None:
 
 def shot(page, artifacts, name: str) -> None:
     page.screenshot(path=str(artifacts / f"{name}.png"))
+
+
+def scene_canvas(page, artifacts, name: str) -> np.ndarray:
+    """The 3D view's canvas as an (h, w, 3) int RGB array, saved as ``artifacts/<name>.png``.
+    (The scene's frame renders WebGL in software at a low priority: on two loaded cores it can
+    answer nothing for tens of seconds, hence the long timeout.)"""
+    from PIL import Image
+
+    canvas = page.frame_locator("#scene").locator("canvas").first
+    image = np.asarray(Image.open(io.BytesIO(canvas.screenshot(timeout=90_000))).convert("RGB")).astype(int)
+    Image.fromarray(image.astype(np.uint8)).save(artifacts / f"{name}.png")
+    return image
+
+
+def link_pixels(image: np.ndarray) -> int:
+    """How many pixels of a canvas show an arm's blue links (``geometry.LINK_COLOUR``, lit)."""
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    return int(((b > 120) & (b > r + 50) & (b > g + 20)).sum())
 
 
 def set_joint(page, name: str, value_deg: float) -> None:

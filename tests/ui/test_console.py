@@ -11,7 +11,6 @@ are saved in ``artifacts/ui/``.
 
 from __future__ import annotations
 
-import io
 import math
 import time
 import warnings
@@ -20,8 +19,9 @@ import httpx
 import numpy as np
 import pytest
 
-from consolehelpers import (ensure_running_at_home, measured_deg, operator_headers, retry_once_after_environment_trip,
-                            set_all_joints, set_joint, shot, snapshot, take_control, tip_of, wait_for)
+from consolehelpers import (ensure_running_at_home, link_pixels, measured_deg, operator_headers,
+                            retry_once_after_environment_trip, scene_canvas, set_all_joints, set_joint, shot, snapshot,
+                            take_control, tip_of, wait_for)
 from uihelpers import OPERATOR, TOKEN
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -29,8 +29,6 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 # ============================================================================ tests
 def test_console_loads_and_the_3d_scene_renders(console, console_server, artifacts):
-    from PIL import Image
-
     page = console
     ensure_running_at_home(console_server)             # (the scene's start loads both cores: a trip is reset)
     wait_for(lambda: page.locator("#loop-state").inner_text().lower() == "running", 10,
@@ -38,19 +36,14 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     assert page.locator("#tension-bars .tbar[data-cable]").count() == 18
     iframe_src = page.get_attribute("#scene", "src")
     assert f"localhost:{console_server.port}/scene/s/" in iframe_src, iframe_src   # this console's scene session
-    canvas = page.frame_locator("#scene").locator("canvas").first
     time.sleep(2.0)                                    # a few frames at SwiftShader's ~10 fps
-    # (the scene's frame renders WebGL in software at a low priority: on two loaded cores it can
-    # answer nothing for tens of seconds, hence the long timeout)
     assert page.get_attribute("#scene", "src") == iframe_src, "the 3D view was reloaded"
-    image = np.asarray(Image.open(io.BytesIO(canvas.screenshot(timeout=90_000))).convert("RGB")).astype(int)
-    Image.fromarray(image.astype(np.uint8)).save(artifacts / "scene-canvas.png")
+    image = scene_canvas(page, artifacts, "scene-canvas")
     shot(page, artifacts, "console-1280x800")
     assert image.std() > 8.0, "the 3D canvas is blank"
     assert len(np.unique(image.reshape(-1, 3) // 8, axis=0)) > 40, "the 3D canvas shows almost nothing"
-    r, g, b = image[..., 0], image[..., 1], image[..., 2]
-    robot = (b > 120) & (b > r + 50) & (b > g + 20)    # the blue links of the measured robot
-    assert robot.sum() > 300, f"no robot in the scene ({robot.sum()} blue pixels)"
+    robot = link_pixels(image)                         # the blue links of the measured robot
+    assert robot > 300, f"no robot in the scene ({robot} blue pixels)"
 
 
 def test_layers_show_the_joint_frames(console, console_server, artifacts):
@@ -178,13 +171,22 @@ def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):
     time.sleep(2.0)                                        # the scene draws the plan and animates it
     shot(page, artifacts, "path-planned")
     def execute():
+        from playwright.sync_api import TimeoutError as PageTimeout
+
         take_control(page)
         before = page.get_attribute("#plan-report", "data-job")           # the plan's job
         page.click("#execute")
-        page.wait_for_function("(before) => { const r = document.querySelector('#plan-report');"
-                               " return r.dataset.job && r.dataset.job !== before"
-                               " && ['succeeded', 'failed', 'cancelled'].includes(r.dataset.state); }",
-                               arg=before, timeout=90_000)
+        # (failures as AssertionError, with the console's log: a trip of the loaded machine is retried)
+        for what, done, timeout in (("submitted", "true", 20_000),
+                                    ("ended", "['succeeded', 'failed', 'cancelled'].includes(r.dataset.state)", 90_000)):
+            try:
+                page.wait_for_function("(before) => { const r = document.querySelector('#plan-report');"
+                                       f" return r.dataset.job && r.dataset.job !== before && {done}; }}",
+                                       arg=before, timeout=timeout)
+            except PageTimeout:
+                raise AssertionError(f"the path execution was not {what} within {timeout / 1000:.0f} s; the"
+                                     f" report: {page.inner_text('#plan-report')!r}; the console's log, newest"
+                                     f" first: {page.inner_text('#log')[:800]!r}") from None
         assert page.get_attribute("#plan-report", "data-state") == "succeeded", page.inner_text("#plan-report")
         assert "executed" in page.inner_text("#plan-report")
     retry_once_after_environment_trip(console_server, execute, "the path execution")

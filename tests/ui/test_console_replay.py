@@ -21,8 +21,8 @@ import httpx
 import numpy as np
 import pytest
 
-from consolehelpers import (ensure_running_at_home, operator_headers, retry_once_after_environment_trip, shot, snapshot,
-                            wait_for)
+from consolehelpers import (ensure_running_at_home, link_pixels, operator_headers, retry_once_after_environment_trip,
+                            scene_canvas, shot, snapshot, wait_for)
 from uihelpers import TOKEN
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -251,6 +251,23 @@ def test_a_recording_replays_in_the_dashboard_and_the_3d_view(console, console_s
     assert {"job.start", "job.end"} <= {e["kind"] for e in meta["events"]}, meta["events"]
     assert page.locator("#alarms-mini li:not(.replay)", has_text="job.").count() == 0
     assert "Play" in page.inner_text("#replay-play")                 # paused at the end
+
+    # the view at the end shows the replayed arm, and the tip preset aims at the replayed tip
+    # (bent away from the live one): the links fill the canvas's centre
+    last = dashboard(page)["frameT"]                                 # the last frame the page shows
+    assert last > duration - 0.1, (last, duration)
+    wait_for(lambda: (s := replay_state(srv, session))["clients"] >= 1 and abs(s["t_s"] - last) < 1e-6
+             and s, 10, "the 3D view to draw the last frame")
+    before = scene_canvas(page, artifacts, "replay-end-arm-canvas")
+    page.click(".scene-tools button[data-view=tip]")
+    wait_for(lambda: (im := scene_canvas(page, artifacts, "replay-end-tip-canvas")).shape == before.shape
+             and float(np.abs(im - before).mean()) > 8.0, 30, "the 3D view to move to the tip preset", 0.5)
+    time.sleep(1.0)                                                  # the camera's last frames
+    image = scene_canvas(page, artifacts, "replay-end-tip-canvas")
+    h, w = image.shape[:2]
+    centre = link_pixels(image[h // 3: 2 * h // 3, w // 3: 2 * w // 3])
+    assert centre > 200, f"the replayed arm is not at the centre of the tip view ({centre} blue pixels)"
+    page.click(".scene-tools button[data-view=arm]")
 
     # the e-stop acts on the live robot during the replay
     try:

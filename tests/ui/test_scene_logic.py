@@ -426,6 +426,64 @@ def test_a_camera_preset_puts_a_connected_client_where_it_says():
         server.stop()
 
 
+def test_a_camera_preset_aims_a_replaying_view_at_the_replayed_arm(runtime):
+    """Two viser clients of the runtime's scene, as the service's proxy admits them, each of its
+    own scene session; one session shows a replayed frame (the arm bent): a preset puts that
+    client's camera at the preset of the replayed commanded pose, the other's at the live one's."""
+    import asyncio
+
+    import websockets
+
+    from backend.scene.replay import ReplayPose
+    from viserwire import PROTOCOL, camera_message
+
+    rt = runtime
+    settle(rt)
+    scene = rt.scene
+    replaying, live = rt.scene_sessions.mint(None).id, rt.scene_sessions.mint(None).id
+    done = threading.Event()
+
+    async def browser(session_id):
+        headers = {"X-CSR-Scene-Proxy": rt.scene_sessions.proxy_secret, "X-CSR-Scene-Session": session_id}
+        async with websockets.connect(f"ws://127.0.0.1:{scene.server.get_port()}", subprotocols=[PROTOCOL],
+                                      additional_headers=headers, max_size=None) as ws:
+            await ws.send(camera_message())
+            while not done.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.1)
+                except asyncio.TimeoutError:
+                    pass
+
+    threads = [threading.Thread(target=asyncio.run, args=(browser(s),), daemon=True) for s in (replaying, live)]
+    for t in threads:
+        t.start()
+
+    def client_of(session_id):
+        return next((c for cid, c in scene.server.get_clients().items()
+                     if scene._session_of.get(cid) == session_id and c.camera._state.update_timestamp), None)
+
+    bent = np.radians([[15.0, 0.0], [0.0, 10.0], [0.0, 0.0], [-8.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    try:
+        wait_for(lambda: client_of(replaying) and client_of(live), 10, "both clients to connect")
+        pose = ReplayPose.of(measured_angles=bent.tolist(), desired_angles=bent.tolist(), table_measured=0.2,
+                             table_desired=0.2, measured_tensions=[10.0] * 18, t_s=1.0)
+        assert scene.set_replay(replaying, pose)["clients"] == 1
+        assert scene.set_camera("tip") >= 2
+        expected = {replaying: scene.camera_preset("tip", (bent, 0.2)), live: scene.camera_preset("tip")}
+        assert np.linalg.norm(np.subtract(expected[replaying][1], expected[live][1])) > 0.1   # far apart
+        for session_id, (position, look_at) in expected.items():
+            camera = client_of(session_id).camera
+            assert np.allclose(camera.position, position) and np.allclose(camera.look_at, look_at), session_id
+        scene.set_replay(replaying, None)
+        scene.set_camera("tip")
+        assert np.allclose(client_of(replaying).camera.look_at, scene.camera_preset("tip")[1])
+    finally:
+        scene.set_replay(replaying, None)
+        done.set()
+        for t in threads:
+            t.join(5)
+
+
 def test_drawing_helpers():
     """Quaternions against SciPy, the cable segments hole to hole, the tension colour classes."""
     from scipy.spatial.transform import Rotation
