@@ -101,6 +101,15 @@ class Settings(BaseSettings):
     move_timeout_s: float = Field(120.0, gt=0.0, description="longest a move-to or path job may take "
                                   "before it fails, s")
     # --- telemetry and recordings
+    web_nice: int | None = Field(-5, ge=-20, le=19, description="nice value of the server's process (the web "
+                                 "side: API, telemetry, the e-stop's way in, the 3D scene) under the normal "
+                                 "scheduler, where permitted (root or CAP_SYS_NICE; else said in /api/health); "
+                                 "below 0 a browser or a job on the same machine cannot starve it. The jobs "
+                                 "that compute run at nice job_nice, the loop process real time. \"off\" "
+                                 "(None): as started")
+    job_nice: int = Field(10, ge=0, le=19, description="nice value of the jobs' computing processes "
+                        "(experiments, the calibration's fit, tuning and its Ray): they take every CPU they "
+                        "get, and yield it to the web side and the robot's processes")
     ws_compression: bool = Field(False, description="per-message deflate on the WebSocket routes (telemetry, "
                                  "the scene through the API port). Off: deflating each 4.5 KB telemetry "
                                  "frame once per client nearly doubled the frames' latency with 20 clients "
@@ -175,10 +184,10 @@ class Settings(BaseSettings):
                                  f"'robot.lab', without scheme or port)")
         return [n.lower() for n in value]
 
-    @field_validator("cpu_wake_latency_us", mode="before")
+    @field_validator("cpu_wake_latency_us", "web_nice", mode="before")
     @classmethod
     def _wake_limit_off(cls, value):
-        """``off`` (or ``none``, or empty) from the environment or a TOML file: no limit."""
+        """``off`` (or ``none``, or empty) from the environment or a TOML file: no limit (as started)."""
         if isinstance(value, str) and value.strip().lower() in ("", "off", "none", "null"):
             return None
         return value

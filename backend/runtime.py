@@ -101,6 +101,9 @@ class Runtime:
         self._gc_threshold: tuple[int, int, int] | None = None     # while full collections are held off
         self._lock = threading.Lock()
         self.warnings: list[str] = []
+        #: the server process's nice value as ``csr serve`` set it (``{"nice", "refused"}``; None:
+        #: not set by this process, e.g. a runtime inside a test)
+        self.web_priority: dict | None = None
         self.startup_gains: GainPreset | None = None       # the preset ``settings.gains`` names, once started
         self._gains_applied: tuple[str, ControlGains] | None = None   # (name or "custom", gains) last set
 

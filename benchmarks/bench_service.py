@@ -16,13 +16,17 @@ Prints, side by side on this machine:
      requests/s (reads, and a small joint move every 2 s);
   3. load + experiment: the same, and an experiment job computing in its subprocess;
   4. load + experiment + browser: the same, and the console open in headless Chromium (when
-     Chromium and Playwright are installed).
+     Chromium and Playwright are installed), as an operator's browser runs: at ``--browser-nice``
+     (0), without the privilege to raise its own priority.
 
-For each: period error p50/p99/max (between consecutive ticks' publications), tick compute p99,
-late ticks (more than a period late) and overruns in the phase, recorder drops, tick → client
-latency p99 and its part in the service (tick → the frame encoded, ``sent_time``; the rest is the
-way through the socket and the clients' own process), and the ratio p99(service) / p99(bare with hogs). Targets: p99 ≤ 0.5 ms and ≤ 3×
-the bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
+For each: period error p50/p99/max (between consecutive ticks' starts), tick compute p99, late
+ticks (more than a period late) and overruns in the phase, recorder drops, tick → client latency
+p99 and its part in the service (tick → the frame encoded, ``sent_time``; the rest is the way
+through the socket and the clients' own process), and the ratio p99(service) / p99(bare with
+hogs). The host's own jitter drifts by several times within minutes here, so the bare loop with
+hogs runs before the service and again after it: each phase's row is printed as it ends against
+the first, and again at the end against the mean of both (the verdict's baseline). Targets: p99
+≤ 0.5 ms and ≤ 3× the bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
 """
 
 from __future__ import annotations
@@ -30,8 +34,10 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import tempfile
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 from benchmarks._service import Counters, Load, bare_loop, phase_figures, start_experiment, start_server
 
@@ -42,8 +48,9 @@ TARGET_LATENCY = 10e-3
 
 
 @contextmanager
-def console_in_chromium(server):
-    """The console open in headless Chromium (software WebGL), signed in; None when unavailable."""
+def console_in_chromium(server, nice: int = 0):
+    """The console open in headless Chromium (software WebGL) at ``nice``, signed in; yields None,
+    or why it cannot run."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -52,8 +59,15 @@ def console_in_chromium(server):
     if not (os.path.isfile(CHROMIUM) or shutil.which(CHROMIUM)):
         yield f"no Chromium at {CHROMIUM}"
         return
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--headless=new", "--no-sandbox", "--disable-gpu"])
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
+        # as an operator's browser runs: without CAP_SYS_NICE (as root, Chromium raises its GPU
+        # process, which renders the 3D view in software here, to nice -8 above the web side)
+        launcher = Path(tmp) / "chromium"
+        drop = "setpriv --bounding-set=-sys_nice --inh-caps=-sys_nice " if shutil.which("setpriv") else ""
+        launcher.write_text(f'#!/bin/sh\nexec {drop}nice -n {nice} {CHROMIUM} "$@"\n')
+        launcher.chmod(0o755)
+        browser = p.chromium.launch(executable_path=str(launcher),
+                                    args=["--headless=new", "--no-sandbox", "--disable-gpu"])
         try:
             context = browser.new_context(viewport={"width": 1280, "height": 800})
             context.add_init_script(f"sessionStorage.setItem('csr.token', {server.token!r});"
@@ -104,6 +118,8 @@ def main() -> None:
     ap.add_argument("--loop-rate", type=float, default=500.0, help="control loop rate, Hz")
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority of the loops")
     ap.add_argument("--no-browser", action="store_true", help="skip the Chromium phase")
+    ap.add_argument("--browser-nice", type=int, default=0, help="Chromium's nice value (0: as an operator's "
+                    "browser runs; it never gets CAP_SYS_NICE)")
     ap.add_argument("--client-processes", type=int, default=0, help="run the WebSocket clients in this many "
                     "processes of their own, as browsers are (0: in the benchmark's process)")
     args = ap.parse_args()
@@ -123,6 +139,8 @@ def main() -> None:
     print(row(f"bare loop ({bare['policy']})", bare, None))
     print(row("bare loop + 2 CPU hogs", bare_hogs, None))
     print(row("bare loop, CPU wake <= 0 us", bare_wake, None))
+    # the verdict's baseline: the bare loop with hogs, measured before the service and again after
+    # it (the host's own jitter drifts by several times within minutes here); their mean
     reference = bare_hogs["error_p99"]
 
     phases: dict[str, dict] = {}
@@ -161,7 +179,7 @@ def main() -> None:
             print(row("+ experiment job", phases["+ experiment job"], reference))
 
             if not args.no_browser:
-                with console_in_chromium(server) as why_not:
+                with console_in_chromium(server, args.browser_nice) as why_not:
                     if why_not:
                         print(f"{'+ console in Chromium':<30} skipped: {why_not}")
                     else:
@@ -175,6 +193,12 @@ def main() -> None:
         finally:
             load.stop()
         state = server.get("/api/state")["snapshot"]
+    bare_hogs_after = bare_loop(rate, args.seconds, args.priority, hogs=2)
+    print(row("bare loop + 2 CPU hogs, after", bare_hogs_after, None))
+    reference = 0.5 * (bare_hogs["error_p99"] + bare_hogs_after["error_p99"])
+    print(f"{'':30} baseline: bare loop + 2 CPU hogs p99, mean of before and after: {reference * 1e3:.3f} ms")
+    for name, f in phases.items():
+        print(row(name, f, reference))
     print(f"telemetry: {frames_per_client:.1f} frames/s per client in the load phase; REST errors: "
           f"{len(load.errors)}{' (' + load.errors[0] + ')' if load.errors else ''}")
     print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")

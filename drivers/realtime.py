@@ -155,6 +155,19 @@ def kernel_preemption(read=_read_text) -> tuple[str, str]:
     return model, "kernel preemption model unknown"
 
 
+def set_nice(value: int, pid: int = 0) -> str | None:
+    """Give process ``pid`` (0: this one) the nice value ``value`` (-20..19, absolute; lower is
+    served first among the normal scheduler's processes); why not in a sentence, or None. Without
+    root or CAP_SYS_NICE a process may raise its value, not lower it."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, value)
+        return None
+    except OSError as exc:
+        now = os.getpriority(os.PRIO_PROCESS, pid)
+        return (f"nice {value} refused ({exc.strerror or exc}: needs root or CAP_SYS_NICE); "
+                f"it runs at nice {now}")
+
+
 def apply_or_say(who: str, priority: int, cpus=()) -> RealtimeReport:
     """:func:`apply` for a device process: its priority and CPUs, and, when it is real time, its
     memory locked (a cache drop, which some virtual machines run now and then, would otherwise

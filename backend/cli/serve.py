@@ -54,7 +54,14 @@ def configure(parser: argparse.ArgumentParser):
         except ValidationError as exc:
             raise ValueError(f"invalid settings:\n{exc}") from None
         settings.check_safe_to_serve()
-        app = create_app(settings, on_stopped=lambda rt: print(
+        web_priority = web_side_priority(settings.web_nice)
+
+        def started(runtime) -> None:
+            runtime.web_priority = web_priority
+            if web_priority["refused"]:
+                runtime.warnings.append(f"web side: {web_priority['refused']}")
+
+        app = create_app(settings, on_started=started, on_stopped=lambda rt: print(
             "csr serve: stopped cleanly (drives disabled, recordings closed, threads joined)", flush=True))
         config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
                                 lifespan="on", timeout_graceful_shutdown=5, ws_max_size=1 << 20,
@@ -70,6 +77,18 @@ def configure(parser: argparse.ArgumentParser):
         return 0 if server.started else 1
 
     return run
+
+
+def web_side_priority(nice: int | None) -> dict:
+    """This process (the web side; the processes it starts inherit it, the loop's is real time,
+    the jobs' computing ones go to ``job_nice``) at nice value ``nice`` (None: as started);
+    ``{"nice": the value now, "refused": why not, or None}``."""
+    import os
+
+    from drivers.realtime import set_nice
+
+    refused = None if nice is None else set_nice(nice)
+    return {"nice": os.getpriority(os.PRIO_PROCESS, 0), "refused": refused}
 
 
 def banner(runtime) -> None:

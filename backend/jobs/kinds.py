@@ -320,6 +320,20 @@ def _slow_move(start: np.ndarray, goal: np.ndarray, table: float, rate: float, a
     return times, start + (goal - start) * s[:, None, None], np.full(len(times), table)
 
 
+def _compute_priority(rt, pid: int) -> None:
+    """A job's computing process at the nice value ``job_nice`` (it takes every CPU it gets: the web
+    side and the robot's processes go first); a refusal (not root: the server's own value is
+    lower than that) leaves it as it is, which only raising could be."""
+    from drivers.realtime import set_nice
+
+    set_nice(max(rt.settings.job_nice, os.getpriority(os.PRIO_PROCESS, 0)), pid)
+
+
+def _nice_step(rt) -> int:
+    """The increment (``os.nice``) from this process's nice value to ``job_nice`` (0 if it is above)."""
+    return max(0, rt.settings.job_nice - os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def _identify_apart(ctx: JobContext, data, per_hole: bool):
     """:func:`model.calibration.identify` in a process of its own (tens of seconds of fitting
     must not hold the service's interpreter); a cancel or a shutdown terminates it."""
@@ -327,7 +341,8 @@ def _identify_apart(ctx: JobContext, data, per_hole: bool):
 
     from model.calibration import identify
 
-    with multiprocessing.get_context("spawn").Pool(1) as pool:
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(1, initializer=os.nice, initargs=(_nice_step(ctx.runtime),)) as pool:
         pending = pool.apply_async(identify, (data,), {"per_hole": per_hole})
         while not pending.ready():
             try:
@@ -446,6 +461,7 @@ def experiment(ctx: JobContext):
     with open(log, "w") as stdout:
         proc = subprocess.Popen(cmd, stdout=stdout, stderr=subprocess.PIPE, text=True, bufsize=1,
                                 cwd=str(Path(__file__).resolve().parents[2]))
+    _compute_priority(rt, proc.pid)
     started = time.monotonic()
     steps = 0
     tail: list[str] = []
@@ -501,9 +517,6 @@ def experiment(ctx: JobContext):
 TUNE_GRACE_S, TUNE_TERM_S = 20.0, 5.0
 #: history entries kept per job: the console plots them (each trial is a few seconds at least)
 TUNE_HISTORY_MAX = 2500
-#: niceness added to the tune and its Ray (they inherit it): its workers take every CPU they get,
-#: and the simulated robot and the drivers' processes run at normal priority (0: as the server)
-TUNE_NICE = 10
 
 
 def tune_command(p: dict) -> list[str]:
@@ -658,10 +671,7 @@ def tune(ctx: JobContext):
         # terminal reaches the server (which cancels the job) and not the tune directly
         proc = subprocess.Popen(tune_command(p), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
                                 cwd=str(Path(__file__).resolve().parents[2]), env=env, start_new_session=True)
-        try:                                  # before it starts its Ray (seconds of imports away)
-            os.setpriority(os.PRIO_PROCESS, proc.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + TUNE_NICE))
-        except (OSError, AttributeError):
-            pass
+        _compute_priority(rt, proc.pid)       # before it starts its Ray (seconds of imports away): inherited
 
         def read_stdout():
             for line in proc.stdout:

@@ -1,10 +1,15 @@
 """The real-time settings' report: the kernel's preemption model, read as other machines show it,
-and the CPU wake-up limit (PM QoS)."""
+the CPU wake-up limit (PM QoS), and the nice values of the web side and the jobs."""
 
 import os
+import shutil
+import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+REPO = Path(__file__).resolve().parents[2]
 
 from drivers.realtime import CPU_LATENCY_QOS, RealtimeReport, kernel_preemption, limit_cpu_wake_latency
 
@@ -83,4 +88,47 @@ def test_the_wake_limit_setting_can_be_turned_off_from_the_environment(monkeypat
     assert Settings().cpu_wake_latency_us == 20
     monkeypatch.setenv("CSR_CPU_WAKE_LATENCY_US", "-1")
     with pytest.raises(ValueError, match="cpu_wake_latency_us"):
+        Settings()
+
+
+def _sleeper() -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+
+
+def test_a_nice_value_is_set_absolute_and_a_refusal_says_why():
+    """Raising a process's nice value is always allowed; lowering it below the current one needs
+    root or CAP_SYS_NICE: refused as an unprivileged user, in a sentence, and the value kept."""
+    from drivers.realtime import set_nice
+
+    proc = _sleeper()
+    try:
+        assert set_nice(7, proc.pid) is None and os.getpriority(os.PRIO_PROCESS, proc.pid) == 7
+        assert set_nice(12, proc.pid) is None and os.getpriority(os.PRIO_PROCESS, proc.pid) == 12
+        if os.geteuid() == 0:
+            assert set_nice(-3, proc.pid) is None and os.getpriority(os.PRIO_PROCESS, proc.pid) == -3
+    finally:
+        proc.kill()
+        proc.wait()
+    # as nobody (no CAP_SYS_NICE): its own value lowered from 5 to -5 is refused
+    code = ("import os; os.nice(5); from drivers.realtime import set_nice; print(set_nice(-5)); "
+            "print(os.getpriority(os.PRIO_PROCESS, 0))")
+    runner = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups"] if os.geteuid() == 0 else []
+    if runner and not shutil.which("setpriv"):
+        pytest.skip("setpriv is not installed")
+    out = subprocess.run([*runner, sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.returncode == 0, out.stderr
+    refused, now = out.stdout.strip().splitlines()
+    assert refused.startswith("nice -5 refused (") and "CAP_SYS_NICE" in refused and refused.endswith("nice 5")
+    assert now == "5"
+
+
+def test_the_web_side_nice_setting_can_be_turned_off(monkeypatch):
+    from backend.config import Settings
+
+    assert Settings().web_nice == -5 and Settings().job_nice == 10
+    monkeypatch.setenv("CSR_WEB_NICE", "off")
+    assert Settings().web_nice is None
+    monkeypatch.setenv("CSR_WEB_NICE", "-21")
+    with pytest.raises(ValueError, match="web_nice"):
         Settings()

@@ -70,12 +70,14 @@ def get_timing(runtime: RuntimeDep,
 @router.get("/api/health", summary="liveness")
 def health(runtime: RuntimeDep) -> dict:
     """The service answers; the loop's state; whether the loop process lives (and why not), with
-    its real-time settings (what the OS refused, the kernel's preemption model); the recorder's
+    its real-time settings (what the OS refused, the kernel's preemption model); the web side's
+    nice value (``csr serve``'s ``web_nice``, and whether the OS refused it); the recorder's
     lost records; the ports; the warnings of the service's start."""
     snap = runtime.loop.snapshot
     recorder = runtime.recorder
     return {"ok": True, "state": None if snap is None else snap.state.value,
             "loop_process": runtime.loop.status(),
+            "web_priority": runtime.web_priority,       # the server process's nice value, and any refusal
             "sim_device": None if runtime.device is None else {"pid": runtime.device.pid,
                                                                "alive": runtime.device.alive},
             "can_emulator": None if runtime.can_emulator is None else {
