@@ -100,16 +100,17 @@ class Settings(BaseSettings):
                             "that would stall the loop")
     move_timeout_s: float = Field(120.0, gt=0.0, description="longest a move-to or path job may take "
                                   "before it fails, s")
-    # --- telemetry and recordings
+    # --- the priorities of the other processes (the loop process's: loop_priority above)
     web_nice: int | None = Field(-5, ge=-20, le=19, description="nice value of the server's process (the web "
                                  "side: API, telemetry, the e-stop's way in, the 3D scene) under the normal "
                                  "scheduler, where permitted (root or CAP_SYS_NICE; else said in /api/health); "
-                                 "below 0 a browser or a job on the same machine cannot starve it. The jobs "
-                                 "that compute run at nice job_nice, the loop process real time. \"off\" "
-                                 "(None): as started")
+                                 "below 0 it gets a larger share of the CPUs than a browser or a job on the "
+                                 "same machine. The jobs that compute run at job_nice, the loop process real "
+                                 "time. \"off\" (None): as started")
     job_nice: int = Field(10, ge=0, le=19, description="nice value of the jobs' computing processes "
                         "(experiments, the calibration's fit, tuning and its Ray): they take every CPU they "
                         "get, and yield it to the web side and the robot's processes")
+    # --- telemetry and recordings
     ws_compression: bool = Field(False, description="per-message deflate on the WebSocket routes (telemetry, "
                                  "the scene through the API port). Off: deflating each 4.5 KB telemetry "
                                  "frame once per client nearly doubled the frames' latency with 20 clients "

@@ -17,7 +17,8 @@ Prints, side by side on this machine:
   3. load + experiment: the same, and an experiment job computing in its subprocess;
   4. load + experiment + browser: the same, and the console open in headless Chromium (when
      Chromium and Playwright are installed), as an operator's browser runs: at ``--browser-nice``
-     (0), without the privilege to raise its own priority.
+     (0), without the privilege to raise its own priority; the console's page's own tick → page
+     latency is printed beside (its first listener on the telemetry socket stamps each frame).
 
 For each: period error p50/p99/max (between consecutive ticks' starts), tick compute p99, late
 ticks (more than a period late) and overruns in the phase, recorder drops, tick → client latency
@@ -39,6 +40,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks._service import Counters, Load, bare_loop, phase_figures, start_experiment, start_server
 
 CHROMIUM = os.environ.get("CSR_CHROMIUM", "/usr/bin/chromium")
@@ -47,10 +50,40 @@ TARGET_RATIO = 3.0
 TARGET_LATENCY = 10e-3
 
 
+# In the console's page: each telemetry frame's tick publication (``wall_time``) to the page's
+# receipt of it, s, as the page's first listener on the telemetry socket sees it
+CONSOLE_LATENCY_JS = r"""(() => {
+  const Native = window.WebSocket;
+  window.csrBenchLatencies = [];
+  window.WebSocket = class extends Native {
+    constructor(url, protocols) {
+      super(url, protocols);
+      if (!String(url).includes("/api/telemetry")) return;
+      this.addEventListener("message", (e) => {
+        const now = (performance.timeOrigin + performance.now()) / 1000;
+        const m = typeof e.data === "string" && /"wall_time":([-0-9.eE+]+)/.exec(e.data);
+        if (m && window.csrBenchLatencies.length < 1e6) window.csrBenchLatencies.push(now - Number(m[1]));
+      });
+    }
+  };
+})();"""
+
+
+class BrowserConsole:
+    """The console's page in Chromium, and the latencies its telemetry frames arrived with."""
+
+    def __init__(self, page):
+        self.page = page
+
+    def take_latencies(self) -> list[float]:
+        """The frames' tick → page latencies (s) since the last call."""
+        return self.page.evaluate("window.csrBenchLatencies.splice(0)")
+
+
 @contextmanager
 def console_in_chromium(server, nice: int = 0):
-    """The console open in headless Chromium (software WebGL) at ``nice``, signed in; yields None,
-    or why it cannot run."""
+    """The console open in headless Chromium (software WebGL) at ``nice``, signed in; yields a
+    :class:`BrowserConsole`, or a string: why it cannot run."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -72,10 +105,11 @@ def console_in_chromium(server, nice: int = 0):
             context = browser.new_context(viewport={"width": 1280, "height": 800})
             context.add_init_script(f"sessionStorage.setItem('csr.token', {server.token!r});"
                                     "localStorage.setItem('csr.operator', 'bench-browser');")
+            context.add_init_script(CONSOLE_LATENCY_JS)
             page = context.new_page()
             page.goto(server.url + "/?sceneHost=localhost")
             page.wait_for_function("window.csrConsole && window.csrConsole.snap !== null", timeout=60_000)
-            yield None
+            yield BrowserConsole(page)
         finally:
             browser.close()
 
@@ -144,6 +178,7 @@ def main() -> None:
     reference = bare_hogs["error_p99"]
 
     phases: dict[str, dict] = {}
+    console_latency = None                   # (p50, p99 s, frames/s) of the console's page, beside Chromium
     env = {"CSR_LOOP_RATE_HZ": str(rate), "CSR_LOOP_PRIORITY": str(args.priority),
            "CSR_TELEMETRY_RATE_HZ": str(min(50.0, rate))}
     with start_server(env) as server:
@@ -179,17 +214,22 @@ def main() -> None:
             print(row("+ experiment job", phases["+ experiment job"], reference))
 
             if not args.no_browser:
-                with console_in_chromium(server, args.browser_nice) as why_not:
-                    if why_not:
-                        print(f"{'+ console in Chromium':<30} skipped: {why_not}")
+                with console_in_chromium(server, args.browser_nice) as console:
+                    if isinstance(console, str):
+                        print(f"{'+ console in Chromium':<30} skipped: {console}")
                     else:
                         time.sleep(3.0)
                         load.reset()
+                        console.take_latencies()
                         before = Counters.read(server)
                         time.sleep(args.seconds)
                         phases["+ console in Chromium"] = phase_figures(server, args.seconds, before,
                                                                         load.latencies, load.service_latencies)
+                        in_page = np.asarray(console.take_latencies(), dtype=float)
                         print(row("+ console in Chromium", phases["+ console in Chromium"], reference))
+                        if len(in_page):
+                            console_latency = (float(np.median(in_page)), float(np.percentile(in_page, 99)),
+                                               len(in_page) / args.seconds)
         finally:
             load.stop()
         state = server.get("/api/state")["snapshot"]
@@ -199,6 +239,10 @@ def main() -> None:
     print(f"{'':30} baseline: bare loop + 2 CPU hogs p99, mean of before and after: {reference * 1e3:.3f} ms")
     for name, f in phases.items():
         print(row(name, f, reference))
+    if console_latency is not None:
+        print(f"the console's own page beside Chromium's rendering: tick → page latency p50 "
+              f"{console_latency[0] * 1e3:.1f} ms, p99 {console_latency[1] * 1e3:.1f} ms "
+              f"({console_latency[2]:.1f} frames/s)")
     print(f"telemetry: {frames_per_client:.1f} frames/s per client in the load phase; REST errors: "
           f"{len(load.errors)}{' (' + load.errors[0] + ')' if load.errors else ''}")
     print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")

@@ -162,10 +162,14 @@ def set_nice(value: int, pid: int = 0) -> str | None:
     try:
         os.setpriority(os.PRIO_PROCESS, pid, value)
         return None
+    except ProcessLookupError:
+        return f"nice {value} not set: no process {pid}"
     except OSError as exc:
-        now = os.getpriority(os.PRIO_PROCESS, pid)
-        return (f"nice {value} refused ({exc.strerror or exc}: needs root or CAP_SYS_NICE); "
-                f"it runs at nice {now}")
+        try:
+            now = f"it runs at nice {os.getpriority(os.PRIO_PROCESS, pid)}"
+        except OSError:
+            now = "its nice value is unknown"
+        return f"nice {value} refused ({exc.strerror or exc}: needs root or CAP_SYS_NICE); {now}"
 
 
 def apply_or_say(who: str, priority: int, cpus=()) -> RealtimeReport:

@@ -322,8 +322,8 @@ def _slow_move(start: np.ndarray, goal: np.ndarray, table: float, rate: float, a
 
 def _compute_priority(rt, pid: int) -> None:
     """A job's computing process at the nice value ``job_nice`` (it takes every CPU it gets: the web
-    side and the robot's processes go first); a refusal (not root: the server's own value is
-    lower than that) leaves it as it is, which only raising could be."""
+    side and the robot's processes go first), or at the server's own if that is higher (raising a
+    value needs no privilege, so this is never refused; a process already gone is left)."""
     from drivers.realtime import set_nice
 
     set_nice(max(rt.settings.job_nice, os.getpriority(os.PRIO_PROCESS, 0)), pid)

@@ -1,8 +1,10 @@
 """The 3D scene's camera presets (a part of :class:`ConsoleScene`).
 
 A preset is a camera position and look-at point computed from the commanded pose (``arm``,
-``tip``, ``top``, ``side``, ``travel``) and, for ``scene``, the obstacles (a loaded course); ``POST /api/console/camera`` moves every connected
-client's camera to one, and the scene's initial camera is the ``arm`` preset.
+``tip``, ``top``, ``side``, ``travel``) and, for ``scene``, the obstacles (a loaded course);
+``POST /api/console/camera`` moves every connected client's camera to one, and the scene's
+initial camera is the ``arm`` preset. A client that shows a replay (:mod:`backend.scene.replay`)
+gets the preset of the replayed commanded pose instead.
 :class:`SceneCameras` is a mixin of :class:`backend.scene.server.ConsoleScene` (it reads
 ``runtime``, ``params`` and ``server`` from it).
 """

@@ -177,8 +177,8 @@ def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):
         before = page.get_attribute("#plan-report", "data-job")           # the plan's job
         page.click("#execute")
         # (failures as AssertionError, with the console's log: a trip of the loaded machine is retried)
-        for what, done, timeout in (("submitted", "true", 20_000),
-                                    ("ended", "['succeeded', 'failed', 'cancelled'].includes(r.dataset.state)", 90_000)):
+        ended = "['succeeded', 'failed', 'cancelled'].includes(r.dataset.state)"
+        for what, done, timeout in (("submitted", "true", 20_000), ("ended", ended, 90_000)):
             try:
                 page.wait_for_function("(before) => { const r = document.querySelector('#plan-report');"
                                        f" return r.dataset.job && r.dataset.job !== before && {done}; }}",
