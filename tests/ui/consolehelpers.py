@@ -108,9 +108,12 @@ def ensure_running_at_home(server) -> None:
 
 def environment_trip(server) -> list | None:
     """The trips of a protective stop this machine causes, not the console: on 2 loaded cores the
-    simulated robot (paced to the wall clock) sometimes reads a slack cable or the loop runs late."""
+    simulated robot (paced to the wall clock) sometimes reads a slack cable or the loop runs late,
+    and this virtual machine stops both CPUs for up to ~30 ms now and then (``bare_stalls`` in the
+    README), after which the device's sensor frame is too old (``sensor.*.stale``)."""
     s = snapshot(server)
-    if s["state"] == "protective_stop" and all(t["code"] in ("cable.slack", "loop.overrun") for t in s["trips"]):
+    machine = ("cable.slack", "loop.overrun", "sensor.angle.stale", "sensor.force.stale", "sensor.encoder.stale")
+    if s["state"] == "protective_stop" and all(t["code"] in machine for t in s["trips"]):
         return s["trips"]
     return None
 

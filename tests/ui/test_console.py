@@ -329,18 +329,22 @@ def test_follow_the_leader_by_keys_and_gamepad_then_retract(console, console_ser
     page.click("#course-load")
     wait_for(lambda: len(httpx.get(console_server.url + "/api/console/scene", timeout=5).json()["obstacles"]) == 36,
              5, "the course's 36 spheres")
-    page.click(".tabs button[data-tab=teleop]")
-    page.check("#follow-keys")
-    page.locator("#panel-teleop .panel-head").first.click()
-    page.keyboard.down("w")
-    try:
-        session_for(2.0)
-    finally:
-        page.keyboard.up("w")
-    wait_for(lambda: snapshot(console_server)["reference_done"], 3.0, "the robot to come to rest")
-    entered = snapshot(console_server)
-    alarms = page.evaluate("Array.from(document.querySelectorAll('#log li')).slice(0, 6).map(e => e.textContent)")
-    assert tip_of(entered)[0] > 0.80 and entered["state"] == "running", (tip_of(entered), alarms)   # in ring 1
+
+    def enter():
+        take_control(page)
+        page.click(".tabs button[data-tab=teleop]")
+        page.check("#follow-keys")
+        page.locator("#panel-teleop .panel-head").first.click()
+        page.keyboard.down("w")
+        try:
+            session_for(2.0)
+        finally:
+            page.keyboard.up("w")
+        wait_for(lambda: snapshot(console_server)["reference_done"], 3.0, "the robot to come to rest")
+        entered = snapshot(console_server)
+        alarms = page.evaluate("Array.from(document.querySelectorAll('#log li')).slice(0, 6).map(e => e.textContent)")
+        assert tip_of(entered)[0] > 0.80 and entered["state"] == "running", (tip_of(entered), alarms)   # in ring 1
+    retry_once_after_environment_trip(console_server, enter, "entering the straight course")
     page.wait_for_timeout(1500)                                  # the scene redraws (software WebGL)
     shot(page, artifacts, "follow-course")
     page.uncheck("#follow-keys")
