@@ -1,7 +1,8 @@
 """Real-time settings of the processes that drive the robot (the loop process, the simulated and
 emulated devices): scheduling priority, CPU affinity, locked memory, a limit on how long an idle
-CPU takes to wake, the garbage collector, and a death signal from the parent. Each is tried; what the OS refuses is
-reported (:class:`RealtimeReport`), never fatal: the loop then runs at normal priority and says so.
+CPU takes to wake, the garbage collector (the loop's and the devices'), and a death signal from
+the parent. Each is tried; what the OS refuses is reported (:class:`RealtimeReport`), never
+fatal: the loop then runs at normal priority and says so.
 """
 
 from __future__ import annotations
@@ -191,6 +192,15 @@ def freeze_garbage(report: RealtimeReport) -> None:
     gc.freeze()
     gc.disable()
     report.gc = "frozen after start-up, automatic collection off (the loop collects the youngest generation)"
+
+
+def freeze_startup_objects() -> None:
+    """For a device process: collect once and move every object made so far (the imports, the
+    physics model: ~170,000 objects) to the permanent generation, automatic collection left on.
+    A full collection then walks only what was made since, instead of taking ~30 ms, long enough
+    for the device's sensor frame to come too late and the loop to trip on a stale sensor."""
+    gc.collect()
+    gc.freeze()
 
 
 def freeze_new_objects() -> None:

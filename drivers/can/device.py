@@ -100,6 +100,7 @@ def run_emulator(spec: EmulatorSpec, conn) -> None:
     except Exception as exc:  # noqa: BLE001 - the service reports it
         conn.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
+    realtime.freeze_startup_objects()               # once, before it says ready: no 30 ms one later
     after = max(3.0 * config.bus.sync_period, 0.02)
 
     def idle() -> None:

@@ -27,6 +27,7 @@ the curious: why it exited and the state of the drives.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import secrets
@@ -268,7 +269,9 @@ class _Device:
         return {"exit": self.stop_reason, "drives_on": bool(self.sim.plant.drives_on),
                 "state": self.sim.state.value, "faults": [f.code for f in self.sim.faults()],
                 "time": truth.time, "angles": truth.angles.tolist(), "table_position": truth.table_position,
-                "overruns": self.overruns, "events": self.events[-20:]}
+                "overruns": self.overruns, "events": self.events[-20:],
+                # objects a full collection walks here, and those frozen at start (not walked)
+                "gc_tracked": len(gc.get_objects()), "gc_frozen": gc.get_freeze_count()}
 
 
 #: The SimDriver methods a controller may call on the device (the driver interface and fault injection).
@@ -283,6 +286,7 @@ def run_device(spec: DeviceSpec) -> None:
 
     realtime.apply_or_say("csr sim device", spec.priority, spec.cpus)
     device = _Device(spec)
+    realtime.freeze_startup_objects()               # before its threads run: no 30 ms full collection later
     import traceback
 
     def on_term(signum, frame):

@@ -132,3 +132,23 @@ def test_the_web_side_nice_setting_can_be_turned_off(monkeypatch):
     monkeypatch.setenv("CSR_WEB_NICE", "-21")
     with pytest.raises(ValueError, match="web_nice"):
         Settings()
+
+
+def test_the_simulated_device_process_freezes_its_start_up_objects(tmp_path):
+    """The device process moves what its start made (imports, the physics model: ~170,000
+    objects) to the permanent generation: a full collection there walks only what came after,
+    instead of stalling its sensor frames ~30 ms (the loop's stale-sensor trip)."""
+    import json
+    import time
+
+    from drivers.sim.device import SimDeviceProcess
+
+    report = tmp_path / "device.json"
+    device = SimDeviceProcess("prototype", 0, report_path=report).start()
+    try:
+        time.sleep(1.0)                                  # a second of physics and sensor frames
+    finally:
+        device.stop()
+    out = json.loads(report.read_text())
+    assert out["gc_frozen"] > 100_000, out
+    assert out["gc_tracked"] < 0.1 * out["gc_frozen"], out
