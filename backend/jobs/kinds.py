@@ -320,18 +320,18 @@ def _slow_move(start: np.ndarray, goal: np.ndarray, table: float, rate: float, a
     return times, start + (goal - start) * s[:, None, None], np.full(len(times), table)
 
 
+def _compute_nice(rt) -> int:
+    """The nice value of a job's computing process: ``job_nice`` (it takes every CPU it gets: the
+    web side and the robot's processes go first), or the server's own if that is higher (raising
+    a value needs no privilege, so setting it is never refused)."""
+    return max(rt.settings.job_nice, os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def _compute_priority(rt, pid: int) -> None:
-    """A job's computing process at the nice value ``job_nice`` (it takes every CPU it gets: the web
-    side and the robot's processes go first), or at the server's own if that is higher (raising a
-    value needs no privilege, so this is never refused; a process already gone is left)."""
+    """Process ``pid`` at :func:`_compute_nice` (a process already gone is left)."""
     from drivers.realtime import set_nice
 
-    set_nice(max(rt.settings.job_nice, os.getpriority(os.PRIO_PROCESS, 0)), pid)
-
-
-def _nice_step(rt) -> int:
-    """The increment (``os.nice``) from this process's nice value to ``job_nice`` (0 if it is above)."""
-    return max(0, rt.settings.job_nice - os.getpriority(os.PRIO_PROCESS, 0))
+    set_nice(_compute_nice(rt), pid)
 
 
 def _identify_apart(ctx: JobContext, data, per_hole: bool):
@@ -341,8 +341,10 @@ def _identify_apart(ctx: JobContext, data, per_hole: bool):
 
     from model.calibration import identify
 
+    from drivers.realtime import set_nice
+
     context = multiprocessing.get_context("spawn")
-    with context.Pool(1, initializer=os.nice, initargs=(_nice_step(ctx.runtime),)) as pool:
+    with context.Pool(1, initializer=set_nice, initargs=(_compute_nice(ctx.runtime),)) as pool:
         pending = pool.apply_async(identify, (data,), {"per_hole": per_hole})
         while not pending.ready():
             try:
