@@ -51,6 +51,8 @@ class LoopStats(WireModel):
     ticks: int
     reference_delay: float = Field(0.0, description="s the moves and trajectories lag the loop clock by: "
                                           "stalls of the loop delay them instead of stepping them")
+    sensor_holds: int = Field(0, description="ticks the loop held its last command on a sensor frame too old "
+                              "to act on (a device or bus stalled for a moment), since it started")
 
 
 class Snapshot(WireModel):

@@ -2,7 +2,7 @@
 
 The soak (``benchmarks/soak_service.py``) counts the loop's protective stops over minutes; its
 rare stale-sensor stops come from stalls of ~20 ms of the real-time processes. This probe is the
-baseline beside it: one thread per CPU, pinned, at ``SCHED_FIFO`` priority (above the loop's),
+baseline beside it: one process per CPU, pinned, at ``SCHED_FIFO`` priority (above the loop's),
 waking every millisecond and doing nothing else. A wake-up later than ``--threshold`` is a stall
 of that CPU that no process on it could have avoided (the hypervisor running another guest, an
 interrupt storm, the kernel). Also printed: the CPUs' steal time over the run (/proc/stat), the
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import threading
+import multiprocessing as mp
 import time
 
 import numpy as np
@@ -38,8 +38,10 @@ def steal_jiffies() -> list[int]:
     return out
 
 
-def watch(cpu: int, seconds: float, priority: int, threshold: float, stalls: list, late_out: dict) -> None:
-    """One CPU's probe: lateness (s) of every wake-up into ``late_out[cpu]``, stalls into ``stalls``."""
+def watch(cpu: int, seconds: float, priority: int, threshold: float, out) -> None:
+    """One CPU's probe, in a process of its own (threads of one process would share the
+    interpreter lock, so that one CPU's stall would look like both's). Sends (policy, lateness (n,) s,
+    stalls [(start, end) monotonic s]) to ``out``."""
     os.sched_setaffinity(0, [cpu])
     policy = "normal"
     if priority:
@@ -49,6 +51,7 @@ def watch(cpu: int, seconds: float, priority: int, threshold: float, stalls: lis
         except PermissionError:
             pass
     late = np.empty(int(seconds / PERIOD) + 10)
+    stalls = []
     n = 0
     end = time.monotonic() + seconds
     next_t = time.monotonic() + PERIOD
@@ -61,11 +64,23 @@ def watch(cpu: int, seconds: float, priority: int, threshold: float, stalls: lis
         late[n] = lateness
         n += 1
         if lateness > threshold:
-            stalls.append((time.strftime("%H:%M:%S"), cpu, lateness))
-            print(f"{time.strftime('%H:%M:%S')} CPU {cpu}: woken {lateness * 1e3:.1f} ms late", flush=True)
+            stalls.append((next_t, now))
+            os.write(1, f"{time.strftime('%H:%M:%S')} CPU {cpu}: woken {lateness * 1e3:.1f} ms late\n".encode())
             next_t = now
         next_t += PERIOD
-    late_out[cpu] = (policy, late[:n])
+    out.send((policy, late[:n], stalls))
+    out.close()
+
+
+def overlaps(stalls: dict) -> list[tuple[float, float, float]]:
+    """Stalls of CPU 0 that overlap one of CPU 1: (CPU 0's length, CPU 1's length, end of CPU 1's minus
+    end of CPU 0's), s. Both ending together is the whole machine stopped; one ending ms after the
+    other is one CPU left stopped while the other runs."""
+    cpus = sorted(stalls)
+    if len(cpus) < 2:
+        return []
+    a, b = stalls[cpus[0]], stalls[cpus[1]]
+    return [(e0 - s0, e1 - s1, e1 - e0) for s0, e0 in a for s1, e1 in b if s0 < e1 and s1 < e0]
 
 
 def main() -> None:
@@ -75,18 +90,21 @@ def main() -> None:
     ap.add_argument("--threshold-ms", type=float, default=5.0, help="lateness that counts as a stall")
     args = ap.parse_args()
     cpus = sorted(os.sched_getaffinity(0))
-    stalls: list = []
-    late: dict = {}
     steal0 = steal_jiffies()
-    threads = [threading.Thread(target=watch, args=(c, args.seconds, args.priority, args.threshold_ms / 1e3,
-                                                     stalls, late)) for c in cpus]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    probes = []
+    for c in cpus:
+        recv, send = mp.Pipe(duplex=False)
+        proc = mp.Process(target=watch, args=(c, args.seconds, args.priority, args.threshold_ms / 1e3, send))
+        proc.start()
+        probes.append((c, proc, recv))
+    late, stalls = {}, {}
+    for c, proc, recv in probes:
+        policy, x, s = recv.recv()
+        late[c], stalls[c] = (policy, x), s
+        proc.join()
     steal = [b - a for a, b in zip(steal0, steal_jiffies())]
     tick = os.sysconf("SC_CLK_TCK")
-    print(f"\nbare stalls over {args.seconds:g} s (a wake-up every {PERIOD * 1e3:g} ms per CPU)")
+    print(f"\nbare stalls over {args.seconds:g} s (a wake-up every {PERIOD * 1e3:g} ms per CPU, a process per CPU)")
     print(f"{'CPU':>4} {'policy':>8} {'wake-ups':>9} {'p99 ms':>7} {'max ms':>7} {'>5 ms':>6} {'>10 ms':>6} "
           f"{'>20 ms':>6} {'steal s':>8}")
     for c in cpus:
@@ -94,6 +112,15 @@ def main() -> None:
         counts = [int((x > t).sum()) for t in (0.005, 0.010, 0.020)]
         print(f"{c:>4} {policy:>8} {x.size:>9} {np.quantile(x, 0.99) * 1e3:>7.2f} {x.max() * 1e3:>7.1f} "
               f"{counts[0]:>6} {counts[1]:>6} {counts[2]:>6} {steal[c] / tick if c < len(steal) else float('nan'):>8.2f}")
+    both = overlaps(stalls)
+    if len(cpus) >= 2:
+        alone = [len(stalls[c]) - len({i for i, (s0, e0) in enumerate(stalls[c]) for s1, e1 in stalls[o]
+                                       if s0 < e1 and s1 < e0}) for c, o in ((cpus[0], cpus[1]), (cpus[1], cpus[0]))]
+        print(f"stalls of both CPUs at once: {len(both)}; of one alone: CPU {cpus[0]} {alone[0]}, "
+              f"CPU {cpus[1]} {alone[1]}")
+        for l0, l1, d in both:
+            print(f"  both: CPU {cpus[0]} {l0 * 1e3:.1f} ms, CPU {cpus[1]} {l1 * 1e3:.1f} ms, "
+                  f"CPU {cpus[1]} resumed {d * 1e3:+.1f} ms after CPU {cpus[0]}")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@
  * @property {number} overruns ticks that started more than a period late
  * @property {number} ticks
  * @property {number} [reference_delay] s the moves and trajectories lag the loop clock by: stalls of the loop delay them instead of stepping them
+ * @property {number} [sensor_holds] ticks the loop held its last command on a sensor frame too old to act on (a device or bus stalled for a moment), since it started
  */
 
 /**
@@ -55,7 +56,7 @@
 
 /** The fields each object of a frame may have. */
 export const FIELDS = {
-  LoopStats: ["period", "period_p50", "period_p99", "period_max", "jitter_p99", "compute_p50", "compute_p99", "overruns", "ticks", "reference_delay"],
+  LoopStats: ["period", "period_p50", "period_p99", "period_max", "jitter_p99", "compute_p50", "compute_p99", "overruns", "ticks", "reference_delay", "sensor_holds"],
   Trip: ["code", "message", "time"],
   Snapshot: ["tick", "time", "wall_time", "sent_time", "tension_classes", "joint_centres_desired", "joint_centres_measured", "state", "mode", "desired_angles", "measured_angles", "desired_tensions", "measured_tensions", "theory_lengths", "measured_distances", "motor_command", "motor_positions", "table_desired", "table_measured", "reference_done", "reference_id", "trips", "faults", "stats", "tension_problems", "reference_time", "tensioning"],
 };

@@ -117,6 +117,7 @@ class ControlLoop:
         self._first_tick = first_tick
         self._overruns = 0
         self._consecutive_overruns = 0
+        self._sensor_holds = 0                 # ticks held on a frame too old to act on (since start)
         self.timing = TickTiming(self.period, self.config.stats_window)
         self._stats = LoopStats(self.period)
         self._snapshot: Snapshot | None = None
@@ -614,12 +615,17 @@ class ControlLoop:
                 break
         # sense
         frame = self._read()
-        self._advance_clocks(float(frame.time))
+        # a frame too old to act on (a device or bus stalled for a moment): hold the last command,
+        # the integrators, the tension ramp and the references paused, until a fresh one comes (the
+        # supervisor trips if none comes within max_sensor_age)
+        holding = self._state is LoopState.RUNNING and self.supervisor.too_old_to_act_on(frame)
+        self._sensor_holds += holding
+        self._advance_clocks(float(frame.time), paused=holding)
         measured = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
         forces = self._last_good("forces", frame.cable_forces, frame.cable_forces_valid)
         # estimate: D_F from the measured angles
         distances = kinematics.cable_path_lengths(measured, self.params) - self._zero_lengths
-        if self._tension_up is not None and self._state is LoopState.RUNNING:
+        if self._tension_up is not None and self._state is LoopState.RUNNING and not holding:
             self._tension_up_tick()
         if not self._slack_armed and self._tension_up is None:
             if np.all(forces >= self.config.supervisor.min_tension):
@@ -633,8 +639,10 @@ class ControlLoop:
         # control: T_T by the inverse dynamics at the desired state, L_T, the law
         inv = dynamics.inverse_dynamics(ref.angles, ref.rates, ref.accels, self.params)
         theory = kinematics.cable_path_lengths(ref.angles, self.params) - self._zero_lengths
-        if self._state is LoopState.RUNNING:
+        if self._state is LoopState.RUNNING and not (holding and self._last_command is not None):
             command = self.controller.update(theory, distances, inv.tensions, forces)
+        elif self._state is LoopState.RUNNING:  # holding on an old frame
+            command = self._last_command
         else:                                   # stopped: the integrators stay where they were
             command = self._last_command if self._last_command is not None else np.asarray(frame.motor_positions)
         if self._pending_mode is not None:
@@ -685,13 +693,14 @@ class ControlLoop:
             fn(snap)
         return snap
 
-    def _advance_clocks(self, now: float) -> None:
+    def _advance_clocks(self, now: float, paused: bool = False) -> None:
         """Loop time := the driver's clock; the references' clock advances with it but by at most
-        ``MAX_REFERENCE_STEP`` periods a tick. After a stall (the process descheduled, a slow
-        bus) a move or trajectory resumes where it was instead of jumping to where it would be:
-        it is delayed, not stepped. The accumulated delay is ``stats.reference_delay``."""
+        ``MAX_REFERENCE_STEP`` periods a tick, and not at all while ``paused`` (a hold on an old
+        frame). After a stall (the process descheduled, a slow bus) a move or trajectory resumes
+        where it was instead of jumping to where it would be: it is delayed, not stepped. The
+        accumulated delay is ``stats.reference_delay``."""
         elapsed = max(now - self._time, 0.0)
-        self._ref_step = min(elapsed, MAX_REFERENCE_STEP * self.period)
+        self._ref_step = 0.0 if paused else min(elapsed, MAX_REFERENCE_STEP * self.period)
         self._ref_clock += self._ref_step
         self._time = now
 
@@ -732,4 +741,5 @@ class ControlLoop:
 
     def _compute_stats(self) -> LoopStats:
         """The statistics of the last ``stats_window`` ticks."""
-        return self.timing.stats(overruns=self._overruns, ticks=self._tick, reference_delay=self._time - self._ref_clock)
+        return self.timing.stats(overruns=self._overruns, ticks=self._tick, reference_delay=self._time - self._ref_clock,
+                                 sensor_holds=self._sensor_holds)

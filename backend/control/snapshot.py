@@ -30,6 +30,7 @@ class LoopStats:
     overruns: int = 0                # ticks that started more than a period late
     ticks: int = 0
     reference_delay: float = 0.0     # s the references lag the loop clock by (stalls, since the last restart)
+    sensor_holds: int = 0            # ticks the loop held its command on a frame too old to act on
 
 
 @dataclass(frozen=True)

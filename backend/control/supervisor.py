@@ -7,7 +7,8 @@ current pose, motors held where they are); an e-stop is latched until an explici
 Brief excursions (of a tension, a joint angle, a sensor's age) are tolerated only for as many
 consecutive ticks as ``debounce_ticks`` says, so one noisy sample or one late frame does not stop
 the robot but a real fault does within a few periods. A reading its sensor marks invalid trips at
-once.
+once. A frame older than ``hold_sensor_age`` is not acted on (the loop holds its command, see
+:meth:`Supervisor.too_old_to_act_on`); one older than ``max_sensor_age`` trips.
 """
 
 from __future__ import annotations
@@ -30,9 +31,13 @@ class SupervisorLimits(BaseModel):
                              "simulated robot, where a slack cable harms nothing)")
     max_tension: float | None = Field(None, gt=0.0, description="N; defaults to the robot's T_max")
     joint_limit_margin: float = Field(0.02, ge=0.0, description="rad beyond the joint limits that trips")
-    max_sensor_age: float = Field(0.02, gt=0.0, description="s; a reading older than this on "
+    hold_sensor_age: float = Field(0.008, gt=0.0, description="s; while a valid reading is older than "
+                                   "this, the loop acts on nothing it says: it holds its last motor command, "
+                                   "its integrators and references paused, and goes on at the next fresh frame "
+                                   "(a device or bus stalled for a moment; never less than 2 loop periods)")
+    max_sensor_age: float = Field(0.05, gt=0.0, description="s; a reading older than this on "
                                   "debounce_ticks ticks in a row trips, an invalid one at once (never "
-                                  "less than 3 loop periods)")
+                                  "less than 3 loop periods). Until then the loop holds (hold_sensor_age)")
     max_consecutive_overruns: int = Field(10, ge=1, description="loop periods in a row that ran late")
     debounce_ticks: int = Field(3, ge=1, description="consecutive ticks a tension, "
                                 "joint-limit or sensor-age excursion may last")
@@ -55,6 +60,7 @@ class Supervisor:
 
     def __post_init__(self):
         self._max_age = max(self.limits.max_sensor_age, 3.0 * self.period)
+        self._hold_age = min(max(self.limits.hold_sensor_age, 2.0 * self.period), self._max_age)
         self._counts: dict[str, int] = {}
         lim = self.params.joint_limit_array()
         self._low = lim[..., 0] - self.limits.joint_limit_margin
@@ -71,6 +77,12 @@ class Supervisor:
         n = self._counts.get(key, 0) + 1
         self._counts[key] = n
         return n >= self.limits.debounce_ticks
+
+    def too_old_to_act_on(self, frame) -> bool:
+        """True when a reading of ``frame`` (angles, forces, encoders) is older than the hold age:
+        the loop then holds rather than act on it (an invalid reading is :meth:`check`'s)."""
+        return max(float(np.max(frame.joint_angles_age)), float(np.max(frame.cable_forces_age)),
+                   float(np.max(frame.motor_positions_age))) > self._hold_age
 
     def check(self, frame, now: float, consecutive_overruns: int, driver_faults, *,
               check_tension: bool = True) -> list[Trip]:

@@ -58,7 +58,7 @@ class TickTiming:
         out["wall_time"], out["compute"] = self._walls[idx], self._tick_computes[idx]
         return out[out["wall_time"] >= since_wall]
 
-    def stats(self, *, overruns: int, ticks: int, reference_delay: float) -> LoopStats:
+    def stats(self, *, overruns: int, ticks: int, reference_delay: float, sensor_holds: int = 0) -> LoopStats:
         """The statistics of the rings (a sort per ring: tens of microseconds, where
         ``np.quantile`` takes hundreds)."""
         n = min(self._period_count, len(self._periods))
@@ -69,7 +69,8 @@ class TickTiming:
         return LoopStats(period=self.period, period_p50=quantile(periods, 0.5), period_p99=quantile(periods, 0.99),
                          period_max=float(periods[-1]), jitter_p99=quantile(jitter, 0.99),
                          compute_p50=quantile(computes, 0.5), compute_p99=quantile(computes, 0.99),
-                         overruns=overruns, ticks=ticks, reference_delay=reference_delay)
+                         overruns=overruns, ticks=ticks, reference_delay=reference_delay,
+                         sensor_holds=sensor_holds)
 
 
 def quantile(ordered: np.ndarray, q: float) -> float:

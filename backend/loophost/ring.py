@@ -30,7 +30,8 @@ EXTRA_BYTES = 1536                  # JSON of trips, faults and tension problems
 STATES = list(LoopState)
 MODES = ["open", "single", "dual"]
 STAT_FIELDS = ("period", "period_p50", "period_p99", "period_max", "jitter_p99", "compute_p50",
-               "compute_p99", "overruns", "ticks", "reference_delay")
+               "compute_p99", "overruns", "ticks", "reference_delay", "sensor_holds")
+COUNTS = ("overruns", "ticks", "sensor_holds")      # the integer ones
 
 PAYLOAD = np.dtype([
     ("tick", "<i8"), ("time", "<f8"), ("wall_time", "<f8"), ("reference_time", "<f8"),
@@ -152,7 +153,7 @@ class SnapshotRing:
         r["mode"] = MODES.index(snap.mode)
         st = snap.stats
         r["stats"] = (st.period, st.period_p50, st.period_p99, st.period_max, st.jitter_p99,
-                      st.compute_p50, st.compute_p99, st.overruns, st.ticks, st.reference_delay)
+                      st.compute_p50, st.compute_p99, st.overruns, st.ticks, st.reference_delay, st.sensor_holds)
         if truth is not None:
             r["has_truth"] = 1
             r["truth_angles"] = truth.angles
@@ -206,7 +207,7 @@ def snapshot_of(payload: np.ndarray) -> tuple[Snapshot, float, Truth | None]:
     """A record's (snapshot, wall time of its publication, truth pose or None)."""
     p = payload
     trips, faults, problems = json.loads(bytes(p["extra"][:int(p["extra_len"])]).decode())
-    stats = LoopStats(**{name: (int(v) if name in ("overruns", "ticks") else float(v))
+    stats = LoopStats(**{name: (int(v) if name in COUNTS else float(v))
                          for name, v in zip(STAT_FIELDS, p["stats"].tolist())})
     fields = {name: p[name].item() for name in NUMBERS}                # int or float, as stored
     fields.update({name: bool(p[name]) for name in FLAGS})

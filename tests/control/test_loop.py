@@ -149,6 +149,84 @@ def test_stale_sensor_trips_and_motors_hold(robot):
     assert loop.snapshot.state is LoopState.RUNNING
 
 
+class StalledFrames:
+    """A driver whose sensor frames stop coming for a while, as a device or a bus that stalls: while
+    ``stalled``, ``read()`` returns the last frame again, its ages grown by the time since (as the
+    device driver reports a frame not renewed). Writes and the plant's time go on underneath."""
+
+    def __init__(self, driver):
+        self._driver = driver
+        self._held = None
+        self.stalled = False
+
+    def __getattr__(self, name):
+        return getattr(self._driver, name)
+
+    def read(self):
+        from dataclasses import replace
+
+        if not self.stalled:
+            self._held = None
+            return self._driver.read()
+        if self._held is None:
+            self._held = self._driver.read()
+        f, lag = self._held, self._driver.truth().time - self._held.time
+        return replace(f, joint_angles_age=f.joint_angles_age + lag, cable_forces_age=f.cable_forces_age + lag,
+                       motor_positions_age=f.motor_positions_age + lag)
+
+
+def test_a_sensor_stall_shorter_than_the_trip_age_is_ridden_through_holding_the_command(robot):
+    """30 ms without a fresh frame mid-move (this virtual machine stalls a CPU that long now and
+    then): once the frame is older than ``hold_sensor_age`` the loop acts on nothing it says (the
+    command, the references and the integrators held) and goes on when frames come again, no
+    motor stepping; no trip."""
+    driver, loop = robot
+    stalling = StalledFrames(driver)
+    loop.driver = stalling
+    limits = loop.config.supervisor
+    assert limits.hold_sensor_age < 0.03 < limits.max_sensor_age
+    loop.set_joint_target(target_deg(alpha_2=15, beta_2=-10))
+    loop.run_for(0.3)
+    holds = loop.snapshot.stats.sensor_holds
+    stalling.stalled = True
+    during = record(loop, 0.03)
+    stalling.stalled = False
+    after = record(loop, 3.0)
+    snaps = during + after
+    assert all(s.state is LoopState.RUNNING for s in snaps), [s.trips for s in snaps if s.trips][:1]
+    # from the tick the frame grew older than hold_sensor_age on, nothing acted on: the command and
+    # the move held (the move was still under way before)
+    commands = np.array([s.motor_command for s in during])
+    first = next(k for k in range(len(during)) if np.ptp(commands[k:], axis=0).max() == 0.0)
+    assert first <= np.ceil(limits.hold_sensor_age / loop.period) + 1, first
+    assert np.ptp(commands[:first + 1], axis=0).max() > 0.0
+    assert np.ptp([s.desired_angles for s in during[first:]], axis=0).max() == 0.0
+    assert after[-1].stats.sensor_holds - holds == len(during) - first - 1         # counted
+    # then on, from where it was: no motor step beyond the slew limit, and the arm arrives
+    steps = np.abs(np.diff([s.motor_command for s in snaps], axis=0)).max()
+    assert steps <= loop.config.max_cable_speed * MAX_REFERENCE_STEP * loop.period * 1.5 + 1e-12
+    assert np.degrees(np.abs(after[-1].measured_angles - target_deg(alpha_2=15, beta_2=-10))).max() < 0.5
+
+
+def test_a_sensor_stall_longer_than_the_trip_age_is_a_protective_stop(robot):
+    driver, loop = robot
+    stalling = StalledFrames(driver)
+    loop.driver = stalling
+    stalling.stalled = True
+    snaps = record(loop, 0.1)
+    stop = next(k for k, s in enumerate(snaps) if s.state is LoopState.PROTECTIVE_STOP)
+    max_age = loop.config.supervisor.max_sensor_age
+    assert max_age < (stop + 1) * loop.period <= max_age + (loop.config.supervisor.debounce_ticks + 1) * loop.period
+    assert {t.code for t in snaps[-1].trips} >= {"sensor.angle.stale", "sensor.force.stale"}, snaps[-1].trips
+    hold_from = int(np.ceil(loop.config.supervisor.hold_sensor_age / loop.period)) + 1
+    assert np.ptp([s.motor_command for s in snaps[hold_from:stop]], axis=0).max() == 0.0   # held, then
+    assert np.ptp([s.motor_command for s in snaps[stop:]], axis=0).max() == 0.0            # the stop's hold
+    stalling.stalled = False
+    loop.reset()
+    loop.run_for(1.5)
+    assert loop.snapshot.state is LoopState.RUNNING
+
+
 def test_after_a_stop_a_trajectory_does_not_resume_where_it_would_have_been(robot):
     driver, loop = robot
     times = np.linspace(0, 3, 301)
@@ -292,10 +370,12 @@ def test_an_old_frame_trips_only_when_it_stays_old():
                                motor_positions=np.zeros(18), motor_positions_valid=np.ones(18, bool),
                                motor_positions_age=np.full(18, 0.001))
 
-    assert sup.check(frame(0.025), 0.0, 0, []) == []                  # one late frame
+    assert sup.check(frame(0.055), 0.0, 0, []) == []                  # one late frame
     assert sup.check(frame(0.002), 0.002, 0, []) == []                # then fresh again
-    assert sup.check(frame(0.025), 0.004, 0, []) == []
-    assert sup.check(frame(0.027), 0.006, 0, []) == []
-    trips = sup.check(frame(0.029), 0.008, 0, [])                     # the third old one in a row
+    assert sup.check(frame(0.055), 0.004, 0, []) == []
+    assert sup.check(frame(0.057), 0.006, 0, []) == []
+    trips = sup.check(frame(0.059), 0.008, 0, [])                     # the third old one in a row
     assert [t.code for t in trips] == ["sensor.angle.stale"]
-    assert "alpha_1 is 29.0 ms old (limit 20 ms)" in trips[0].message
+    assert "alpha_1 is 59.0 ms old (limit 50 ms)" in trips[0].message
+    # the loop holds on a frame older than hold_sensor_age (8 ms), acts on a younger one
+    assert sup.too_old_to_act_on(frame(0.009)) and not sup.too_old_to_act_on(frame(0.007))

@@ -59,6 +59,31 @@ def trip_context(server, trips: list) -> str:
             f"max {stats['period_max'] * 1e3:.1f} ms, reference delay {stats['reference_delay'] * 1e3:.0f} ms")
 
 
+def reset_until_running(server, client: httpx.Client, timeout: float = 20.0) -> None:
+    """Reset the loop and wait until it runs again with its cables tensioned.
+
+    A protective stop the machine causes during the re-tensioning (:func:`environment_trip`) is
+    reset again, with a warning, at most twice; any other end is an ``AssertionError`` that names
+    the state and the trips the loop is in.
+    """
+    for attempt in range(3):
+        r = client.post("/api/commands/reset")
+        assert r.status_code == 200, f"the reset was refused: {r.status_code} {r.text}"
+        seen = {}
+
+        def settled():
+            s = snapshot(server)
+            seen.update(state=s["state"], tensioning=s["tensioning"], trips=s["trips"])
+            return s["state"] == "protective_stop" or (s["state"] == "running" and not s["tensioning"])
+        wait_for(settled, timeout, "the loop to run again, its cables tensioned")
+        if seen["state"] == "running":
+            return
+        if environment_trip(server) is None:
+            break
+        warnings.warn(f"protective stop during the reset's re-tensioning, reset again: {seen['trips']}")
+    raise AssertionError(f"the loop did not run again after a reset: {seen}")
+
+
 def ensure_running_at_home(server) -> None:
     """Reset a stopped loop and bring the arm straight (through the API, before a test starts).
 
@@ -78,9 +103,7 @@ def ensure_running_at_home(server) -> None:
             if s["state"] != "running":
                 if attempt or s["trips"]:
                     warnings.warn(f"protective stop before a test, reset: {s['trips']}{trip_context(server, s['trips'])}")
-                c.post("/api/commands/reset")
-                wait_for(lambda: snapshot(server)["state"] == "running" and not snapshot(server)["tensioning"], 10,
-                         "the loop to run again, its cables tensioned")
+                reset_until_running(server, c)
             r = c.post("/api/commands/joint-target", json={"angles": [[0.0, 0.0]] * 6})
             assert r.status_code == 200, f"the move home was refused: {r.text}"
             seen = {}

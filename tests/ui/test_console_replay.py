@@ -21,8 +21,8 @@ import httpx
 import numpy as np
 import pytest
 
-from consolehelpers import (ensure_running_at_home, link_pixels, operator_headers, retry_once_after_environment_trip,
-                            scene_canvas, shot, snapshot, wait_for)
+from consolehelpers import (ensure_running_at_home, link_pixels, operator_headers, reset_until_running,
+                            retry_once_after_environment_trip, scene_canvas, shot, snapshot, wait_for)
 from uihelpers import TOKEN
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -283,10 +283,9 @@ def test_a_recording_replays_in_the_dashboard_and_the_3d_view(console, console_s
         page.keyboard.press("Escape")                                     # Esc is live as well
         page.wait_for_function(f"{count} > {pressed}", timeout=5_000)
     finally:
-        r = httpx.post(srv.url + "/api/commands/reset", headers=operator_headers(srv), timeout=10)
-        assert r.status_code == 200, r.text
-        wait_for(lambda: snapshot(srv)["state"] == "running" and not snapshot(srv)["tensioning"], 20,
-                 "the loop to run again")
+        with httpx.Client(base_url=srv.url, headers=operator_headers(srv), timeout=10) as c:
+            reset_until_running(srv, c)
+            c.delete("/api/auth/lease")
 
     # leave: the live dashboard and the live arm again
     page.click("#replay-leave")
