@@ -146,12 +146,14 @@ def run(seconds: float, *, clients: int = 20, rest_rate: float = 30.0, report=pr
             figures = phase_figures(server, min(seconds, 60.0), before, load.latencies)
             load.stop()
         after_all = server.get("/api/state/timing", seconds=min(seconds, 60.0))
+        sensor_holds = server.get("/api/state")["snapshot"]["stats"].get("sensor_holds", 0)
     overrun_trips = [s for s in stops if "overrun" in s]
     return {"seconds": seconds, "stops": stops, "protective_stops": len(stops),
             "overrun_trips": len(overrun_trips), "recorder_dropped": figures["recorder_dropped"],
             "recorded": figures["recorded"], "overruns": figures["overruns_in_phase"],
             "period_error_p99_last_minute": after_all["error_p99"], "worst_minute_p99": max(worst_p99, after_all["error_p99"]),
-            "latency_p99": figures.get("latency_p99"), "cycle": cycle.done, "failures": cycle.failures,
+            "latency_p99": figures.get("latency_p99"), "sensor_holds": sensor_holds,
+            "cycle": cycle.done, "failures": cycle.failures,
             "rest_errors": load.errors}
 
 
@@ -162,7 +164,8 @@ def main() -> None:
     print(f"soak: {args.minutes:g} min of 20 WebSocket clients + 30 REST/s with jobs, moves and teleoperation")
     r = run(args.minutes * 60.0)
     print(f"protective stops {r['protective_stops']}, overrun trips {r['overrun_trips']}, recorder drops "
-          f"{r['recorder_dropped']} ({r['recorded']} snapshots recorded), loop overruns {r['overruns']}")
+          f"{r['recorder_dropped']} ({r['recorded']} snapshots recorded), loop overruns {r['overruns']}, "
+          f"ticks held on an old sensor frame {r['sensor_holds']}")
     print(f"period error p99: worst minute {r['worst_minute_p99'] * 1e3:.3f} ms; tick -> client latency p99 "
           f"{(r['latency_p99'] or 0) * 1e3:.1f} ms")
     print(f"work done: {r['cycle']}; failures: {r['failures'] or 'none'}; REST errors: {len(r['rest_errors'])}")

@@ -238,6 +238,7 @@ export class Dashboard {
       ["jitter", `p99 ${ms(st.jitter_p99)}`],
       ["compute", `${ms(st.compute_p50)} · ${ms(st.compute_p99)}`],
       ["overruns", `${st.overruns ?? "–"}`],
+      ["sensor holds", `${st.sensor_holds ?? "–"}`],
       ["ticks", `${st.ticks ?? s.tick}`],
       replayAt === null ? ["telemetry", `${this.fps.toFixed(0)} Hz`] : ["replay at", replayAt],
       ["table", `${fmt(mm(s.table_measured), 1)} mm`],

@@ -4,7 +4,8 @@ scene use it as they would use a :class:`~backend.control.loop.ControlLoop`.
 
 - **Snapshots** come from the shared ring (:mod:`backend.loophost.ring`): :attr:`snapshot` is
   the newest (decoded once per new record), :meth:`read_since` gives every record after a
-  cursor (the recorder), listeners get the newest snapshot at ``follow_hz``.
+  cursor (the recorder), listeners get the newest snapshot at ``follow_hz``, each just after
+  the loop published it (the follower keeps step with the loop's ticks).
 - **Commands** cross a pipe as calls of the loop's methods; a refusal comes back as the same
   exception with the same message (:class:`~backend.control.loop.LoopCommandError`,
   :class:`~backend.control.loop.ReferenceSuperseded`). The e-stop takes the shortest path:
@@ -40,6 +41,8 @@ from model.params import RobotParams
 
 START_TIMEOUT = 120.0        # s for a loop process to report ready (a cold machine compiles kernels)
 CALL_TIMEOUT = 30.0          # s for a command to be answered
+FOLLOW_MARGIN = 0.4e-3       # s after a tick's expected publication the follower looks for it
+FOLLOW_MIN_WAIT = 0.25e-3    # s the follower waits at least between two looks
 
 
 class LoopUnavailable(LoopCommandError):
@@ -140,15 +143,17 @@ class LoopProcess:
     # ------------------------------------------------------------------ follower thread
     def _follow(self) -> None:
         last_dispatched = None
+        timeout = self.follow_period
         while not self._stopping.is_set():
             self.ring.beat()
             process = self._process
             if process is not None and self.lost is None:
-                if wait([process.sentinel], timeout=self.follow_period):
+                if wait([process.sentinel], timeout=timeout):
                     self._noticed_death(process)
             else:
-                time.sleep(self.follow_period)
+                time.sleep(timeout)
             latest = self._latest()
+            timeout = self._until_next_follow(latest)
             if latest is None or (latest[0], self.lost) == last_dispatched:
                 continue
             last_dispatched = (latest[0], self.lost)
@@ -160,6 +165,21 @@ class LoopProcess:
                     fn(snap)
                 except Exception:  # noqa: BLE001 - a listener's error must not stop the follower
                     pass
+
+    def _until_next_follow(self, latest) -> float:
+        """s until the follower's next look: just after the loop publishes the next tick whose
+        number is a multiple of the follow period's ticks (the follower keeps step with the loop's
+        ticks, so a listener gets a tick within ~``FOLLOW_MARGIN`` of its publication rather than
+        up to a follow period later); a follow period while the loop is not ticking on time."""
+        if latest is None or self.lost is not None:
+            return self.follow_period
+        tick, wall = latest[1].tick, latest[2]
+        every = max(1, round(self.follow_period / self.period))
+        due = (tick // every + 1) * every
+        wait_s = wall + (due - tick) * self.period + FOLLOW_MARGIN - time.time()
+        if wait_s < -self.period:                # the loop is not ticking on time: look again later
+            return self.follow_period
+        return min(max(wait_s, FOLLOW_MIN_WAIT), self.follow_period)
 
     def _noticed_death(self, process) -> None:
         if self._stopping.is_set():

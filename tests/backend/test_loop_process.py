@@ -259,3 +259,35 @@ def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
         assert after["recorder"]["dropped"] == 0 and after["recorder"]["recorded"] > before["recorder"]["recorded"]
     finally:
         srv.stop()
+
+
+def test_the_follower_looks_just_after_the_loop_publishes_its_next_due_tick():
+    """The server's follower gives its listeners (telemetry, scene) the newest snapshot at
+    follow_hz, keeping step with the loop's ticks: it looks ``FOLLOW_MARGIN`` after the next tick
+    whose number is a multiple of a follow period's ticks is due to be published, so a frame is
+    not up to a follow period old when it leaves. A loop not ticking on time is looked at a follow
+    period later (no busy waiting)."""
+    from backend.control.loop import LoopConfig
+    from backend.loophost.child import LoopSpec
+    from backend.loophost.client import FOLLOW_MARGIN, FOLLOW_MIN_WAIT, LoopProcess
+    from model.params import RobotParams
+
+    host = LoopProcess(LoopSpec(ring="", driver="sim", loop_config={}), RobotParams(), LoopConfig(rate_hz=500.0),
+                       ring_slots=16, follow_hz=100.0)
+    try:
+        host.lost = None
+        period, follow = host.period, host.follow_period                  # 2 ms; 10 ms = 5 ticks
+
+        def wait_after(tick: int, published_ago: float) -> float:
+            return host._until_next_follow((tick, _snap(tick), time.time() - published_ago, None))
+
+        assert wait_after(7, 0.0) == pytest.approx(3 * period + FOLLOW_MARGIN, abs=3e-4)     # tick 10 next
+        assert wait_after(9, 1.5e-3) == pytest.approx(period - 1.5e-3 + FOLLOW_MARGIN, abs=3e-4)
+        assert wait_after(10, 0.0) == follow                               # tick 15: beyond a follow period
+        assert wait_after(9, period + 2 * FOLLOW_MARGIN) == FOLLOW_MIN_WAIT  # tick 10 a moment late: soon again
+        assert wait_after(9, 10 * period) == follow                        # the loop not ticking on time
+        host.lost = "the control loop process died"
+        assert wait_after(7, 0.0) == follow
+    finally:
+        host.ring.close()
+        host.ring.unlink()
