@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -86,6 +87,18 @@ def cpu_hogs(count: int):
         for p in procs:
             p.kill()
             p.wait()
+
+
+def chromium_launcher(directory: Path, chromium: str, nice: int) -> Path:
+    """A launcher script in ``directory`` that starts ``chromium`` at ``nice`` without
+    ``CAP_SYS_NICE`` (``setpriv``, where installed), as an operator's browser runs: as root,
+    Chromium raises its GPU process, which renders the 3D view in software here, to nice -8,
+    above the web side. For Playwright's ``executable_path``."""
+    launcher = Path(directory) / "chromium"
+    drop = "setpriv --bounding-set=-sys_nice --inh-caps=-sys_nice " if shutil.which("setpriv") else ""
+    launcher.write_text(f'#!/bin/sh\nexec {drop}nice -n {nice} {chromium} "$@"\n')
+    launcher.chmod(0o755)
+    return launcher
 
 
 def bare_loop(rate_hz: float, seconds: float, priority: int = 80, hogs: int = 0, spin: float = 0.0,

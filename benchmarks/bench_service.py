@@ -42,7 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._service import Counters, Load, bare_loop, phase_figures, start_experiment, start_server
+from benchmarks._service import (Counters, Load, bare_loop, chromium_launcher, phase_figures, start_experiment,
+                                 start_server)
 
 CHROMIUM = os.environ.get("CSR_CHROMIUM", "/usr/bin/chromium")
 TARGET_P99 = 0.5e-3
@@ -93,12 +94,7 @@ def console_in_chromium(server, nice: int = 0):
         yield f"no Chromium at {CHROMIUM}"
         return
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
-        # as an operator's browser runs: without CAP_SYS_NICE (as root, Chromium raises its GPU
-        # process, which renders the 3D view in software here, to nice -8 above the web side)
-        launcher = Path(tmp) / "chromium"
-        drop = "setpriv --bounding-set=-sys_nice --inh-caps=-sys_nice " if shutil.which("setpriv") else ""
-        launcher.write_text(f'#!/bin/sh\nexec {drop}nice -n {nice} {CHROMIUM} "$@"\n')
-        launcher.chmod(0o755)
+        launcher = chromium_launcher(Path(tmp), CHROMIUM, nice)           # as an operator's browser runs
         browser = p.chromium.launch(executable_path=str(launcher),
                                     args=["--headless=new", "--no-sandbox", "--disable-gpu"])
         try:

@@ -27,6 +27,23 @@ REPO = Path(__file__).resolve().parents[2]
 SERVER_ENV = {"CSR_SIM_PRESET": "ideal", "CSR_CONTROL_MODE": "open", "CSR_MOTION_IDLE_S": "0.5"}
 
 
+def processes() -> dict[int, tuple[int, int, bytes]]:
+    """pid -> (parent pid, session id, command line with NUL separators) of every live process
+    (zombies left out), from /proc."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = (entry / "cmdline").read_bytes()
+        except (OSError, IndexError):
+            continue
+        if fields[0] != "Z":
+            out[int(entry.name)] = (int(fields[1]), int(fields[3]), cmdline)
+    return out
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

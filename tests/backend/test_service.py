@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from serverproc import snapshot, wait_job, wait_running
+from serverproc import processes, snapshot, wait_job, wait_running
 
 
 def test_scripted_move_to_arrives(server, op):
@@ -202,29 +202,6 @@ def test_tip_path_plan_is_a_job_that_does_not_move(server, op):
         assert snap["table_desired"] == pytest.approx(res["end_table"], abs=1e-9), (job, res)
 
 
-def _cmdline(pid: int) -> bytes:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read()
-    except OSError:
-        return b""
-
-
-def _children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid``."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat", "rb") as f:
-                    stat = f.read()
-            except OSError:
-                continue
-            if int(stat[stat.rindex(b")") + 2:].split()[1]) == pid:
-                out.append(int(entry))
-    return out
-
-
 def test_experiment_job_runs_in_a_subprocess_and_cancels(server, op):
     with server.client() as c:
         r = c.post("/api/jobs/experiment", headers=op, json={"protocol": "single-joint", "mode": "open"})
@@ -242,7 +219,7 @@ def test_experiment_job_runs_in_a_subprocess_and_cancels(server, op):
         assert snapshot(c)["state"] == "running"          # the live robot is not involved
         # the computing process yields the CPUs to the web side (nice job_nice); the web side is at
         # web_nice where permitted, or says why not
-        (pid,) = [p for p in _children(server.proc.pid) if b"experiment" in _cmdline(p)]
+        (pid,) = [p for p, (ppid, _, cmd) in processes().items() if ppid == server.proc.pid and b"experiment" in cmd]
         assert os.getpriority(os.PRIO_PROCESS, pid) == 10
         web = c.get("/api/health").json()["web_priority"]
         assert web == ({"nice": -5, "refused": None} if os.geteuid() == 0 else

@@ -18,26 +18,10 @@ from pathlib import Path
 import httpx
 import pytest
 
-from serverproc import snapshot, wait_job, wait_running
+from serverproc import processes, snapshot, wait_job, wait_running
 
 TINY = {"trials": 3, "seeds": [1], "ideal": False, "short": True, "compare": False, "workers": 1}
 UI = Path(__file__).resolve().parents[1] / "ui"
-
-
-def _procs() -> dict[int, tuple[int, int, bytes]]:
-    """pid -> (parent pid, session id, command line) of every process."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            cmdline = (entry / "cmdline").read_bytes()
-        except (OSError, IndexError):
-            continue
-        if fields[0] != "Z":
-            out[int(entry.name)] = (int(fields[1]), int(fields[3]), cmdline)
-    return out
 
 
 def nice_of(pid: int) -> int:
@@ -46,7 +30,7 @@ def nice_of(pid: int) -> int:
 
 def tune_child(server) -> int | None:
     """Pid of the ``csr tune`` the server runs (a session of its own), if one runs."""
-    for pid, (ppid, _, cmdline) in _procs().items():
+    for pid, (ppid, _, cmdline) in processes().items():
         if ppid == server.proc.pid and b"tune" in cmdline.split(b"\0") and b"--json-progress" in cmdline:
             return pid
     return None
@@ -55,7 +39,7 @@ def tune_child(server) -> int | None:
 def ray_of(session: int) -> list[str]:
     """The processes of the tune's session (its Ray: gcs_server, raylet, workers) still alive."""
     return [f"{pid}: " + cmd.replace(b"\0", b" ")[:120].decode(errors="replace")
-            for pid, (_, sid, cmd) in _procs().items() if sid == session]
+            for pid, (_, sid, cmd) in processes().items() if sid == session]
 
 
 def follow(c: httpx.Client, job_id: str, timeout: float, until=None) -> tuple[dict, list[dict]]:
@@ -185,7 +169,7 @@ def test_a_cancelled_tune_stops_resumable_without_ray_left_and_resumes(server, o
         left = ray_of(child)
         assert not left, f"left behind {stopped:.1f} s after the cancel: {left}"
         assert not any(b"raylet" in cmd or b"gcs_server" in cmd
-                       for pid, (ppid, _, cmd) in _procs().items() if ppid == server.proc.pid)
+                       for pid, (ppid, _, cmd) in processes().items() if ppid == server.proc.pid)
         assert not (server.data_dir / "gains" / "cancelme.toml").exists()   # nothing written
         # the same name resumes the stored study: its trials count, the next number follows them
         r = c.post("/api/jobs/tune", headers=op, json={**TINY, "name": "cancelme", "trials": done + 1})

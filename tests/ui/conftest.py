@@ -12,7 +12,6 @@ Screenshots go to ``artifacts/ui/`` (gitignored): look at them.
 from __future__ import annotations
 
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -79,13 +78,12 @@ def browser(console_server, tmp_path_factory):
         pytest.skip(reason)
     from playwright.sync_api import sync_playwright
 
+    from benchmarks._service import chromium_launcher
+
     # Chromium renders WebGL in software here and would take both cores from the control loop
     # (whose late ticks then disturb the simulated robot): it runs at a lower priority. As root
     # it would raise its GPU process to nice -8 itself: CAP_SYS_NICE is dropped first.
-    launcher = tmp_path_factory.mktemp("chromium") / "chromium"
-    drop = "setpriv --bounding-set=-sys_nice --inh-caps=-sys_nice " if shutil.which("setpriv") else ""
-    launcher.write_text(f'#!/bin/sh\nexec {drop}nice -n 15 {CHROMIUM} "$@"\n')
-    launcher.chmod(0o755)
+    launcher = chromium_launcher(tmp_path_factory.mktemp("chromium"), CHROMIUM, 15)
 
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
