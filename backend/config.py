@@ -74,11 +74,13 @@ class Settings(BaseSettings):
                                "of their own (false: a thread of the server's process, for debugging)")
     loop_priority: int = Field(80, ge=0, le=99, description="SCHED_FIFO priority of the loop thread (0: the "
                                "normal scheduler); refused without root or CAP_SYS_NICE, and said so")
-    loop_cpu: list[int] | None = Field(None, description="CPUs the loop process runs on (e.g. [1]); the "
-                                       "simulated robot's (or emulated CAN devices') process then runs on the "
-                                       "others. None: any CPU (pinning both real-time processes to CPUs of their "
-                                       "own leaves a software-rendering browser on the same machine no CPU free "
-                                       "of them, and it crawls)")
+    loop_cpu: list[int] | None = Field(None, description="CPUs the loop process runs on (e.g. [1]), and with it "
+                                       "the simulated robot's (or emulated CAN devices') process: a virtual "
+                                       "machine's CPU the host stops then stops both, and the loop never ticks "
+                                       "on while the device is silent. None: any CPU (on a kernel without "
+                                       "preemption a pinned loop waits for the kernel work of whatever else runs "
+                                       "on its CPU: its period error p99 beside a software-rendering browser "
+                                       "went from 0.1 to 0.47 ms on 2 CPUs)")
     cpu_wake_latency_us: int | None = Field(0, ge=0, le=1_000_000, description="while the loop process "
                                             "runs, idle CPUs wake within this (µs; Linux PM QoS, "
                                             "/dev/cpu_dma_latency, root only; 0: they poll rather than halt); "
@@ -294,10 +296,10 @@ def describe_settings() -> str:
 
 def realtime_cpus(settings: "Settings") -> tuple[list[int], list[int]]:
     """(CPUs of the loop process, CPUs of the device process) for ``settings.loop_cpu``; an empty
-    list: any CPU."""
+    list: any CPU. The device process (the simulated robot, the emulated CAN devices) runs on the
+    loop's CPUs: a virtual machine's CPU that the host stops then stops both together, and the
+    loop never sees the device fall silent while it ticks on another CPU."""
     if not settings.loop_cpu:
         return [], []
-    available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     loop = list(settings.loop_cpu)
-    others = [c for c in available if c not in loop]
-    return loop, others
+    return loop, list(loop)

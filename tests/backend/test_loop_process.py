@@ -291,3 +291,25 @@ def test_the_follower_looks_just_after_the_loop_publishes_its_next_due_tick():
     finally:
         host.ring.close()
         host.ring.unlink()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
+def test_a_pinned_loop_process_has_its_device_process_on_its_cpus(tmp_path):
+    """``loop_cpu``: the simulated robot's process runs on the loop's CPUs, so that a virtual
+    machine's CPU the host stops stops both together (never the device alone while the loop ticks
+    on another CPU: its frames would age out)."""
+    from serverproc import processes
+
+    cpu = max(os.sched_getaffinity(0))
+    srv = ServerProcess(tmp_path / "var", env={"CSR_LOOP_CPU": f"[{cpu}]"})
+    try:
+        with srv.client() as c:
+            wait_running(c, srv.operator())
+            assert _health(srv)["loop_process"]["realtime"]["cpus"] == [cpu]
+        spawned = [pid for pid, (ppid, _, cmd) in processes().items()
+                   if ppid == srv.proc.pid and b"spawn_main" in cmd]
+        assert len(spawned) == 2, spawned                              # the device process and the loop process
+        assert all(os.sched_getaffinity(pid) == {cpu} for pid in spawned), \
+            {pid: os.sched_getaffinity(pid) for pid in spawned}
+    finally:
+        srv.stop()
