@@ -48,7 +48,9 @@ def _problems(snap: dict) -> list[str]:
 #: Faults this virtual machine causes: when the host stops the CPU of the emulated devices for
 #: 50 ms (it does, now and then, above all while a browser starts or exits: README, "The
 #: service"), every node's TPDOs age out at once and the drives miss the master's heartbeat.
-MACHINE_STALL = ("can.pdo_stale", "can.heartbeat_lost", "driver.can.pdo_stale", "driver.can.heartbeat_lost")
+#: (the supervisor then reads the out-of-date channels as invalid: ``sensor.*.stale``).
+MACHINE_STALL = ("can.pdo_stale", "can.heartbeat_lost", "driver.can.pdo_stale", "driver.can.heartbeat_lost",
+                 "sensor.angle.stale", "sensor.force.stale", "sensor.encoder.stale")
 
 
 def _one_start(tmp_path, start: int, attempt: int) -> list[str]:
