@@ -83,6 +83,11 @@ def overlaps(stalls: dict) -> list[tuple[float, float, float]]:
     return [(e0 - s0, e1 - s1, e1 - e0) for s0, e0 in a for s1, e1 in b if s0 < e1 and s1 < e0]
 
 
+def alone(mine: list, theirs: list) -> int:
+    """How many of the stalls ``mine`` ([(start, end)] s) overlap none of ``theirs``."""
+    return sum(not any(s0 < e1 and s1 < e0 for s1, e1 in theirs) for s0, e0 in mine)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -114,10 +119,9 @@ def main() -> None:
               f"{counts[0]:>6} {counts[1]:>6} {counts[2]:>6} {steal[c] / tick if c < len(steal) else float('nan'):>8.2f}")
     both = overlaps(stalls)
     if len(cpus) >= 2:
-        alone = [len(stalls[c]) - len({i for i, (s0, e0) in enumerate(stalls[c]) for s1, e1 in stalls[o]
-                                       if s0 < e1 and s1 < e0}) for c, o in ((cpus[0], cpus[1]), (cpus[1], cpus[0]))]
-        print(f"stalls of both CPUs at once: {len(both)}; of one alone: CPU {cpus[0]} {alone[0]}, "
-              f"CPU {cpus[1]} {alone[1]}")
+        a, b = stalls[cpus[0]], stalls[cpus[1]]
+        print(f"stalls of both CPUs at once: {len(both)}; of one alone: CPU {cpus[0]} {alone(a, b)}, "
+              f"CPU {cpus[1]} {alone(b, a)}")
         for l0, l1, d in both:
             print(f"  both: CPU {cpus[0]} {l0 * 1e3:.1f} ms, CPU {cpus[1]} {l1 * 1e3:.1f} ms, "
                   f"CPU {cpus[1]} resumed {d * 1e3:+.1f} ms after CPU {cpus[0]}")

@@ -618,7 +618,8 @@ class ControlLoop:
         # a frame too old to act on (a device or bus stalled for a moment): hold the last command,
         # the integrators, the tension ramp and the references paused, until a fresh one comes (the
         # supervisor trips if none comes within max_sensor_age)
-        holding = self._state is LoopState.RUNNING and self.supervisor.too_old_to_act_on(frame)
+        holding = (self._state is LoopState.RUNNING and self._last_command is not None
+                   and self.supervisor.too_old_to_act_on(frame))
         self._sensor_holds += holding
         self._advance_clocks(float(frame.time), paused=holding)
         measured = self._last_good("angles", frame.joint_angles, frame.joint_angles_valid)
@@ -639,10 +640,10 @@ class ControlLoop:
         # control: T_T by the inverse dynamics at the desired state, L_T, the law
         inv = dynamics.inverse_dynamics(ref.angles, ref.rates, ref.accels, self.params)
         theory = kinematics.cable_path_lengths(ref.angles, self.params) - self._zero_lengths
-        if self._state is LoopState.RUNNING and not (holding and self._last_command is not None):
-            command = self.controller.update(theory, distances, inv.tensions, forces)
-        elif self._state is LoopState.RUNNING:  # holding on an old frame
+        if holding:
             command = self._last_command
+        elif self._state is LoopState.RUNNING:
+            command = self.controller.update(theory, distances, inv.tensions, forces)
         else:                                   # stopped: the integrators stay where they were
             command = self._last_command if self._last_command is not None else np.asarray(frame.motor_positions)
         if self._pending_mode is not None:

@@ -60,6 +60,7 @@ class LoopProcess:
         self.ring = SnapshotRing.create(ring_slots)
         self.spec = replace(spec, ring=self.ring.name)
         self.follow_period = 1.0 / follow_hz
+        self._follow_ticks = max(1, round(self.follow_period / self.period))   # loop ticks a follow period
         self.on_lost = on_lost
         self._ctx = mp.get_context("spawn")
         self._process: mp.process.BaseProcess | None = None
@@ -174,8 +175,7 @@ class LoopProcess:
         if latest is None or self.lost is not None:
             return self.follow_period
         tick, wall = latest[1].tick, latest[2]
-        every = max(1, round(self.follow_period / self.period))
-        due = (tick // every + 1) * every
+        due = (tick // self._follow_ticks + 1) * self._follow_ticks
         wait_s = wall + (due - tick) * self.period + FOLLOW_MARGIN - time.time()
         if wait_s < -self.period:                # the loop is not ticking on time: look again later
             return self.follow_period

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -29,9 +29,8 @@ from drivers.shm import SharedRecords
 EXTRA_BYTES = 1536                  # JSON of trips, faults and tension problems per record
 STATES = list(LoopState)
 MODES = ["open", "single", "dual"]
-STAT_FIELDS = ("period", "period_p50", "period_p99", "period_max", "jitter_p99", "compute_p50",
-               "compute_p99", "overruns", "ticks", "reference_delay", "sensor_holds")
-COUNTS = ("overruns", "ticks", "sensor_holds")      # the integer ones
+STAT_FIELDS = tuple(f.name for f in fields(LoopStats))
+COUNTS = frozenset(f.name for f in fields(LoopStats) if f.type == "int")      # the integer ones
 
 PAYLOAD = np.dtype([
     ("tick", "<i8"), ("time", "<f8"), ("wall_time", "<f8"), ("reference_time", "<f8"),
@@ -152,8 +151,7 @@ class SnapshotRing:
         r["state"] = STATES.index(snap.state)
         r["mode"] = MODES.index(snap.mode)
         st = snap.stats
-        r["stats"] = (st.period, st.period_p50, st.period_p99, st.period_max, st.jitter_p99,
-                      st.compute_p50, st.compute_p99, st.overruns, st.ticks, st.reference_delay, st.sensor_holds)
+        r["stats"] = [getattr(st, name) for name in STAT_FIELDS]
         if truth is not None:
             r["has_truth"] = 1
             r["truth_angles"] = truth.angles
