@@ -11,13 +11,13 @@ skips frames (the slot is overwritten); it never delays the loop or the other cl
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+import orjson
 
 from backend.control.snapshot import Snapshot
 from model.kinematics import world_joint_centres
@@ -56,22 +56,51 @@ def tension_classes(tensions, t_min: float, t_max: float) -> list[str]:
     return out.tolist()
 
 
-def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None,
-                     tension_window: tuple[float, float] | None = None) -> dict:
-    """The snapshot as the JSON object of :class:`backend.wire.Snapshot`. With the robot's
+def _encode_other(value):
+    """What orjson does not take itself: arrays of other dtypes, numpy scalars."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+def to_json(value) -> bytes:
+    """Compact JSON (UTF-8) of ``value``: numpy arrays and scalars, dataclasses and enums
+    included; a non-finite float (NaN, inf) as null. A few µs for a snapshot, where ``json.dumps``
+    of its lists took over 100 µs."""
+    return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY, default=_encode_other)
+
+
+def _trips(items) -> list[dict]:
+    return [{"code": t.code, "message": t.message, "time": getattr(t, "time", None)} for t in items]
+
+
+def snapshot_json(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None,
+                  tension_window: tuple[float, float] | None = None, sent_time: float | None = None) -> bytes:
+    """The snapshot as the JSON object of :class:`backend.wire.Snapshot` (UTF-8). With the robot's
     ``params``, also the joint centres of the commanded and the measured pose in the world frame;
     with the ``tension_window`` (T_min, T_max) N, each cable's :func:`tension_classes` (computed
-    here, once per message, so that no client needs kinematics or the rule of its own)."""
-    out = _clean(snap.to_dict())
+    here, once per message, so that no client needs kinematics or the rule of its own); with
+    ``sent_time`` (s since the epoch), that too."""
+    out = dict(snap.__dict__)              # the arrays, the state (an enum) and the stats (a dataclass) as they are
+    out["trips"], out["faults"] = _trips(snap.trips), _trips(snap.faults)
     out["tension_problems"] = [str(p) for p in snap.tension_problems]
     out["wall_time"] = wall_time
     if tension_window is not None:
         out["tension_classes"] = tension_classes(snap.measured_tensions, *tension_window)
     if params is not None:
-        out["joint_centres_desired"] = _clean(world_joint_centres(snap.desired_angles, snap.table_desired, params))
-        out["joint_centres_measured"] = _clean(world_joint_centres(snap.measured_angles, snap.table_measured,
-                                                                   params))
-    return out
+        out["joint_centres_desired"] = world_joint_centres(snap.desired_angles, snap.table_desired, params)
+        out["joint_centres_measured"] = world_joint_centres(snap.measured_angles, snap.table_measured, params)
+    if sent_time is not None:
+        out["sent_time"] = sent_time
+    return to_json(out)
+
+
+def snapshot_message(snap: Snapshot, wall_time: float | None = None, params: RobotParams | None = None,
+                     tension_window: tuple[float, float] | None = None) -> dict:
+    """:func:`snapshot_json` as JSON-safe Python values (lists, floats, None), for a response model."""
+    return orjson.loads(snapshot_json(snap, wall_time, params, tension_window))
 
 
 def _frame_text(latest: tuple[Snapshot, float], params: RobotParams | None,
@@ -79,9 +108,7 @@ def _frame_text(latest: tuple[Snapshot, float], params: RobotParams | None,
     """A telemetry frame: the snapshot's JSON with ``sent_time``, when the service encoded it (s
     since the epoch): a client splits its latency into the service's part (``sent_time -
     wall_time``) and the way to it."""
-    msg = snapshot_message(*latest, params=params, tension_window=tension_window)
-    msg["sent_time"] = time.time()
-    return json.dumps(msg, separators=(",", ":"))
+    return snapshot_json(*latest, params=params, tension_window=tension_window, sent_time=time.time()).decode()
 
 
 def jsonable(value):

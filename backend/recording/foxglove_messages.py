@@ -31,7 +31,7 @@ from foxglove.messages import (Color, FrameTransform, FrameTransforms, KeyValueP
                                LinePrimitiveLineType, Point3, Pose, Quaternion, SceneEntity, SceneEntityDeletion,
                                SceneEntityDeletionType, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
 
-from backend.telemetry import tension_classes
+from backend.telemetry import tension_classes, to_json
 from model._kinematics_kernels import forward_chain
 from model._per_params import per_params
 from model.export import hole_site_positions, to_urdf
@@ -275,11 +275,11 @@ def _colour(rgb, alpha: float = 1.0) -> Color:
     return c
 
 
-def _tension_colours(tensions, t_min: float, t_max: float) -> np.ndarray:
+def _tension_colours(tensions, t_min: float, t_max: float, classes) -> np.ndarray:
     # the scene's own rule and colours; imported here, not at the top: backend.scene imports viser
     from backend.scene.geometry import tension_colours
 
-    return tension_colours(tensions, t_min, t_max)
+    return tension_colours(tensions, t_min, t_max, classes)
 
 
 def cables(snap, params: RobotParams, tension_window: tuple[float, float], stamp_ns: int) -> bytes:
@@ -292,8 +292,8 @@ def cables(snap, params: RobotParams, tension_window: tuple[float, float], stamp
         return SceneUpdate().encode()
     ts = _timestamp(stamp_ns)
     t = np.asarray(snap.measured_tensions, dtype=float)
-    colours = _tension_colours(t, *tension_window)
     classes = tension_classes(t, *tension_window)
+    colours = _tension_colours(t, *tension_window, classes)
     entities = []
     for name, pts, rgb, tension, cls in zip(CABLE_NAMES, cable_points(snap.measured_angles, snap.table_measured,
                                                                        params), colours.tolist(), t.tolist(), classes):
@@ -329,32 +329,24 @@ def scene(path_points, obstacles: Iterable, stamp_ns: int) -> bytes:
                        entities=entities).encode()
 
 
-def _json_object(names: Sequence[str]) -> str:
-    return "{" + ",".join(f'"{n}":%s' for n in names) + "}"
-
-
-_ANGLES_JSON = ('{"measured_deg":' + _json_object(ANGLE_NAMES) + ',"desired_deg":' + _json_object(ANGLE_NAMES)
-                + ',"table_measured_mm":%s,"table_desired_mm":%s}')
-_TENSIONS_JSON = '{"measured_N":' + _json_object(CABLE_NAMES) + ',"desired_N":' + _json_object(CABLE_NAMES) + "}"
 _ANGLE_SCALE = np.concatenate([np.full(4 * N_JOINTS, 180.0 / math.pi), [1000.0, 1000.0]])
-
-
-def _json_numbers(values: list) -> tuple[str, ...]:
-    """JSON numbers (``repr`` of a float, as ``json.dumps`` writes it), null for a non-finite one."""
-    return tuple(repr(v) if math.isfinite(v) else "null" for v in values)
 
 
 def angles(snap) -> bytes:
     """JSON ``{"measured_deg": {"alpha_1": .., "beta_1": .., ..., "beta_6": ..}, "desired_deg": {..},
     "table_measured_mm": .., "table_desired_mm": ..}``: the joint angles in degrees and the table
     in mm (null for a non-finite value)."""
-    values = np.concatenate([np.ravel(snap.measured_angles), np.ravel(snap.desired_angles),
-                             [snap.table_measured, snap.table_desired]]) * _ANGLE_SCALE
-    return (_ANGLES_JSON % _json_numbers(values.tolist())).encode()
+    values = (np.concatenate([np.ravel(snap.measured_angles), np.ravel(snap.desired_angles),
+                              [snap.table_measured, snap.table_desired]]) * _ANGLE_SCALE).tolist()
+    n = len(ANGLE_NAMES)
+    return to_json({"measured_deg": dict(zip(ANGLE_NAMES, values[:n])),
+                    "desired_deg": dict(zip(ANGLE_NAMES, values[n:2 * n])),
+                    "table_measured_mm": values[-2], "table_desired_mm": values[-1]})
 
 
 def tensions(snap) -> bytes:
     """JSON ``{"measured_N": {"C1": .., ..., "C18": ..}, "desired_N": {..}}``: the cable tensions in N
     (null for a non-finite value)."""
-    values = np.concatenate([np.ravel(snap.measured_tensions), np.ravel(snap.desired_tensions)])
-    return (_TENSIONS_JSON % _json_numbers(values.astype(float).tolist())).encode()
+    values = np.concatenate([np.ravel(snap.measured_tensions), np.ravel(snap.desired_tensions)]).astype(float).tolist()
+    n = len(CABLE_NAMES)
+    return to_json({"measured_N": dict(zip(CABLE_NAMES, values[:n])), "desired_N": dict(zip(CABLE_NAMES, values[n:]))})

@@ -3,7 +3,6 @@ with the channels of Foxglove's conventions beside them (:mod:`backend.recording
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from pathlib import Path
@@ -16,7 +15,7 @@ from backend.recording.channels import (ANGLES_TOPIC, CABLES_TOPIC, EVENT_TOPIC,
                                         SNAPSHOT_TOPIC, TENSIONS_TOPIC, TF_TOPIC, recording_channels)
 from backend.recording.integrity import is_complete, repair
 from backend.recording.mcap_file import McapFile
-from backend.telemetry import snapshot_message
+from backend.telemetry import snapshot_json
 from backend.wire import Event
 
 
@@ -303,7 +302,7 @@ class Recorder:
             need_live = self.live is not None and self.live.active
             if self._file is None and not need_live:
                 return
-            data = json.dumps(snapshot_message(snap, wall), separators=(",", ":")).encode()
+            data = snapshot_json(snap, wall)
             stamp = int(wall * 1e9)
             if need_live:
                 self.live.log(SNAPSHOT_TOPIC, data, stamp)

@@ -115,7 +115,8 @@ class _Snap:
 def test_slow_clients_drop_frames_and_never_block(monkeypatch):
     import backend.telemetry as telemetry
 
-    monkeypatch.setattr(telemetry, "snapshot_message", lambda snap, wall, params=None, tension_window=None: {"tick": snap.tick})
+    monkeypatch.setattr(telemetry, "snapshot_json",
+                        lambda snap, wall, params=None, tension_window=None, sent_time=None: b'{"tick":%d}' % snap.tick)
 
     async def scenario():
         hub = telemetry.TelemetryHub(loop_rate_hz=500.0, telemetry_rate_hz=500.0)
