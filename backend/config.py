@@ -84,9 +84,17 @@ class Settings(BaseSettings):
     cpu_wake_latency_us: int | None = Field(0, ge=0, le=1_000_000, description="while the loop process "
                                             "runs, idle CPUs wake within this (µs; Linux PM QoS, "
                                             "/dev/cpu_dma_latency, root only; 0: they poll rather than halt); "
-                                            "\"off\" (None): the kernel's choice. A halted CPU of a virtual machine "
-                                            "takes ~0.1 ms to wake, which a loop sleeping between ticks pays "
-                                            "at every tick; this costs power, not CPU time")
+                                            "\"off\" (None): the kernel's choice. A halted CPU of a virtual "
+                                            "machine takes ~0.1 ms to wake, which a loop sleeping between ticks "
+                                            "pays at every tick; this costs power, not CPU time. It acts through "
+                                            "the kernel's cpuidle driver: without one /api/health says it has no "
+                                            "effect (see idle_pollers)")
+    idle_pollers: bool = Field(False, description="while the loop process runs, keep each of its CPUs from "
+                               "halting by a process at SCHED_IDLE that spins when nothing else runs: what "
+                               "cpu_wake_latency_us 0 does on a kernel without a cpuidle driver. Off: on a "
+                               "virtual machine the host reads CPUs kept busy as load and stops them more "
+                               "often (measured: p99 wake-up lateness halved, but stalls of both CPUs at once "
+                               "of 6-25 ms, which trip or hold the loop, and 2-3x the steal time)")
     loop_spin_s: float = Field(0.0, ge=0.0, le=2e-3, description="s before each tick the loop stops sleeping "
                                "and waits on the clock (0: sleep only). Waking a halted CPU costs ~0.1 ms on a "
                                "virtual machine; spinning buys that back for this fraction of a CPU's time")

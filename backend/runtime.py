@@ -245,7 +245,7 @@ class Runtime:
                         sim_device=None if device is None else device.spec,
                         settings=s.model_dump(mode="json", exclude={"token"}),
                         priority=s.loop_priority, cpus=tuple(loop_cpus),
-                        cpu_wake_latency_us=s.cpu_wake_latency_us,
+                        cpu_wake_latency_us=s.cpu_wake_latency_us, idle_pollers=s.idle_pollers,
                         report_path=str(s.data_dir / "loop-exit.json"))
         loop = LoopProcess(spec, self.params, config, on_lost=self._loop_lost)
         try:

@@ -38,10 +38,10 @@ REPO = Path(__file__).resolve().parents[1]
 BARE_LOOP = r"""
 import gc, json, os, sys, time
 rate, seconds, priority, spin = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
-wake_us = int(sys.argv[5])
-if wake_us >= 0:           # the CPU wake-up limit the service's loop process holds (PM QoS)
-    qos = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
-    os.write(qos, wake_us.to_bytes(4, sys.byteorder, signed=True))
+wake_us, poll = int(sys.argv[5]), sys.argv[6] == "poll"
+if wake_us >= 0 or poll:   # the hold on idle CPUs the service's loop process takes, as it takes it
+    from drivers.realtime import RealtimeReport, keep_cpus_awake
+    held = keep_cpus_awake(RealtimeReport(), wake_us if wake_us >= 0 else None, poll=poll)
 try:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     policy = f"SCHED_FIFO {priority}"
@@ -102,17 +102,17 @@ def chromium_launcher(directory: Path, chromium: str, nice: int) -> Path:
 
 
 def bare_loop(rate_hz: float, seconds: float, priority: int = 80, hogs: int = 0, spin: float = 0.0,
-              wake_latency_us: int | None = None) -> dict:
+              wake_latency_us: int | None = None, idle_pollers: bool = False) -> dict:
     """The bare ``SCHED_FIFO`` loop's period error (s): p50, p99, max, and its scheduling policy.
     It sleeps until ``spin`` s before each tick, then waits on the clock (the service's loop:
     ``LoopConfig.spin_s``, 0 by default: it only sleeps). ``wake_latency_us``: it holds that CPU
     wake-up limit while it runs, as the service's loop process does (``cpu_wake_latency_us``;
-    None: the kernel's choice)."""
+    None: the kernel's choice), and ``idle_pollers`` its pollers (``Settings.idle_pollers``)."""
     wake = -1 if wake_latency_us is None else wake_latency_us
     with cpu_hogs(hogs):
         out = subprocess.run([sys.executable, "-c", BARE_LOOP, str(rate_hz), str(seconds), str(priority), str(spin),
-                              str(wake)],
-                             capture_output=True, text=True, check=True, timeout=seconds + 60)
+                              str(wake), "poll" if idle_pollers else "-"],
+                             capture_output=True, text=True, check=True, timeout=seconds + 60, cwd=REPO)
     data = json.loads(out.stdout)
     err = period_errors(data["stamps"], 1.0 / rate_hz)
     return {"policy": data["policy"], "ticks": len(err), "error_p50": float(np.median(err)),

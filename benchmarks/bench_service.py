@@ -7,7 +7,8 @@ Prints, side by side on this machine:
 
 - **bare**: a bare Python loop at ``SCHED_FIFO`` priority at the loop rate (the limit here),
   alone and with two CPU hogs beside it (the baseline of the verdict), and alone holding the CPU
-  wake-up limit the service's loop process holds (``cpu_wake_latency_us``, 0 by default);
+  wake-up limit the service's loop process holds (``cpu_wake_latency_us``, 0 by default; with
+  ``--idle-pollers``, its idle pollers too);
 - **the service** (``csr serve``, default settings: the simulated prototype robot in dual
   loop, its loop in a real-time process of its own), in each phase of ``--seconds``:
 
@@ -152,6 +153,8 @@ def main() -> None:
                     "browser runs; it never gets CAP_SYS_NICE)")
     ap.add_argument("--client-processes", type=int, default=0, help="run the WebSocket clients in this many "
                     "processes of their own, as browsers are (0: in the benchmark's process)")
+    ap.add_argument("--idle-pollers", action="store_true", help="the service's loop process (and the bare loop "
+                    "beside it) keeps its CPUs from halting by idle-priority pollers (Settings.idle_pollers)")
     args = ap.parse_args()
     rate = args.loop_rate
 
@@ -161,14 +164,14 @@ def main() -> None:
           f"{args.clients} WebSocket clients {where}")
     bare = bare_loop(rate, args.seconds, args.priority)
     bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
-    bare_wake = bare_loop(rate, args.seconds, args.priority, wake_latency_us=0)
+    bare_wake = bare_loop(rate, args.seconds, args.priority, wake_latency_us=0, idle_pollers=args.idle_pollers)
     print(f"{'':30} {'period error, ms':^23} {'compute':>7} {'late':>6} {'overr.':>6} {'drops':>6} "
           f"{'latency':>7} {'service':>7} {'ratio':>7}")
     print(f"{'':30} {'p50':>7} {'p99':>7} {'max':>7} {'p99 ms':>7} {'':6} {'':6} {'':6} {'p99 ms':>7} "
           f"{'p99 ms':>7} {'to bare':>7}")
     print(row(f"bare loop ({bare['policy']})", bare, None))
     print(row("bare loop + 2 CPU hogs", bare_hogs, None))
-    print(row("bare loop, CPU wake <= 0 us", bare_wake, None))
+    print(row("bare loop, CPU wake <= 0 us" + (" + pollers" if args.idle_pollers else ""), bare_wake, None))
     # the verdict's baseline: the bare loop with hogs, measured before the service and again after
     # it (the host's own jitter drifts by several times within minutes here); their mean
     reference = bare_hogs["error_p99"]
@@ -176,14 +179,14 @@ def main() -> None:
     phases: dict[str, dict] = {}
     console_latency = None                   # (p50, p99 s, frames/s) of the console's page, beside Chromium
     env = {"CSR_LOOP_RATE_HZ": str(rate), "CSR_LOOP_PRIORITY": str(args.priority),
-           "CSR_TELEMETRY_RATE_HZ": str(min(50.0, rate))}
+           "CSR_TELEMETRY_RATE_HZ": str(min(50.0, rate)), "CSR_IDLE_POLLERS": str(args.idle_pollers).lower()}
     with start_server(env) as server:
         time.sleep(2.0)
         health = server.get("/api/health")
         rt = (health.get("loop_process") or {}).get("realtime") or {}
         print(f"{'':30} (service loop: {rt.get('policy')} {rt.get('priority')}, memory locked "
               f"{rt.get('memory_locked')}, CPU wake limit {rt.get('cpu_wake_latency_us')} us, "
-              f"refused: {rt.get('refused') or 'nothing'})")
+              f"idle pollers on CPUs {rt.get('idle_pollers') or 'none'}, refused: {rt.get('refused') or 'nothing'})")
 
         before = Counters.read(server)
         time.sleep(args.seconds)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 PR_SET_PDEATHSIG = 1
 CPU_LATENCY_QOS = "/dev/cpu_dma_latency"   # Linux PM QoS: the longest wake-up an idle CPU may take
+CPUIDLE_DRIVER = "/sys/devices/system/cpu/cpuidle/current_driver"   # what PM QoS acts through
 PARENT_DEATH_SIGNAL = signal.SIGUSR1     # what the kernel sends a child when its parent dies
 
 
@@ -32,6 +33,7 @@ class RealtimeReport:
     cpus: list[int] = field(default_factory=list)
     memory_locked: bool = False
     cpu_wake_latency_us: int | None = None    # the PM QoS limit held while the process runs (None: none)
+    idle_pollers: list[int] = field(default_factory=list)   # CPUs kept from halting by an idle poller
     gc: str = "automatic"
     parent_death_signal: bool = False
     kernel_model: str = ""           # the kernel's preemption model (kernel_preemption's first value)
@@ -107,6 +109,80 @@ def limit_cpu_wake_latency(report: RealtimeReport, microseconds: int | None,
     os.write(fd, int(microseconds).to_bytes(4, sys.byteorder, signed=True))
     report.cpu_wake_latency_us = int(microseconds)
     return fd
+
+
+IDLE_POLLER = r"""
+import ctypes, os, signal, sys
+cpu, parent = int(sys.argv[1]), int(sys.argv[2])
+ctypes.CDLL(None).prctl(1, int(signal.SIGKILL), 0, 0, 0)     # PR_SET_PDEATHSIG: die with the parent
+if os.getppid() != parent:
+    sys.exit(0)
+os.sched_setaffinity(0, {cpu})
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+while True:
+    pass
+"""
+
+
+class IdlePollers:
+    """One process per CPU at ``SCHED_IDLE`` that runs only when nothing else does, so that the CPU
+    never halts: what PM QoS's limit of 0 µs does through a cpuidle driver, for a kernel without
+    one (a virtual machine's, often; :func:`cpuidle_driver` says ``none``), whose idle CPUs always
+    halt and take ~0.1 ms to wake. Any other process preempts a poller at once and takes all the
+    CPU it wants (the idle class has a weight of 3 against a normal process's 1024); the pollers
+    die with this process (``PR_SET_PDEATHSIG``) or at :meth:`stop`.
+
+    Off by default (``Settings.idle_pollers``): a virtual machine's host sees CPUs kept busy as
+    load and takes them away more often. Measured on a 2-core Firecracker guest (``bare_stalls``,
+    90 s, two A/B pairs): p99 lateness 0.03 against 0.06 ms, but stalls of both CPUs at once over
+    5 ms 11 and 1 against 0 and 0 (up to 25 ms), steal time 0.22 / 0.10 against 0.07 / 0.05 s."""
+
+    def __init__(self, cpus):
+        import subprocess
+
+        self.cpus = sorted(int(c) for c in cpus)
+        self._procs = [subprocess.Popen([sys.executable, "-I", "-S", "-c", IDLE_POLLER, str(cpu), str(os.getpid())],
+                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL, close_fds=True)
+                       for cpu in self.cpus]
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self._procs]
+
+    def stop(self) -> None:
+        for p in self._procs:
+            p.kill()
+        for p in self._procs:
+            p.wait()
+        self._procs = []
+
+
+def cpuidle_driver(read=None) -> str | None:
+    """The kernel's cpuidle driver (``intel_idle``, ``acpi_idle``, ``haltpoll``, ...; ``none``: the
+    kernel has none, and its idle CPUs always halt), or None when that cannot be read."""
+    return (read or _read_text)(CPUIDLE_DRIVER)
+
+
+def keep_cpus_awake(report: RealtimeReport, microseconds: int | None, poll: bool = False, cpus=None,
+                    device: str = CPU_LATENCY_QOS, driver=None) -> tuple[int | None, IdlePollers | None]:
+    """The loop process's hold on its CPUs' idle states: the PM QoS wake-up limit of
+    ``microseconds`` (:func:`limit_cpu_wake_latency`; None: none) and, with ``poll``, an
+    :class:`IdlePollers` on ``cpus`` (default: this process's). PM QoS acts through the kernel's
+    cpuidle driver (``driver``: :func:`cpuidle_driver`'s answer, read when None); a kernel without
+    one (``none``) halts its idle CPUs whatever the limit, which ``report.refused`` then says.
+    Returns the PM QoS file descriptor (or None) and the pollers (or None);
+    ``report.cpu_wake_latency_us`` is the limit written, ``report.idle_pollers`` the CPUs polled."""
+    fd = limit_cpu_wake_latency(report, microseconds, device)
+    driver = cpuidle_driver() if driver is None else driver
+    if fd is not None and driver == "none" and not poll:
+        report.refused.append(f"CPU wake-up latency limit of {microseconds} us has no effect: the kernel has no "
+                              f"cpuidle driver and its idle CPUs halt (idle_pollers keeps them awake)")
+    pollers = None
+    if poll:
+        pollers = IdlePollers(sorted(os.sched_getaffinity(0)) if cpus is None else cpus)
+        report.idle_pollers = pollers.cpus
+    return fd, pollers
 
 
 def _read_text(path: str) -> str | None:

@@ -52,6 +52,7 @@ class LoopSpec:
     cpus: tuple[int, ...] = ()            # CPUs of the loop thread (empty: any)
     lock_memory: bool = True
     cpu_wake_latency_us: int | None = 0   # the PM QoS limit held while the loop runs (None: none)
+    idle_pollers: bool = False            # keep the loop's CPUs from halting by idle-priority pollers
     first_tick: int = 1
     report_path: str | None = None        # JSON written at exit: why, and how the robot was left
 
@@ -91,6 +92,7 @@ class LoopHost:
         self._estops_seen = self.ring.estop_requests
         self._truth = None
         self._wake_latency_fd: int | None = None     # held open: the CPU wake-up limit lasts while it is
+        self._idle_pollers: realtime.IdlePollers | None = None   # with spec.idle_pollers
         self.server_lost_at: float | None = None     # monotonic s
         self.exit_reason: str | None = None
         self.drives_off_at: float | None = None
@@ -110,7 +112,8 @@ class LoopHost:
         # so that no process of another CPU can preempt it while it holds the interpreter lock)
         lock = realtime.apply(None, cpus=list(self.spec.cpus) or None, lock_memory=self.spec.lock_memory)
         self.report.memory_locked, self.report.refused = lock.memory_locked, lock.refused
-        self._wake_latency_fd = realtime.limit_cpu_wake_latency(self.report, self.spec.cpu_wake_latency_us)
+        self._wake_latency_fd, self._idle_pollers = realtime.keep_cpus_awake(
+            self.report, self.spec.cpu_wake_latency_us, poll=self.spec.idle_pollers)
         self.report.kernel_model, self.report.kernel = realtime.kernel_preemption()
         params = RobotParams.from_toml(self.spec.robot_params) if self.spec.robot_params else RobotParams()
         if self.spec.payload_declared:
@@ -241,6 +244,9 @@ class LoopHost:
         if self._wake_latency_fd is not None:
             os.close(self._wake_latency_fd)
             self._wake_latency_fd = None
+        if self._idle_pollers is not None:
+            self._idle_pollers.stop()
+            self._idle_pollers = None
 
     def _write_report(self) -> None:
         if not self.spec.report_path:

@@ -96,7 +96,7 @@ def test_a_killed_loop_process_is_reported_commands_wait_and_a_reset_restarts_wh
 
 
 def test_a_killed_server_leaves_the_robot_stopped_and_nothing_running(tmp_path):
-    srv = ServerProcess(tmp_path / "var")
+    srv = ServerProcess(tmp_path / "var", env={"CSR_IDLE_POLLERS": "true"})    # its helpers must go too
     try:
         op = srv.operator()
         health = _health(srv)
@@ -104,14 +104,18 @@ def test_a_killed_server_leaves_the_robot_stopped_and_nothing_running(tmp_path):
         device_pid = health["sim_device"]["pid"]
         with srv.client() as c:
             wait_running(c, op)
+            from serverproc import processes
+            helpers = [pid for pid, (ppid, _, _) in processes().items() if ppid == loop_pid]   # idle pollers
+            assert _health(srv)["loop_process"]["realtime"]["idle_pollers"] == sorted(os.sched_getaffinity(0))
+            assert len(helpers) == len(os.sched_getaffinity(0)), helpers
             angles = [[0.0, 0.0] for _ in range(6)]
             angles[ALPHA3[0]][ALPHA3[1]] = 15.0
             assert c.post("/api/commands/joint-target", headers=op, json={"angles_deg": angles}).status_code == 200
             time.sleep(0.3)                                        # moving
         srv.kill()                                                 # SIGKILL the server only
         deadline = time.monotonic() + 10
-        while _alive(loop_pid) or _alive(device_pid):
-            assert time.monotonic() < deadline, "the loop or the device process is still running"
+        while _alive(loop_pid) or _alive(device_pid) or any(_alive(pid) for pid in helpers):
+            assert time.monotonic() < deadline, "the loop process, the device process or an idle poller still runs"
             time.sleep(0.05)
     finally:
         srv.kill()
@@ -236,12 +240,16 @@ def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
             assert (realtime["kernel_model"], realtime["kernel"]) == (model, sentence)
             if realtime["policy"] != "other" and model in ("none", "voluntary"):
                 assert any(sentence in w for w in before["warnings"]), before["warnings"]
-            # idle CPUs are kept from halting while the loop runs, or the health says why not
-            from drivers.realtime import CPU_LATENCY_QOS
+            # idle CPUs are kept from halting while the loop runs (PM QoS), or the health says why
+            # not: refused (not root), or of no effect (no cpuidle driver); idle pollers only when asked
+            from drivers.realtime import CPU_LATENCY_QOS, cpuidle_driver
+            assert realtime["idle_pollers"] == [], realtime
             if os.access(CPU_LATENCY_QOS, os.W_OK):
-                assert realtime["cpu_wake_latency_us"] == 0
+                assert realtime["cpu_wake_latency_us"] == 0, realtime
                 with open(CPU_LATENCY_QOS, "rb") as qos:
                     assert int.from_bytes(qos.read(4), sys.byteorder, signed=True) == 0
+                no_effect = [r for r in realtime["refused"] if "no cpuidle driver" in r]
+                assert len(no_effect) == (cpuidle_driver() == "none"), realtime["refused"]
             else:
                 assert realtime["cpu_wake_latency_us"] is None
                 assert any("CPU wake-up latency limit refused" in r for r in realtime["refused"])

@@ -1,5 +1,6 @@
 """The real-time settings' report: the kernel's preemption model, read as other machines show it,
-the CPU wake-up limit (PM QoS), and the nice values of the web side and the jobs."""
+the CPU wake-up limit (PM QoS, and the idle pollers where the kernel has no cpuidle driver), and
+the nice values of the web side and the jobs."""
 
 import os
 import shutil
@@ -152,3 +153,95 @@ def test_the_simulated_device_process_freezes_its_start_up_objects(tmp_path):
     out = json.loads(report.read_text())
     assert out["gc_frozen"] > 100_000, out
     assert out["gc_tracked"] < 0.1 * out["gc_frozen"], out
+
+
+# ----------------------------------------------------------------------------- idle pollers
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _wait_gone(pids, timeout: float = 10.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while any(_alive(p) for p in pids):
+        assert time.monotonic() < deadline, [p for p in pids if _alive(p)]
+        time.sleep(0.02)
+
+
+def _policy_when_set(pid: int, policy: int, timeout: float = 10.0) -> int:
+    """The scheduling policy of ``pid`` once it is ``policy`` (a poller sets its own at start)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while os.sched_getscheduler(pid) != policy and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return os.sched_getscheduler(pid)
+
+
+def test_idle_pollers_keep_each_cpu_busy_at_idle_priority_and_stop_with_the_hold(tmp_path):
+    """Asked for (``poll``), one process per CPU at SCHED_IDLE, pinned to it, keeps it from
+    halting beside the PM QoS limit; stopped with the hold. Not asked for, nothing is started."""
+    from drivers.realtime import keep_cpus_awake
+
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    cpus = sorted(os.sched_getaffinity(0))
+    report = RealtimeReport()
+    fd, pollers = keep_cpus_awake(report, 0, poll=True, cpus=cpus, device=str(device), driver="none")
+    try:
+        assert device.read_bytes() == (0).to_bytes(4, sys.byteorder) and report.cpu_wake_latency_us == 0
+        assert report.idle_pollers == cpus and report.refused == []        # the pollers do what PM QoS cannot
+        assert len(pollers.pids) == len(cpus)
+        for cpu, pid in zip(cpus, pollers.pids):
+            assert _policy_when_set(pid, os.SCHED_IDLE) == os.SCHED_IDLE
+            assert os.sched_getaffinity(pid) == {cpu}
+    finally:
+        os.close(fd)
+        pids = pollers.pids
+        pollers.stop()
+    _wait_gone(pids)
+    for driver, limit in (("intel_idle", 0), ("haltpoll", 0), ("none", None)):
+        report = RealtimeReport()
+        fd, pollers = keep_cpus_awake(report, limit, cpus=cpus, device=str(device), driver=driver)
+        assert pollers is None and report.idle_pollers == [] and report.refused == [], (driver, limit)
+        if fd is not None:
+            os.close(fd)
+
+
+def test_without_a_cpuidle_driver_a_wake_limit_is_said_to_have_no_effect(tmp_path):
+    """PM QoS acts through the kernel's cpuidle driver: without one (``none``) the limit is still
+    written, and the report says it changes nothing and what would."""
+    from drivers.realtime import keep_cpus_awake
+
+    device = tmp_path / "cpu_dma_latency"
+    for limit in (0, 25):
+        device.write_bytes(b"")
+        report = RealtimeReport()
+        fd, pollers = keep_cpus_awake(report, limit, device=str(device), driver="none")
+        os.close(fd)
+        assert device.read_bytes() == limit.to_bytes(4, sys.byteorder)
+        assert pollers is None and report.idle_pollers == []
+        assert len(report.refused) == 1, report.refused
+        assert "no cpuidle driver" in report.refused[0] and f"{limit} us" in report.refused[0]
+        assert "idle_pollers" in report.refused[0]
+
+
+def test_idle_pollers_die_with_the_process_that_started_them():
+    """A killed loop process leaves no poller running: each has the kernel's death signal."""
+    code = ("from drivers.realtime import IdlePollers; import os, sys, time; "
+            "p = IdlePollers(sorted(os.sched_getaffinity(0))); print(*p.pids, flush=True); time.sleep(60)")
+    owner = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO,
+                             env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        pids = [int(p) for p in owner.stdout.readline().split()]
+        assert len(pids) == len(os.sched_getaffinity(0))
+        assert all(_policy_when_set(pid, os.SCHED_IDLE) == os.SCHED_IDLE for pid in pids)
+    finally:
+        owner.kill()
+        owner.wait()
+    _wait_gone(pids)
