@@ -3,7 +3,8 @@
 Run: ``.venv/bin/python -m benchmarks.soak_service [--minutes 10]`` (loopback only).
 
 ``csr serve`` on the simulated prototype robot in dual loop (its default), under the load of
-the service benchmark (20 WebSocket telemetry clients, 30 REST reads/s), while a cycle runs
+the service benchmark (20 WebSocket telemetry clients in 4 processes of their own, as browsers
+are; 30 REST reads/s), while a cycle runs
 through what operators do: a joint move (a job), a tip path executed (a job), a teleoperation
 stream (20 Hz deadman updates of the tip for 4 s, then release), a joint target (a command).
 The state is polled at 5 Hz: every protective stop, e-stop or overrun trip is counted (and reset,
@@ -115,11 +116,14 @@ class Cycle:
         return None
 
 
-def run(seconds: float, *, clients: int = 20, rest_rate: float = 30.0, report=print) -> dict:
-    """Soak for ``seconds``; returns the figures (see the module docstring)."""
+def run(seconds: float, *, clients: int = 20, rest_rate: float = 30.0, client_processes: int = 4,
+        report=print) -> dict:
+    """Soak for ``seconds``; returns the figures (see the module docstring). The telemetry clients
+    run in ``client_processes`` processes of their own, as browsers do (0: in this one, beside the
+    work cycle, whose own load then shows in their latency)."""
     stops: list[str] = []
     with start_server() as server:
-        load = Load(server, clients, rest_rate, moves=False).start()
+        load = Load(server, clients, rest_rate, moves=False, client_processes=client_processes).start()
         cycle = Cycle(server).start()
         before = Counters.read(server)
         started = time.monotonic()
@@ -143,7 +147,7 @@ def run(seconds: float, *, clients: int = 20, rest_rate: float = 30.0, report=pr
                 time.sleep(0.2)
         finally:
             cycle.stop()
-            figures = phase_figures(server, min(seconds, 60.0), before, load.latencies)
+            figures = phase_figures(server, min(seconds, 60.0), before, load.latencies, load.service_latencies)
             load.stop()
         after_all = server.get("/api/state/timing", seconds=min(seconds, 60.0))
         sensor_holds = server.get("/api/state")["snapshot"]["stats"].get("sensor_holds", 0)
@@ -152,7 +156,8 @@ def run(seconds: float, *, clients: int = 20, rest_rate: float = 30.0, report=pr
             "overrun_trips": len(overrun_trips), "recorder_dropped": figures["recorder_dropped"],
             "recorded": figures["recorded"], "overruns": figures["overruns_in_phase"],
             "period_error_p99_last_minute": after_all["error_p99"], "worst_minute_p99": max(worst_p99, after_all["error_p99"]),
-            "latency_p99": figures.get("latency_p99"), "sensor_holds": sensor_holds,
+            "latency_p50": figures.get("latency_p50"), "latency_p99": figures.get("latency_p99"),
+            "service_latency_p99": figures.get("service_latency_p99"), "sensor_holds": sensor_holds,
             "cycle": cycle.done, "failures": cycle.failures,
             "rest_errors": load.errors}
 
@@ -160,14 +165,18 @@ def run(seconds: float, *, clients: int = 20, rest_rate: float = 30.0, report=pr
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--client-processes", type=int, default=4, help="processes the 20 WebSocket clients run in, "
+                    "as browsers do (0: the soak's own, beside its work cycle)")
     args = ap.parse_args()
-    print(f"soak: {args.minutes:g} min of 20 WebSocket clients + 30 REST/s with jobs, moves and teleoperation")
-    r = run(args.minutes * 60.0)
+    print(f"soak: {args.minutes:g} min of 20 WebSocket clients (in {args.client_processes or 'the soak'} "
+          f"processes) + 30 REST/s with jobs, moves and teleoperation")
+    r = run(args.minutes * 60.0, client_processes=args.client_processes)
     print(f"protective stops {r['protective_stops']}, overrun trips {r['overrun_trips']}, recorder drops "
           f"{r['recorder_dropped']} ({r['recorded']} snapshots recorded), loop overruns {r['overruns']}, "
           f"ticks held on an old sensor frame {r['sensor_holds']}")
-    print(f"period error p99: worst minute {r['worst_minute_p99'] * 1e3:.3f} ms; tick -> client latency p99 "
-          f"{(r['latency_p99'] or 0) * 1e3:.1f} ms")
+    print(f"period error p99: worst minute {r['worst_minute_p99'] * 1e3:.3f} ms; tick -> client latency p50 "
+          f"{(r['latency_p50'] or 0) * 1e3:.1f} ms, p99 {(r['latency_p99'] or 0) * 1e3:.1f} ms (in the service "
+          f"{(r['service_latency_p99'] or 0) * 1e3:.1f} ms)")
     print(f"work done: {r['cycle']}; failures: {r['failures'] or 'none'}; REST errors: {len(r['rest_errors'])}")
     for s in r["stops"]:
         print(f"  {s}")
