@@ -94,6 +94,7 @@ class LoopHost:
         self._wake_latency_fd: int | None = None     # held open: the CPU wake-up limit lasts while it is
         self._idle_pollers: realtime.IdlePollers | None = None   # with spec.idle_pollers
         self.server_lost_at: float | None = None     # monotonic s
+        self.told_to_stop = False                    # SIGTERM: someone (a service manager) stops this process
         self.exit_reason: str | None = None
         self.drives_off_at: float | None = None
         self.drives_off_requested_at: float | None = None
@@ -210,6 +211,10 @@ class LoopHost:
         deadline = self.server_lost_at + HOLD_BEFORE_DRIVES_OFF
         while time.monotonic() < deadline:
             time.sleep(0.001)
+        if self.told_to_stop:
+            self.exit_reason = "told to stop (SIGTERM)"
+            self._shutdown(hold=False)
+            return
         self.exit_reason = "the server died"
         self._shutdown(hold=False, before_report=self._label_server_loss)
 
@@ -284,6 +289,8 @@ def main(spec: LoopSpec, conn) -> None:
         # (Linux ties it to the creating thread): only a changed parent id is the server gone
         if signum == realtime.PARENT_DEATH_SIGNAL and os.getppid() == host.parent:
             return
+        if signum == signal.SIGTERM:
+            host.told_to_stop = True
         if host.server_lost_at is None:
             host.server_lost_at = time.monotonic()
             host.last_server_beat_age = host.server_lost_at - host.ring.server_heartbeat

@@ -20,6 +20,7 @@ scene use it as they would use a :class:`~backend.control.loop.ControlLoop`.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import threading
 import time
@@ -187,13 +188,30 @@ class LoopProcess:
         process.join(0.1)
         code = process.exitcode
         how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
-        self.lost = (f"the control loop process died ({how}); the drives brake on their own watchdog; "
-                     f"reset to start a new one")
+        ended = self._exit_report(process.pid) if code == 0 else None
+        if ended is not None and ended.get("exit"):
+            self.lost = (f"the control loop process ended ({ended['exit']}): it stopped the robot and turned the "
+                         f"drives off; reset to start a new one")
+        else:
+            self.lost = (f"the control loop process died ({how}); the drives brake on their own watchdog; "
+                         f"reset to start a new one")
         self.lost_at = time.monotonic()
         last = self.wall_time                      # the last tick it published: it died after that
         self.noticed_after = None if last is None else max(time.time() - last, 0.0)
         if self.on_lost is not None:
             self.on_lost(self.lost)
+
+    def _exit_report(self, pid: int) -> dict | None:
+        """The report the loop process ``pid`` wrote as it ended (why, how it left the robot), or
+        None: none written, unreadable, or an earlier process's."""
+        if not self.spec.report_path:
+            return None
+        try:
+            with open(self.spec.report_path) as f:
+                report = json.load(f)
+        except (OSError, ValueError):
+            return None
+        return report if isinstance(report, dict) and report.get("pid") == pid else None
 
     # ------------------------------------------------------------------ reading
     def _latest(self) -> tuple[int, Snapshot, float, Truth | None] | None:

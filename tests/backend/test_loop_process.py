@@ -95,6 +95,36 @@ def test_a_killed_loop_process_is_reported_commands_wait_and_a_reset_restarts_wh
         srv.stop()
 
 
+def test_a_loop_process_told_to_stop_stops_the_robot_and_the_server_says_why(tmp_path):
+    """SIGTERM to the loop process alone (a service manager stopping every process of the
+    service at once does so): it stops the robot, turns the drives off and exits; the server
+    reports that, not a death, and a reset brings a new loop back."""
+    srv = ServerProcess(tmp_path / "var")
+    try:
+        op = srv.operator()
+        with srv.client() as c:
+            wait_running(c, op)
+            pid = _health(srv)["loop_process"]["pid"]
+            os.kill(pid, signal.SIGTERM)
+            deadline = time.monotonic() + 5
+            while _health(srv)["loop_process"]["alive"]:
+                assert time.monotonic() < deadline, "the loop process told to stop did not end"
+                time.sleep(0.01)
+            status = _health(srv)["loop_process"]
+            assert "ended (told to stop (SIGTERM))" in status["lost"] and "drives off" in status["lost"], status
+            report = json.loads((tmp_path / "var" / "loop-exit.json").read_text())
+            assert report["pid"] == pid and report["exit"] == "told to stop (SIGTERM)", report
+            assert report["state"] == "protective_stop" and "server.lost" in report["trips"], report
+            assert report["server_lost"]["drives_off_after_s"] < 0.1, report     # drives off, answered
+            r = c.post("/api/commands/hold", headers=op)
+            assert r.status_code == 409 and "told to stop" in r.json()["detail"], r.text
+            assert c.post("/api/commands/reset", headers=op).status_code == 200
+            wait_running(c, op, timeout=30)
+            assert _health(srv)["loop_process"]["pid"] != pid
+    finally:
+        srv.stop()
+
+
 def test_a_killed_server_leaves_the_robot_stopped_and_nothing_running(tmp_path):
     srv = ServerProcess(tmp_path / "var", env={"CSR_IDLE_POLLERS": "true"})    # its helpers must go too
     try:
