@@ -26,6 +26,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
+from multiprocessing.connection import wait
 
 from drivers import realtime
 from backend.loophost.ring import SnapshotRing, Truth
@@ -33,6 +34,7 @@ from backend.loophost.ring import SnapshotRing, Truth
 HOLD_BEFORE_DRIVES_OFF = 0.02     # s between the protective stop and the drives off, when the server dies
 SWITCH_INTERVAL = 2e-4            # s, Python's thread switch interval here unless the settings say
 YOUNG_GC_EVERY = 100              # ticks between two collections of the youngest generation
+SERVE_BACKSTOP = 1.0              # s: the command wait's timeout (a request, a signal or the loop wakes it first)
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,12 @@ class LoopHost:
         self._idle_pollers: realtime.IdlePollers | None = None   # with spec.idle_pollers
         self.server_lost_at: float | None = None     # monotonic s
         self.told_to_stop = False                    # SIGTERM: someone (a service manager) stops this process
+        # wakes the command wait: the signal handlers' wake-up fd, and the loop thread on noticing
+        # the server gone; the wait sleeps otherwise, so that this thread takes the interpreter lock
+        # from the loop thread only for a request
+        self.wake_r, self.wake_w = os.pipe()
+        os.set_blocking(self.wake_r, False)
+        os.set_blocking(self.wake_w, False)
         self.exit_reason: str | None = None
         self.drives_off_at: float | None = None
         self.drives_off_requested_at: float | None = None
@@ -152,6 +160,7 @@ class LoopHost:
             self.server_lost_at = time.monotonic()
             self.last_server_beat_age = self.server_lost_at - self.ring.server_heartbeat
             self.loop.trip("server.lost", "the server process died: protective stop, then drives off")
+            self._wake()
         requests = self.ring.estop_requests
         if requests != self._estops_seen:
             self._estops_seen = requests
@@ -178,7 +187,10 @@ class LoopHost:
                 self._stop_after_server_loss()
                 return
             try:
-                if not self.conn.poll(0.005):
+                ready = wait([self.conn, self.wake_r], timeout=SERVE_BACKSTOP)
+                if self.wake_r in ready:
+                    self._drain_wakes()
+                if self.conn not in ready:
                     continue
                 request = self.conn.recv()
             except (EOFError, OSError):              # a killed server's pipe closes before it is reaped
@@ -189,6 +201,19 @@ class LoopHost:
                 continue
             self.conn.send(self._handle(*request))
         self._shutdown()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self.wake_w, b"\0")
+        except BlockingIOError:                  # already full of wake-ups: it wakes anyway
+            pass
+
+    def _drain_wakes(self) -> None:
+        try:
+            while os.read(self.wake_r, 4096):
+                pass
+        except BlockingIOError:
+            pass
 
     def _handle(self, req_id: int, method: str, args: tuple, kwargs: dict):
         try:
@@ -299,6 +324,7 @@ def main(spec: LoopSpec, conn) -> None:
                        else "the loop process was told to stop")
                 host.loop.trip("server.lost", f"{why}: protective stop, then drives off")
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # Ctrl-C is the server's to handle
+    signal.set_wakeup_fd(host.wake_w, warn_on_full_buffer=False)    # a signal wakes the command wait
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(realtime.PARENT_DEATH_SIGNAL, on_signal)
     try:
