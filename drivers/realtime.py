@@ -174,8 +174,7 @@ def keep_cpus_awake(report: RealtimeReport, microseconds: int | None, poll: bool
     Returns the PM QoS file descriptor (or None) and the pollers (or None);
     ``report.cpu_wake_latency_us`` is the limit written, ``report.idle_pollers`` the CPUs polled."""
     fd = limit_cpu_wake_latency(report, microseconds, device)
-    driver = cpuidle_driver() if driver is None else driver
-    if fd is not None and driver == "none" and not poll:
+    if fd is not None and not poll and (cpuidle_driver() if driver is None else driver) == "none":
         report.refused.append(f"CPU wake-up latency limit of {microseconds} us has no effect: the kernel has no "
                               f"cpuidle driver and its idle CPUs halt (idle_pollers keeps them awake)")
     pollers = None

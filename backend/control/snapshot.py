@@ -63,22 +63,6 @@ class Snapshot:
     reference_time: float = 0.0    # s, the references' clock: ``time`` less the stalls (see ControlLoop)
     tensioning: bool = False       # the start-up / after-reset tension ramp runs, slack check not armed yet
 
-    def to_dict(self) -> dict:
-        """JSON-ready dict (lists of floats)."""
-        out = {}
-        for name, value in self.__dict__.items():
-            if isinstance(value, np.ndarray):
-                out[name] = value.tolist()
-            elif isinstance(value, Enum):
-                out[name] = value.value
-            elif name in ("trips", "faults"):
-                out[name] = [dict(code=t.code, message=t.message, time=getattr(t, "time", None)) for t in value]
-            elif name == "stats":
-                out[name] = dict(value.__dict__)
-            else:
-                out[name] = value
-        return out
-
 
 def frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)

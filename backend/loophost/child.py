@@ -236,12 +236,8 @@ class LoopHost:
         deadline = self.server_lost_at + HOLD_BEFORE_DRIVES_OFF
         while time.monotonic() < deadline:
             time.sleep(0.001)
-        if self.told_to_stop:
-            self.exit_reason = "told to stop (SIGTERM)"
-            self._shutdown(hold=False)
-            return
-        self.exit_reason = "the server died"
-        self._shutdown(hold=False, before_report=self._label_server_loss)
+        self.exit_reason = "told to stop (SIGTERM)" if self.told_to_stop else "the server died"
+        self._shutdown(hold=False, before_report=None if self.told_to_stop else self._label_server_loss)
 
     def _label_server_loss(self) -> None:
         """Its death, or only its channel closing (it lives on: the robot is not its any more).

@@ -50,6 +50,14 @@ def _move_alpha3(c, op, degrees: float) -> None:
     assert c.get(f"/api/jobs/{job}").json()["state"] == "succeeded"
 
 
+def _wait_loop_process_gone(srv, failure: str, timeout: float = 5.0) -> None:
+    """Until the server's health says its loop process is not alive (``failure`` after ``timeout`` s)."""
+    deadline = time.monotonic() + timeout
+    while _health(srv)["loop_process"]["alive"]:
+        assert time.monotonic() < deadline, failure
+        time.sleep(0.01)
+
+
 def test_a_killed_loop_process_is_reported_commands_wait_and_a_reset_restarts_where_the_robot_is(tmp_path):
     srv = ServerProcess(tmp_path / "var")
     try:
@@ -65,10 +73,7 @@ def test_a_killed_loop_process_is_reported_commands_wait_and_a_reset_restarts_wh
             killed_at = time.monotonic()
             os.kill(pid, signal.SIGKILL)
             # noticed without a request asking: the server's own record of when
-            deadline = time.monotonic() + 5
-            while _health(srv)["loop_process"]["alive"]:
-                assert time.monotonic() < deadline, "the server did not notice the loop process died"
-                time.sleep(0.01)
+            _wait_loop_process_gone(srv, "the server did not notice the loop process died")
             status = _health(srv)["loop_process"]
             assert "died (killed by signal 9)" in status["lost"], status
             assert status["noticed_after_s"] is not None
@@ -106,10 +111,7 @@ def test_a_loop_process_told_to_stop_stops_the_robot_and_the_server_says_why(tmp
             wait_running(c, op)
             pid = _health(srv)["loop_process"]["pid"]
             os.kill(pid, signal.SIGTERM)
-            deadline = time.monotonic() + 5
-            while _health(srv)["loop_process"]["alive"]:
-                assert time.monotonic() < deadline, "the loop process told to stop did not end"
-                time.sleep(0.01)
+            _wait_loop_process_gone(srv, "the loop process told to stop did not end")
             status = _health(srv)["loop_process"]
             assert "ended (told to stop (SIGTERM))" in status["lost"] and "drives off" in status["lost"], status
             report = json.loads((tmp_path / "var" / "loop-exit.json").read_text())
