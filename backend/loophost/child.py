@@ -8,8 +8,11 @@ Started by :class:`backend.loophost.client.LoopProcess` (``multiprocessing``, sp
    latched fault its last controller left (the drives brake when their controller goes) and
    starts the :class:`~backend.control.loop.ControlLoop` (hold the measured pose, tension up,
    then the configured mode: the same start as after any reset);
-3. publishes every tick into the shared snapshot ring, and serves the command channel: each
-   request is a call of the loop's public methods, answered with its value or its error;
+3. publishes every tick into the shared snapshot ring, rings the server's :class:`Doorbell`
+   on every ``doorbell_every``-th tick and on a change of state (so that the server's follower
+   sleeps until a tick is there, rather than guessing when it will be), and serves the command
+   channel: each request is a call of the loop's public methods, answered with its value or its
+   error;
 4. watches its parent every tick: when the server is gone (its process id changes) it trips a
    protective stop at once, holds for ``HOLD_BEFORE_DRIVES_OFF`` s, turns the drives off,
    closes the driver and exits. An e-stop requested through the ring's counter is taken at the
@@ -57,6 +60,35 @@ class LoopSpec:
     idle_pollers: bool = False            # keep the loop's CPUs from halting by idle-priority pollers
     first_tick: int = 1
     report_path: str | None = None        # JSON written at exit: why, and how the robot was left
+    doorbell_every: int = 5               # ticks between two rings of the server's doorbell
+
+
+class Doorbell:
+    """The loop thread's word to the server's follower that a tick it wants is in the ring: one
+    byte down a pipe on every ``every``-th tick and on any change of the loop's state. The write
+    end is non-blocking: a follower that does not read (stalled, gone) fills the pipe and the
+    rings are dropped, never waited for; a closed pipe is left alone. ``fd``: the write end."""
+
+    def __init__(self, fd: int, every: int):
+        os.set_blocking(fd, False)
+        self.fd = fd
+        self.every = max(1, int(every))
+        self._state = None
+        self.rung = 0
+        self.dropped = 0          # rings the full pipe did not take
+
+    def after_publish(self, tick: int, state) -> None:
+        """Ring if ``tick`` is one the follower wants or ``state`` changed (the loop thread)."""
+        if tick % self.every and state == self._state:
+            return
+        self._state = state
+        try:
+            os.write(self.fd, b"\0")
+            self.rung += 1
+        except BlockingIOError:          # the follower is behind: it reads the newest tick anyway
+            self.dropped += 1
+        except OSError:                  # the server's end closed: nobody to tell
+            pass
 
 
 def _make_driver(spec: LoopSpec):
@@ -82,9 +114,13 @@ def _make_driver(spec: LoopSpec):
 class LoopHost:
     """The loop process's side of the boundary: ring publisher, watchdogs, command server."""
 
-    def __init__(self, spec: LoopSpec, conn):
+    def __init__(self, spec: LoopSpec, conn, doorbell=None):
+        """``conn``: the command channel; ``doorbell``: the write end of the follower's doorbell
+        pipe (a ``multiprocessing`` connection, written raw), or None."""
         self.spec = spec
         self.conn = conn
+        self._doorbell_conn = doorbell               # kept: it owns the file descriptor
+        self.doorbell = None if doorbell is None else Doorbell(doorbell.fileno(), spec.doorbell_every)
         self.report = realtime.RealtimeReport()
         self.parent = os.getppid()
         self.ring = SnapshotRing.attach(spec.ring)
@@ -175,6 +211,8 @@ class LoopHost:
             except Exception:  # noqa: BLE001 - no truth this tick
                 truth = None
         self.ring.write(snap, time.time(), truth, self.loop.last_compute, self.loop.last_start_wall)
+        if self.doorbell is not None:
+            self.doorbell.after_publish(snap.tick, snap.state)
         if snap.tick % YOUNG_GC_EVERY == 0:
             realtime.collect_young()
 
@@ -301,9 +339,10 @@ LOOP_METHODS = frozenset({"set_mode", "set_gains", "set_payload", "set_joint_tar
                           "explain_estop", "reset", "trip"}) | LOOP_PROPERTIES
 
 
-def main(spec: LoopSpec, conn) -> None:
-    """The loop process (the ``multiprocessing`` target)."""
-    host = LoopHost(spec, conn)
+def main(spec: LoopSpec, conn, doorbell=None) -> None:
+    """The loop process (the ``multiprocessing`` target): ``conn`` the command channel,
+    ``doorbell`` the write end of the follower's doorbell pipe."""
+    host = LoopHost(spec, conn, doorbell)
 
     def on_signal(signum, frame):        # the parent's death signal, or someone stopping this process
         # the death signal also comes when the server *thread* that started this process ends

@@ -4,8 +4,9 @@ scene use it as they would use a :class:`~backend.control.loop.ControlLoop`.
 
 - **Snapshots** come from the shared ring (:mod:`backend.loophost.ring`): :attr:`snapshot` is
   the newest (decoded once per new record), :meth:`read_since` gives every record after a
-  cursor (the recorder), listeners get the newest snapshot at ``follow_hz``, each just after
-  the loop published it (the follower keeps step with the loop's ticks).
+  cursor (the recorder), listeners get the newest snapshot at ``follow_hz``, each as soon as
+  the loop published it: the loop process rings a doorbell (a pipe) on every tick the follower
+  wants and on a change of state, and the follower sleeps on it.
 - **Commands** cross a pipe as calls of the loop's methods; a refusal comes back as the same
   exception with the same message (:class:`~backend.control.loop.LoopCommandError`,
   :class:`~backend.control.loop.ReferenceSuperseded`). The e-stop takes the shortest path:
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import threading
 import time
 from dataclasses import replace
@@ -42,8 +44,19 @@ from model.params import RobotParams
 
 START_TIMEOUT = 120.0        # s for a loop process to report ready (a cold machine compiles kernels)
 CALL_TIMEOUT = 30.0          # s for a command to be answered
-FOLLOW_MARGIN = 0.4e-3       # s after a tick's expected publication the follower looks for it
-FOLLOW_MIN_WAIT = 0.25e-3    # s the follower waits at least between two looks
+
+
+def _drain(bell) -> bool:
+    """Empty the doorbell pipe (its rings say only "look"); False once its write end is closed."""
+    try:
+        while True:
+            data = os.read(bell.fileno(), 4096)
+            if not data:
+                return False
+            if len(data) < 4096:
+                return True
+    except BlockingIOError:
+        return True
 
 
 class LoopUnavailable(LoopCommandError):
@@ -59,13 +72,14 @@ class LoopProcess:
         self.config = config
         self.period = 1.0 / config.rate_hz
         self.ring = SnapshotRing.create(ring_slots)
-        self.spec = replace(spec, ring=self.ring.name)
         self.follow_period = 1.0 / follow_hz
-        self._follow_ticks = max(1, round(self.follow_period / self.period))   # loop ticks a follow period
+        # the doorbell rings every follow period's ticks
+        self.spec = replace(spec, ring=self.ring.name, doorbell_every=max(1, round(self.follow_period / self.period)))
         self.on_lost = on_lost
         self._ctx = mp.get_context("spawn")
         self._process: mp.process.BaseProcess | None = None
         self._conn = None
+        self._doorbell = None                          # the read end of the loop process's doorbell pipe
         self._call_lock = threading.Lock()
         self._req = 0
         self._listeners: list[Callable[[Snapshot], None]] = []
@@ -93,11 +107,14 @@ class LoopProcess:
 
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
+        bell, bell_child = self._ctx.Pipe(duplex=False)       # read end here, write end there
         last = self.snapshot
         spec = replace(self.spec, first_tick=1 if last is None else last.tick + 1)
-        process = self._ctx.Process(target=child_main, args=(spec, child), name="csr-loop", daemon=True)
+        process = self._ctx.Process(target=child_main, args=(spec, child, bell_child), name="csr-loop", daemon=True)
         process.start()
         child.close()
+        bell_child.close()
+        os.set_blocking(bell.fileno(), False)
         deadline = time.monotonic() + START_TIMEOUT
         while not parent.poll(0.05):
             if not process.is_alive():
@@ -109,7 +126,10 @@ class LoopProcess:
         if kind != "ready":
             process.join(5)
             raise RuntimeError(f"the loop process could not start: {info}")
+        old_bell, self._doorbell = self._doorbell, bell
         self._process, self._conn = process, parent
+        if old_bell is not None:
+            old_bell.close()
         self.pid = info["pid"]
         self.realtime = info["realtime"]
         self.started_at = time.monotonic()
@@ -135,6 +155,9 @@ class LoopProcess:
         if self._conn is not None:
             self._conn.close()
             self._conn = None
+        if self._doorbell is not None:
+            self._doorbell.close()
+            self._doorbell = None
         self.ring.close()
         self.ring.unlink()
 
@@ -144,18 +167,22 @@ class LoopProcess:
 
     # ------------------------------------------------------------------ follower thread
     def _follow(self) -> None:
+        """Beat the server's heartbeat, notice the loop process's death, and give the listeners
+        each new snapshot the doorbell announces (or, without a ring, one each follow period)."""
         last_dispatched = None
-        timeout = self.follow_period
         while not self._stopping.is_set():
             self.ring.beat()
-            process = self._process
+            process, bell = self._process, self._doorbell
             if process is not None and self.lost is None:
-                if wait([process.sentinel], timeout=timeout):
+                waits = [process.sentinel] if bell is None or bell.closed else [process.sentinel, bell]
+                ready = wait(waits, timeout=self.follow_period)
+                if process.sentinel in ready:
                     self._noticed_death(process)
+                elif bell in ready and not _drain(bell):
+                    bell.close()             # the loop process's end closed: it is ending; wait on its sentinel
             else:
-                time.sleep(timeout)
+                time.sleep(self.follow_period)
             latest = self._latest()
-            timeout = self._until_next_follow(latest)
             if latest is None or (latest[0], self.lost) == last_dispatched:
                 continue
             last_dispatched = (latest[0], self.lost)
@@ -167,20 +194,6 @@ class LoopProcess:
                     fn(snap)
                 except Exception:  # noqa: BLE001 - a listener's error must not stop the follower
                     pass
-
-    def _until_next_follow(self, latest) -> float:
-        """s until the follower's next look: just after the loop publishes the next tick whose
-        number is a multiple of the follow period's ticks (the follower keeps step with the loop's
-        ticks, so a listener gets a tick within ~``FOLLOW_MARGIN`` of its publication rather than
-        up to a follow period later); a follow period while the loop is not ticking on time."""
-        if latest is None or self.lost is not None:
-            return self.follow_period
-        tick, wall = latest[1].tick, latest[2]
-        due = (tick // self._follow_ticks + 1) * self._follow_ticks
-        wait_s = wall + (due - tick) * self.period + FOLLOW_MARGIN - time.time()
-        if wait_s < -self.period:                # the loop is not ticking on time: look again later
-            return self.follow_period
-        return min(max(wait_s, FOLLOW_MIN_WAIT), self.follow_period)
 
     def _noticed_death(self, process) -> None:
         if self._stopping.is_set():

@@ -301,36 +301,47 @@ def test_a_stalled_server_does_not_stall_the_loop(tmp_path):
         srv.stop()
 
 
-def test_the_follower_looks_just_after_the_loop_publishes_its_next_due_tick():
-    """The server's follower gives its listeners (telemetry, scene) the newest snapshot at
-    follow_hz, keeping step with the loop's ticks: it looks ``FOLLOW_MARGIN`` after the next tick
-    whose number is a multiple of a follow period's ticks is due to be published, so a frame is
-    not up to a follow period old when it leaves. A loop not ticking on time is looked at a follow
-    period later (no busy waiting)."""
-    from backend.control.loop import LoopConfig
-    from backend.loophost.child import LoopSpec
-    from backend.loophost.client import FOLLOW_MARGIN, FOLLOW_MIN_WAIT, LoopProcess
-    from model.params import RobotParams
+def test_the_loop_rings_the_followers_doorbell_on_due_ticks_and_state_changes_and_never_waits():
+    """The loop thread tells the server's follower that a tick it wants is in the ring (every
+    ``doorbell_every``-th tick, and any change of state at once) by a byte down a pipe; a follower
+    that does not read fills the pipe and the rings are dropped, never waited for; a closed
+    follower end is no error of the loop's."""
+    from backend.loophost.child import Doorbell
+    from backend.loophost.client import _drain
 
-    host = LoopProcess(LoopSpec(ring="", driver="sim", loop_config={}), RobotParams(), LoopConfig(rate_hz=500.0),
-                       ring_slots=16, follow_hz=100.0)
+    r, w = os.pipe()
     try:
-        host.lost = None
-        period, follow = host.period, host.follow_period                  # 2 ms; 10 ms = 5 ticks
+        bell = Doorbell(w, every=5)
+        states = ["running"] * 12 + ["estop"] * 3
+        for tick, state in enumerate(states, start=1):
+            bell.after_publish(tick, state)
+        assert bell.rung == 5                          # tick 1 (a first state), 5, 10, 13 (e-stop), 15
+        assert os.read(r, 100) == b"\0" * 5
+        capacity = 1 << 20                             # more rings than any pipe holds
+        for tick in range(20, 20 + 5 * capacity, 5):
+            bell.after_publish(tick, "estop")
+        assert bell.dropped > 0 and bell.rung + bell.dropped == 5 + capacity
+        os.set_blocking(r, False)
 
-        def wait_after(tick: int, published_ago: float) -> float:
-            return host._until_next_follow((tick, _snap(tick), time.time() - published_ago, None))
-
-        assert wait_after(7, 0.0) == pytest.approx(3 * period + FOLLOW_MARGIN, abs=3e-4)     # tick 10 next
-        assert wait_after(9, 1.5e-3) == pytest.approx(period - 1.5e-3 + FOLLOW_MARGIN, abs=3e-4)
-        assert wait_after(10, 0.0) == follow                               # tick 15: beyond a follow period
-        assert wait_after(9, period + 2 * FOLLOW_MARGIN) == FOLLOW_MIN_WAIT  # tick 10 a moment late: soon again
-        assert wait_after(9, 10 * period) == follow                        # the loop not ticking on time
-        host.lost = "the control loop process died"
-        assert wait_after(7, 0.0) == follow
+        class End:                                     # the follower's end, as a connection is
+            def fileno(self):
+                return r
+        assert _drain(End()) is True                   # emptied, all at once
+        with pytest.raises(BlockingIOError):
+            os.read(r, 1)
+        os.close(w)
+        w = None
+        assert _drain(End()) is False                  # the loop process's end closed
     finally:
-        host.ring.close()
-        host.ring.unlink()
+        os.close(r)
+        if w is not None:
+            os.close(w)
+    r2, w2 = os.pipe()
+    os.close(r2)
+    try:
+        Doorbell(w2, every=1).after_publish(1, "running")   # nobody listening: no error for the loop
+    finally:
+        os.close(w2)
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
