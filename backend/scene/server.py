@@ -43,6 +43,7 @@ import contextlib
 import io
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -56,9 +57,51 @@ from backend.scene.inputs import SceneInputs, on_raw_connect, on_raw_disconnect
 from backend.scene.plan_animation import PlanAnimation
 from backend.scene.replay import SceneReplay
 from backend.teleop import teleop_of
+from backend.telemetry import tension_classes
 from model.kinematics import pose_from_angles
 
 _DEFAULT_T_MIN = SupervisorLimits().min_tension    # N: the supervisor's default, for the colours without a loop
+
+
+ANGLE_STEP = 1e-3            # rad of a measured angle that counts as a visible move (0.06 deg: the tip
+#                              moves < 1 mm; a reading toggles over 2-3 steps of 1.9e-4 rad at rest)
+COMMAND_STEP = 1e-6          # rad of a commanded angle
+TABLE_STEP = 2e-5            # m of the table
+COLOUR_STEP = 8              # of 255: a nominal cable's colour change redrawn (a tension's noise moves it 1-2)
+
+
+@dataclass(frozen=True, eq=False)
+class RobotLook:
+    """What the drawn robot shows: measured and commanded angles (6, 2) rad, table positions (2,)
+    m, cable colours (18, 3) uint8 and tension classes (18,), and the scene's own state (view
+    version, mode, teleoperation, traced job) that changes what is drawn."""
+
+    measured: np.ndarray
+    desired: np.ndarray
+    table: np.ndarray
+    colours: np.ndarray
+    classes: tuple
+    scene_state: tuple
+
+    @classmethod
+    def of(cls, snap, tension_window: tuple[float, float], scene_state: tuple) -> "RobotLook":
+        classes = tension_classes(snap.measured_tensions, *tension_window)
+        return cls(np.asarray(snap.measured_angles), np.asarray(snap.desired_angles),
+                   np.array([snap.table_measured, snap.table_desired]),
+                   tension_colours(snap.measured_tensions, *tension_window, classes=classes).astype(int),
+                   tuple(classes), scene_state)
+
+    def visibly_differs(self, drawn: "RobotLook") -> bool:
+        """Whether this look differs from ``drawn`` by more than noise: any change of the scene's
+        state or of a cable's class (slack, nominal, high, overload), a colour change of
+        ``COLOUR_STEP`` levels, or a move of ``ANGLE_STEP`` (measured), ``COMMAND_STEP``
+        (commanded) or ``TABLE_STEP``; a teleoperation session always (its target moves)."""
+        if self.scene_state != drawn.scene_state or self.classes != drawn.classes or self.scene_state[2]:
+            return True
+        return bool(np.abs(self.colours - drawn.colours).max() >= COLOUR_STEP
+                    or np.abs(self.measured - drawn.measured).max() > ANGLE_STEP
+                    or np.abs(self.desired - drawn.desired).max() > COMMAND_STEP
+                    or np.abs(self.table - drawn.table).max() > TABLE_STEP)
 
 
 class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras, SceneReplay):
@@ -123,21 +166,15 @@ class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras, SceneRe
         return self.runtime.tension_window() or (_DEFAULT_T_MIN, self.params.max_tension)
 
     def _needs_redraw(self, snap) -> bool:
-        """Whether the robot moved visibly since the last drawing (sensor noise at rest does not
-        count): a still robot costs no messages, so the browser and the loop stay unloaded."""
-        key = (np.asarray(snap.measured_angles), np.asarray(snap.desired_angles),
-               np.array([snap.table_measured, snap.table_desired]),
-               tension_colours(snap.measured_tensions, *self._tension_window()),
-               self.state.version, self._mode, self.teleop.active_target is not None, self._trace_job)
-        last = self._last_drawn
+        """Whether the robot moved or its cables changed visibly since the last drawing (sensor
+        noise at rest does not count): a still robot costs no messages, so the browser (whose 3D
+        view renders only after a change) and the loop stay unloaded."""
+        key = RobotLook.of(snap, self._tension_window(),
+                           (self.state.version, self._mode, self.teleop.active_target is not None, self._trace_job))
+        if self._last_drawn is not None and not key.visibly_differs(self._last_drawn):
+            return False                             # compare the next frames with what is on screen
         self._last_drawn = key
-        if last is None or key[4:] != last[4:] or not np.array_equal(key[3], last[3]):
-            return True
-        if (np.abs(key[0] - last[0]).max() > 3e-4 or np.abs(key[1] - last[1]).max() > 1e-6
-                or np.abs(key[2] - last[2]).max() > 2e-5 or self.teleop.active_target is not None):
-            return True
-        self._last_drawn = last                      # compare the next frames with what is on screen
-        return False
+        return True
 
     def _draw_robot(self, snap) -> None:
         view = self.state.view

@@ -514,6 +514,49 @@ def test_drawing_helpers():
         ["slack", "nominal", "high", "overload", "slack"]
 
 
+def test_a_still_robot_is_not_redrawn_for_its_sensors_noise_and_a_visible_change_is():
+    """The scene redraws the robot (and the browser renders, software WebGL costing about a CPU
+    for a second per few frames) only for a visible change: the angle readings toggling over their
+    quantisation steps and a tension's noise moving a cable's colour by a level or two at rest are
+    none; a move, a cable changing class (slack, high, overload), a drifting colour and any change
+    of the scene's own state are."""
+    from backend.control.snapshot import Snapshot
+    from backend.scene.server import ANGLE_STEP, RobotLook
+
+    window = (5.0, 200.0)
+    rng = np.random.default_rng(4)
+    base_angles = np.full((6, 2), 0.1)
+    base_tensions = np.linspace(20.0, 120.0, 18)
+
+    def snap(angles=base_angles, tensions=base_tensions, table=0.1):
+        return Snapshot(tick=1, time=0.0, state=LoopState.RUNNING, mode="dual", measured_angles=angles,
+                        desired_angles=base_angles, table_measured=table, table_desired=0.1,
+                        measured_tensions=tensions, desired_tensions=tensions, motor_command=np.zeros(18),
+                        motor_positions=np.zeros(18), theory_lengths=np.zeros(18), measured_distances=np.zeros(18),
+                        reference_done=True)
+
+    def look(s, state=(0, "view", False, None)):
+        return RobotLook.of(s, window, state)
+
+    drawn = look(snap())
+    step = 2 * np.pi / 2 ** 15                                  # the prototype's angle resolution
+    for _ in range(200):                                        # noise at rest: never a redraw
+        noisy_angles = base_angles + step * rng.integers(-2, 3, (6, 2))
+        noisy_tensions = base_tensions + rng.normal(0.0, 0.5, 18)
+        assert not look(snap(noisy_angles, noisy_tensions)).visibly_differs(drawn)
+    moved = base_angles.copy()
+    moved[3, 0] += 1.5 * ANGLE_STEP
+    assert look(snap(moved)).visibly_differs(drawn)                         # a move
+    assert look(snap(table=0.1 + 1e-4)).visibly_differs(drawn)              # the table
+    slack = base_tensions.copy()
+    slack[0] = 4.0                                                          # 20 N -> slack
+    assert look(snap(tensions=slack)).visibly_differs(drawn)
+    drift = base_tensions + 10.0                                            # a colour drifts
+    assert look(snap(tensions=drift)).visibly_differs(drawn)
+    assert look(snap(), (1, "view", False, None)).visibly_differs(drawn)    # the view changed
+    assert look(snap(), (0, "teleop", True, None)).visibly_differs(look(snap(), (0, "teleop", True, None)))
+
+
 def test_an_idle_session_ending_never_stops_another_commands_move(runtime):
     """A refused first target starts no session; a session that never moved the robot, ended by
     its deadman, does not hold the move someone else started meanwhile."""
