@@ -6,7 +6,8 @@ Run: ``.venv/bin/python -m benchmarks.bench_service [--seconds 15] [--loop-rate 
 Prints, side by side on this machine:
 
 - **bare**: a bare Python loop at ``SCHED_FIFO`` priority at the loop rate (the limit here),
-  alone and with two CPU hogs beside it (the baseline of the verdict), and alone holding the CPU
+  alone (the baseline of the idle phase) and with two CPU hogs beside it (the baseline of the
+  loaded phases), and alone holding the CPU
   wake-up limit the service's loop process holds (``cpu_wake_latency_us``, 0 by default; with
   ``--idle-pollers``, its idle pollers too);
 - **the service** (``csr serve``, default settings: the simulated prototype robot in dual
@@ -24,11 +25,15 @@ Prints, side by side on this machine:
 For each: period error p50/p99/max (between consecutive ticks' starts), tick compute p99, late
 ticks (more than a period late) and overruns in the phase, recorder drops, tick → client latency
 p99 and its part in the service (tick → the frame encoded, ``sent_time``; the rest is the way
-through the socket and the clients' own process), and the ratio p99(service) / p99(bare with
-hogs). The host's own jitter drifts by several times within minutes here, so the bare loop with
-hogs runs before the service and again after it: each phase's row is printed as it ends against
-the first, and again at the end against the mean of both (the verdict's baseline). Targets: p99
-≤ 0.5 ms and ≤ 3× the bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
+through the socket and the clients' own process), and the ratio p99(service) / p99(bare) against
+the bare loop on a machine in the same state: the idle phase against the bare loop alone, the
+loaded ones against the bare loop with hogs. (On a virtual machine whose idle CPUs halt, the
+hogs make the bare loop *better* — its CPU never has to be woken — so the bare loop with hogs is
+no limit for an idle service: comparing them would measure the halting, not the service.) The
+host's own jitter drifts by several times within minutes here, so both bare loops run before the
+service and again after it: each phase's row is printed as it ends against the first, and again
+at the end against the mean of both (the verdict's baselines). Targets: p99 ≤ 0.5 ms and ≤ 3× the
+bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
 """
 
 from __future__ import annotations
@@ -125,9 +130,11 @@ def row(name: str, f: dict, bare_p99: float | None) -> str:
     return text
 
 
-def verdict(phases: dict, bare_p99: float) -> list[str]:
+def verdict(phases: dict, baselines: dict) -> list[str]:
+    """Each phase against the targets; ``baselines``: the bare loop's p99 (s) for each phase."""
     out = []
     for name, f in phases.items():
+        bare_p99 = baselines[name]
         bad = []
         if f["error_p99"] > TARGET_P99:
             bad.append(f"p99 {f['error_p99'] * 1e3:.2f} ms > {TARGET_P99 * 1e3:g} ms")
@@ -172,9 +179,10 @@ def main() -> None:
     print(row(f"bare loop ({bare['policy']})", bare, None))
     print(row("bare loop + 2 CPU hogs", bare_hogs, None))
     print(row("bare loop, CPU wake <= 0 us" + (" + pollers" if args.idle_pollers else ""), bare_wake, None))
-    # the verdict's baseline: the bare loop with hogs, measured before the service and again after
-    # it (the host's own jitter drifts by several times within minutes here); their mean
-    reference = bare_hogs["error_p99"]
+    # the verdict's baselines: the bare loop alone for the idle phase, with hogs for the loaded
+    # ones, each measured before the service and again after it (the host's own jitter drifts by
+    # several times within minutes here); their means
+    reference, idle_reference = bare_hogs["error_p99"], bare["error_p99"]
 
     phases: dict[str, dict] = {}
     console_latency = None                   # (p50, p99 s, frames/s) of the console's page, beside Chromium
@@ -191,7 +199,7 @@ def main() -> None:
         before = Counters.read(server)
         time.sleep(args.seconds)
         phases["idle"] = phase_figures(server, args.seconds, before)
-        print(row("service: idle", phases["idle"], reference))
+        print(row("service: idle", phases["idle"], idle_reference))
 
         load = Load(server, args.clients, args.rest_rate, client_processes=args.client_processes).start()
         try:
@@ -232,12 +240,18 @@ def main() -> None:
         finally:
             load.stop()
         state = server.get("/api/state")["snapshot"]
+    bare_after = bare_loop(rate, args.seconds, args.priority)
     bare_hogs_after = bare_loop(rate, args.seconds, args.priority, hogs=2)
+    print(row("bare loop, after", bare_after, None))
     print(row("bare loop + 2 CPU hogs, after", bare_hogs_after, None))
     reference = 0.5 * (bare_hogs["error_p99"] + bare_hogs_after["error_p99"])
-    print(f"{'':30} baseline: bare loop + 2 CPU hogs p99, mean of before and after: {reference * 1e3:.3f} ms")
+    idle_reference = 0.5 * (bare["error_p99"] + bare_after["error_p99"])
+    baselines = {name: idle_reference if name == "idle" else reference for name in phases}
+    print(f"{'':30} baselines, p99 mean of before and after: bare loop {idle_reference * 1e3:.3f} ms (idle), "
+          f"+ 2 CPU hogs {reference * 1e3:.3f} ms (loaded)")
     for name, f in phases.items():
-        print(row(name, f, reference))
+        print(row(name, f, baselines[name]))
+    print(f"{'':30} (idle against the bare loop with hogs: {phases['idle']['error_p99'] / reference:.1f}x)")
     if console_latency is not None:
         print(f"the console's own page beside Chromium's rendering: tick → page latency p50 "
               f"{console_latency[0] * 1e3:.1f} ms, p99 {console_latency[1] * 1e3:.1f} ms "
@@ -245,8 +259,9 @@ def main() -> None:
     print(f"telemetry: {frames_per_client:.1f} frames/s per client in the load phase; REST errors: "
           f"{len(load.errors)}{' (' + load.errors[0] + ')' if load.errors else ''}")
     print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")
-    print("targets (p99 <= 0.5 ms, <= 3x the bare loop with hogs, latency p99 <= 10 ms, no drops):")
-    print("\n".join(verdict(phases, reference)))
+    print("targets (p99 <= 0.5 ms, <= 3x the bare loop in the same state of the machine, latency p99 <= 10 ms, "
+          "no drops):")
+    print("\n".join(verdict(phases, baselines)))
 
 
 if __name__ == "__main__":
