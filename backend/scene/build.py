@@ -16,6 +16,34 @@ from backend.scene.geometry import (FOLLOW_COLOUR, PATH_COLOUR, PREVIEW_COLOUR, 
 from model.kinematics import pose_from_angles
 
 
+GROUND_CELL = 0.05           # m between the ground's lines
+GROUND_SECTION = 0.25        # m between its darker lines
+
+
+def ground_lines(x_span: tuple[float, float], y_span: tuple[float, float], z: float) -> dict:
+    """The ground's grid as line segments at height ``z`` (m) over ``x_span`` x ``y_span`` (m):
+    ``{"cells": (segments (n, 2, 3), colour, thickness px), "sections": ...}``. Lines rather than
+    viser's grid, whose per-pixel shader made each frame of software WebGL (a browser without a
+    GPU) cost a CPU for a good part of a second."""
+    def lines(step: float, keep) -> np.ndarray:
+        out = []
+        for axis, (lo, hi), (a, b) in ((0, x_span, y_span), (1, y_span, x_span)):
+            first = np.ceil(lo / GROUND_CELL - 1e-9) * GROUND_CELL
+            for v in np.arange(first, hi + 1e-9, step):
+                if not keep(v):
+                    continue
+                p, q = [v, a, z], [v, b, z]
+                if axis == 1:
+                    p, q = [a, v, z], [b, v, z]
+                out.append([p, q])
+        return np.asarray(out, dtype=np.float32)
+
+    def on_section(v: float) -> bool:
+        return abs(v / GROUND_SECTION - round(v / GROUND_SECTION)) < 1e-6
+    return {"cells": (lines(GROUND_CELL, lambda v: not on_section(v)), (205, 205, 210), 1.0),
+            "sections": (lines(GROUND_CELL, on_section), (150, 150, 158), 1.5)}
+
+
 class SceneBuild:
     """The scene's one-time build; see the module docstring."""
 
@@ -34,8 +62,8 @@ class SceneBuild:
         # ground, rails, carriage and base box
         floor = -0.09
         span = (lo - 0.3, hi + reach + 0.3)
-        scene.add_grid("/ground", width=span[1] - span[0], height=0.8, cell_size=0.05, section_size=0.25,
-                       position=(0.5 * (span[0] + span[1]), 0.0, floor), shadow_opacity=0.0)
+        for name, (segments, colour, thickness) in ground_lines(span, (-0.4, 0.4), floor).items():
+            scene.add_line_segments(f"/ground/{name}", segments, colour, thickness=thickness, thickness_units="screen")
         rail_len = hi - lo + 0.3
         for k, y in enumerate((-0.055, 0.055)):
             scene.add_box(f"/rails/r{k}", (150, 150, 160), (rail_len, 0.012, 0.012),

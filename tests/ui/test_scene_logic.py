@@ -514,6 +514,22 @@ def test_drawing_helpers():
         ["slack", "nominal", "high", "overload", "slack"]
 
 
+def test_the_ground_is_a_grid_of_lines_every_5_cm_darker_every_25_cm():
+    from backend.scene.build import ground_lines
+
+    g = ground_lines((-0.4, 2.2), (-0.4, 0.4), -0.09)
+    cells, sections = g["cells"][0], g["sections"][0]
+    everything = np.concatenate([cells, sections])
+    assert np.allclose(everything[..., 2], -0.09)
+    along_y = everything[np.isclose(everything[:, 0, 0], everything[:, 1, 0])]      # lines of constant x
+    xs = np.sort(along_y[:, 0, 0])
+    assert np.allclose(np.diff(xs), 0.05) and xs[0] == pytest.approx(-0.4) and xs[-1] == pytest.approx(2.2)
+    assert np.allclose(along_y[:, :, 1].min(), -0.4) and np.allclose(along_y[:, :, 1].max(), 0.4)
+    section_x = sections[np.isclose(sections[:, 0, 0], sections[:, 1, 0]), 0, 0]
+    assert np.allclose(np.round(section_x / 0.25) * 0.25, section_x) and len(section_x) == 10   # -0.25 .. 2.0
+    assert len(everything) == len(xs) + 17                  # and 17 lines of constant y, -0.4 .. 0.4
+
+
 def test_a_still_robot_is_not_redrawn_for_its_sensors_noise_and_a_visible_change_is():
     """The scene redraws the robot (and the browser renders, software WebGL costing about a CPU
     for a second per few frames) only for a visible change: the angle readings toggling over their
