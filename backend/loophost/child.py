@@ -63,6 +63,30 @@ class LoopSpec:
     doorbell_every: int = 5               # ticks between two rings of the server's doorbell
 
 
+def poke(fd: int) -> bool:
+    """One byte ("look") down the non-blocking pipe ``fd``; False when the pipe did not take it:
+    full (its reader is behind, and a byte already waits for it) or its reader closed."""
+    try:
+        os.write(fd, b"\0")
+        return True
+    except OSError:                      # BlockingIOError: full; BrokenPipeError: nobody reads
+        return False
+
+
+def drain(fd: int) -> bool:
+    """Empty the non-blocking pipe ``fd`` (its bytes say only "look"); False once its write end
+    is closed."""
+    try:
+        while True:
+            data = os.read(fd, 4096)
+            if not data:
+                return False
+            if len(data) < 4096:
+                return True
+    except BlockingIOError:
+        return True
+
+
 class Doorbell:
     """The loop thread's word to the server's follower that a tick it wants is in the ring: one
     byte down a pipe on every ``every``-th tick and on any change of the loop's state. The write
@@ -75,20 +99,17 @@ class Doorbell:
         self.every = max(1, int(every))
         self._state = None
         self.rung = 0
-        self.dropped = 0          # rings the full pipe did not take
+        self.dropped = 0          # rings the pipe did not take (full, or its reader gone)
 
     def after_publish(self, tick: int, state) -> None:
         """Ring if ``tick`` is one the follower wants or ``state`` changed (the loop thread)."""
         if tick % self.every and state == self._state:
             return
         self._state = state
-        try:
-            os.write(self.fd, b"\0")
+        if poke(self.fd):
             self.rung += 1
-        except BlockingIOError:          # the follower is behind: it reads the newest tick anyway
+        else:                            # the follower is behind (it reads the newest tick anyway), or gone
             self.dropped += 1
-        except OSError:                  # the server's end closed: nobody to tell
-            pass
 
 
 def _make_driver(spec: LoopSpec):
@@ -227,7 +248,7 @@ class LoopHost:
             try:
                 ready = wait([self.conn, self.wake_r], timeout=SERVE_BACKSTOP)
                 if self.wake_r in ready:
-                    self._drain_wakes()
+                    drain(self.wake_r)
                 if self.conn not in ready:
                     continue
                 request = self.conn.recv()
@@ -241,17 +262,7 @@ class LoopHost:
         self._shutdown()
 
     def _wake(self) -> None:
-        try:
-            os.write(self.wake_w, b"\0")
-        except BlockingIOError:                  # already full of wake-ups: it wakes anyway
-            pass
-
-    def _drain_wakes(self) -> None:
-        try:
-            while os.read(self.wake_r, 4096):
-                pass
-        except BlockingIOError:
-            pass
+        poke(self.wake_w)                        # a full pipe wakes the wait anyway
 
     def _handle(self, req_id: int, method: str, args: tuple, kwargs: dict):
         try:

@@ -37,26 +37,13 @@ from backend.control.timing import TICK_TIMES
 from backend.control.loop import LoopCommandError, LoopConfig, ReferenceSuperseded
 from backend.control.snapshot import LoopState, Snapshot
 from backend.control.supervisor import SupervisorLimits
-from backend.loophost.child import LoopSpec, main as child_main
+from backend.loophost.child import LoopSpec, drain, main as child_main
 from backend.loophost.ring import RingTrip, SnapshotRing, Truth, snapshot_of
 from model.gains import ControlGains
 from model.params import RobotParams
 
 START_TIMEOUT = 120.0        # s for a loop process to report ready (a cold machine compiles kernels)
 CALL_TIMEOUT = 30.0          # s for a command to be answered
-
-
-def _drain(bell) -> bool:
-    """Empty the doorbell pipe (its rings say only "look"); False once its write end is closed."""
-    try:
-        while True:
-            data = os.read(bell.fileno(), 4096)
-            if not data:
-                return False
-            if len(data) < 4096:
-                return True
-    except BlockingIOError:
-        return True
 
 
 class LoopUnavailable(LoopCommandError):
@@ -168,7 +155,7 @@ class LoopProcess:
     # ------------------------------------------------------------------ follower thread
     def _follow(self) -> None:
         """Beat the server's heartbeat, notice the loop process's death, and give the listeners
-        each new snapshot the doorbell announces (or, without a ring, one each follow period)."""
+        each new snapshot the doorbell announces (or, without one, a snapshot each follow period)."""
         last_dispatched = None
         while not self._stopping.is_set():
             self.ring.beat()
@@ -178,7 +165,7 @@ class LoopProcess:
                 ready = wait(waits, timeout=self.follow_period)
                 if process.sentinel in ready:
                     self._noticed_death(process)
-                elif bell in ready and not _drain(bell):
+                elif bell in ready and not drain(bell.fileno()):
                     bell.close()             # the loop process's end closed: it is ending; wait on its sentinel
             else:
                 time.sleep(self.follow_period)

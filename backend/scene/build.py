@@ -25,23 +25,13 @@ def ground_lines(x_span: tuple[float, float], y_span: tuple[float, float], z: fl
     ``{"cells": (segments (n, 2, 3), colour, thickness px), "sections": ...}``. Lines rather than
     viser's grid, whose per-pixel shader made each frame of software WebGL (a browser without a
     GPU) cost a CPU for a good part of a second."""
-    def lines(step: float, keep) -> np.ndarray:
-        out = []
-        for axis, (lo, hi), (a, b) in ((0, x_span, y_span), (1, y_span, x_span)):
-            first = np.ceil(lo / GROUND_CELL - 1e-9) * GROUND_CELL
-            for v in np.arange(first, hi + 1e-9, step):
-                if not keep(v):
-                    continue
-                p, q = [v, a, z], [v, b, z]
-                if axis == 1:
-                    p, q = [a, v, z], [b, v, z]
-                out.append([p, q])
-        return np.asarray(out, dtype=np.float32)
-
-    def on_section(v: float) -> bool:
-        return abs(v / GROUND_SECTION - round(v / GROUND_SECTION)) < 1e-6
-    return {"cells": (lines(GROUND_CELL, lambda v: not on_section(v)), (205, 205, 210), 1.0),
-            "sections": (lines(GROUND_CELL, on_section), (150, 150, 158), 1.5)}
+    xs, ys = (np.arange(np.ceil(lo / GROUND_CELL - 1e-9), np.floor(hi / GROUND_CELL + 1e-9) + 1) * GROUND_CELL
+              for lo, hi in (x_span, y_span))
+    segments = np.array([[[x, y_span[0], z], [x, y_span[1], z]] for x in xs]
+                        + [[[x_span[0], y, z], [x_span[1], y, z]] for y in ys], dtype=np.float32)
+    at = np.concatenate([xs, ys]) / GROUND_SECTION
+    section = np.abs(at - np.round(at)) < 1e-6
+    return {"cells": (segments[~section], (205, 205, 210), 1.0), "sections": (segments[section], (150, 150, 158), 1.5)}
 
 
 class SceneBuild:

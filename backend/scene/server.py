@@ -88,7 +88,7 @@ class RobotLook:
         classes = tension_classes(snap.measured_tensions, *tension_window)
         return cls(np.asarray(snap.measured_angles), np.asarray(snap.desired_angles),
                    np.array([snap.table_measured, snap.table_desired]),
-                   tension_colours(snap.measured_tensions, *tension_window, classes=classes).astype(int),
+                   tension_colours(snap.measured_tensions, *tension_window, classes=classes),
                    tuple(classes), scene_state)
 
     def visibly_differs(self, drawn: "RobotLook") -> bool:
@@ -98,7 +98,7 @@ class RobotLook:
         (commanded) or ``TABLE_STEP``; a teleoperation session always (its target moves)."""
         if self.scene_state != drawn.scene_state or self.classes != drawn.classes or self.scene_state[2]:
             return True
-        return bool(np.abs(self.colours - drawn.colours).max() >= COLOUR_STEP
+        return bool(np.abs(self.colours.astype(int) - drawn.colours).max() >= COLOUR_STEP
                     or np.abs(self.measured - drawn.measured).max() > ANGLE_STEP
                     or np.abs(self.desired - drawn.desired).max() > COMMAND_STEP
                     or np.abs(self.table - drawn.table).max() > TABLE_STEP)
@@ -180,7 +180,7 @@ class ConsoleScene(SceneBuild, SceneInputs, PlanAnimation, SceneCameras, SceneRe
         view = self.state.view
         table = float(snap.table_measured)
         self._table.position = (table, 0.0, 0.0)
-        colours = tension_colours(snap.measured_tensions, *self._tension_window()) if view["cables"] else None
+        colours = self._last_drawn.colours if view["cables"] else None     # this snapshot's, from _needs_redraw
         measured, tip, desired_tip = self._arm.draw(snap.measured_angles, snap.desired_angles, table,
                                                     float(snap.table_desired), colours, ghost=view["ghost"],
                                                     cables=view["cables"])

@@ -306,8 +306,7 @@ def test_the_loop_rings_the_followers_doorbell_on_due_ticks_and_state_changes_an
     ``doorbell_every``-th tick, and any change of state at once) by a byte down a pipe; a follower
     that does not read fills the pipe and the rings are dropped, never waited for; a closed
     follower end is no error of the loop's."""
-    from backend.loophost.child import Doorbell
-    from backend.loophost.client import _drain
+    from backend.loophost.child import Doorbell, drain
 
     r, w = os.pipe()
     try:
@@ -322,16 +321,12 @@ def test_the_loop_rings_the_followers_doorbell_on_due_ticks_and_state_changes_an
             bell.after_publish(tick, "estop")
         assert bell.dropped > 0 and bell.rung + bell.dropped == 5 + capacity
         os.set_blocking(r, False)
-
-        class End:                                     # the follower's end, as a connection is
-            def fileno(self):
-                return r
-        assert _drain(End()) is True                   # emptied, all at once
+        assert drain(r) is True                        # emptied, all at once
         with pytest.raises(BlockingIOError):
             os.read(r, 1)
         os.close(w)
         w = None
-        assert _drain(End()) is False                  # the loop process's end closed
+        assert drain(r) is False                       # the loop process's end closed
     finally:
         os.close(r)
         if w is not None:
