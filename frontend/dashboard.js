@@ -2,7 +2,7 @@
 // angles over a bounded history (uPlot) and the measured angles as numbers, loop statistics. Fed
 // by telemetry snapshots; in replay mode (replay.js) by the recording's frames instead, while the
 // live history keeps growing behind them for the return to live.
-import { $, deg, fmt, h, mm } from "./util.js";
+import { $, deg, fmt, h, mm, StampRate } from "./util.js";
 
 const HISTORY_S = 30;                 // s of angle history kept
 const JOINT_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"];
@@ -154,22 +154,18 @@ export class Dashboard {
     this.replaying = false;
     this.t0 = null;
     this.lastDraw = 0;
-    this.fps = 0;
-    this._count = 0;
-    this._countStart = performance.now();
+    this.fps = 0;              // Hz, telemetry frames received, by their stamps
+    this.rate = new StampRate(1.0);
     this.latest = null;
   }
 
   /** A live telemetry frame: counted and kept in the live history; drawn unless a replay is shown. */
   onFrame(s) {
     this.latest = s;
-    this._count += 1;
+    // the rate the service sends at, from the frames' stamps: a burst after a blocked main thread
+    // reads as what it is, not as 0 Hz and then 130 Hz
+    this.fps = this.rate.add(s.sent_time ?? s.wall_time ?? performance.now() / 1000);
     const now = performance.now();
-    if (now - this._countStart > 1000) {
-      this.fps = (1000 * this._count) / (now - this._countStart);
-      this._count = 0;
-      this._countStart = now;
-    }
     if (this.t0 === null || s.time < this.t0) this.t0 = s.time;
     const t = s.time - this.t0;
     this.alpha.push(t, s.measured_angles, s.desired_angles);

@@ -67,3 +67,35 @@ export async function busy(button, fn, onError) {
     if (button) button.disabled = false;
   }
 }
+
+/**
+ * The rate (Hz) of a stream of items from their own time stamps (s), not from when they arrive:
+ * a page whose main thread was blocked (software WebGL compiling shaders, a long layout) gets the
+ * frames of that time in one burst, which keeps their stamps. Counted over windows of `window` s;
+ * a stamp going back (a restarted clock) or a gap of ten windows starts a new window.
+ */
+export class StampRate {
+  constructor(window = 1.0) {
+    this.window = window;
+    this.hz = 0;
+    this._start = null;
+    this._count = 0;
+  }
+
+  /** Count one item stamped `stamp` (s); returns the rate of the last full window (Hz). */
+  add(stamp) {
+    if (this._start === null || stamp < this._start || stamp - this._start > 10 * this.window) {
+      this._start = stamp;
+      this._count = 0;
+      return this.hz;
+    }
+    this._count += 1;
+    const span = stamp - this._start;
+    if (span >= this.window) {
+      this.hz = this._count / span;
+      this._start = stamp;
+      this._count = 0;
+    }
+    return this.hz;
+  }
+}

@@ -34,6 +34,18 @@ def ground_lines(x_span: tuple[float, float], y_span: tuple[float, float], z: fl
     return {"cells": (segments[~section], (205, 205, 210), 1.0), "sections": (segments[section], (150, 150, 158), 1.5)}
 
 
+def light(scene) -> None:
+    """Light ``scene`` (a :class:`viser.SceneApi`, +z up) with viser's default lights, shadows off
+    (nothing in the scene casts one), and a sky-over-ground hemisphere light instead of viser's
+    default environment map. The map's image-based lighting is what a browser without a GPU pays
+    for most: prefiltering it took 5-6 s of a CPU at every page load in software WebGL, and sampling
+    it about doubled the cost of each frame; the hemisphere light gives the same soft fill."""
+    scene.configure_default_lights(enabled=True, cast_shadow=False)
+    scene.configure_environment_map(hdri=None)
+    scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255), ground_color=(110, 110, 120),
+                               intensity=2.0, position=(0.0, 0.0, 1.0))
+
+
 class SceneBuild:
     """The scene's one-time build; see the module docstring."""
 
@@ -42,6 +54,7 @@ class SceneBuild:
         server.gui.configure_theme(show_logo=False, show_share_button=False, dark_mode=False,
                                    brand_color=(40, 90, 180))
         scene.set_up_direction("+z")
+        light(scene)
         reach = float(p.link_length_array().sum())
         lo, hi = p.table_travel
         position, look_at = self.camera_preset("arm")

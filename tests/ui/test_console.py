@@ -12,6 +12,7 @@ are saved in ``artifacts/ui/``.
 from __future__ import annotations
 
 import math
+import re
 import time
 import warnings
 
@@ -143,6 +144,31 @@ def test_tensions_update_live(console, console_server, artifacts):
     wait_for(lambda: read()["values"] != second["values"], 5, "the tension bars to change")
     wait_for(lambda: snapshot(console_server)["reference_done"], 10, "the move to end")
     shot(page, artifacts, "tensions-bent")
+
+
+def test_the_telemetry_rate_reads_true_through_a_blocked_page(console):
+    """The header's and the Loop card's telemetry rate counts frames by their stamps: after the
+    page's main thread was blocked for 1.5 s (as software WebGL does while it compiles shaders) the
+    frames of that time arrive in one burst, and the rate still reads what the service sends, not
+    about 1 Hz and then several times the rate as it did when counted by arrival."""
+    page = console
+
+    def rates(seconds: float) -> list[float]:
+        return page.evaluate("""(ms) => new Promise((done) => {
+            const out = [], t0 = performance.now();
+            const id = setInterval(() => {
+                out.push(window.csrConsole.dashboard.fps);
+                if (performance.now() - t0 > ms) { clearInterval(id); done(out); }
+            }, 50); })""", seconds * 1000)
+
+    before = rates(2.0)
+    nominal = float(np.median(before))
+    assert nominal > 5, f"the telemetry rate before: {before}"
+    page.evaluate("() => { const t0 = performance.now(); while (performance.now() - t0 < 1500) {} }")
+    after = rates(3.0)
+    assert all(0.7 * nominal <= r <= 1.3 * nominal for r in after), (nominal, after)
+    chip = re.fullmatch(r"live (\d+) Hz", page.inner_text("#conn").strip())
+    assert chip and 0.7 * nominal <= float(chip.group(1)) <= 1.3 * nominal, (page.inner_text("#conn"), nominal)
 
 
 def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):

@@ -591,3 +591,22 @@ def test_an_idle_session_ending_never_stops_another_commands_move(runtime):
     wait_for(lambda: rt.loop.snapshot.reference_id >= ref and rt.loop.snapshot.reference_done, 10, "the move")
     assert np.allclose(rt.loop.snapshot.desired_angles, goal), "the deadman's hold stopped the other move"
     settle(rt)
+
+
+def test_the_scene_is_lit_without_an_environment_map_or_shadows(runtime):
+    """What a browser joining the scene is sent (viser's buffer of the scene's state): default lights
+    that cast no shadow, the environment map switched off (its prefiltering cost software WebGL
+    seconds of a CPU at each page load) and a hemisphere light from above in its place."""
+    from viser import _messages
+
+    buffer = runtime.scene.server._websock_server._broadcast_buffer
+    with buffer.buffer_lock:
+        sent = list(buffer.message_from_id.values())
+    lights = [m for m in sent if isinstance(m, _messages.EnableLightsMessage)]
+    maps = [m for m in sent if isinstance(m, _messages.EnvironmentMapMessage)]
+    sky = [m for m in sent if isinstance(m, _messages.HemisphereLightMessage)]
+    assert len(lights) == 1 and lights[0].enabled and not lights[0].cast_shadow, lights
+    assert len(maps) == 1 and maps[0].hdri_data is None, [m.hdri_data is None for m in maps]
+    assert len(sky) == 1 and sky[0].props.intensity > 0, sky
+    position = [m for m in sent if isinstance(m, _messages.SetPositionMessage) and m.name == sky[0].name]
+    assert position and np.allclose(position[-1].position, (0.0, 0.0, 1.0)), position
