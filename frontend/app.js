@@ -9,7 +9,7 @@ import { TeleopPanel } from "./teleop.js";
 import { ControlPanel } from "./control.js";
 import { JobsPanel } from "./jobs.js";
 import { ReplayMode } from "./replay.js";
-import { $, $$, fmtTime, h } from "./util.js";
+import { $, $$, fmtTime, h, setAttr, setClass, setText } from "./util.js";
 
 const LOG_MAX = 300;
 
@@ -165,30 +165,31 @@ class App {
     const el = $("#conn");
     const age = performance.now() - this.lastFrameAt;
     const stale = this.connected && age > 1500;
-    el.className = `conn ${!this.connected ? "down" : stale ? "down" : "live"}`;
-    el.querySelector(".conn-text").textContent = !this.connected ? "disconnected"
-      : stale ? `stale ${(age / 1000).toFixed(0)} s` : `live ${this.dashboard.fps.toFixed(0)} Hz`;
+    setClass(el, `conn ${!this.connected ? "down" : stale ? "down" : "live"}`);
+    setText(el.querySelector(".conn-text"), !this.connected ? "disconnected"
+      : stale ? `stale ${(age / 1000).toFixed(0)} s` : `live ${this.dashboard.fps.toFixed(0)} Hz`);
     if (!this.connected || stale) {
       const chip = $("#loop-state");
-      chip.className = "chip stale";
-      chip.textContent = "no data";
+      setClass(chip, "chip stale");
+      setText(chip, "no data");
     }
   }
 
   renderHeader(s) {
     const chip = $("#loop-state");
     const label = { running: "running", estop: "E-STOP", protective_stop: "protective stop", idle: "idle", stopped: "stopped" };
-    chip.className = `chip ${s.state}`;
+    setClass(chip, `chip ${s.state}`);
     const tensioning = s.state === "running" && s.tensioning;
-    chip.textContent = tensioning ? "tensioning up" : label[s.state] || s.state;
-    chip.title = tensioning ? "the cables are being tensioned (start-up or after a reset): moves wait, teleoperation is refused" : "";
-    chip.dataset.state = s.state;
-    $("#mode-chip").textContent = `mode ${s.mode}`;
-    $("#mode-chip").dataset.mode = s.mode;
+    setText(chip, tensioning ? "tensioning up" : label[s.state] || s.state);
+    setAttr(chip, "title", tensioning ? "the cables are being tensioned (start-up or after a reset): moves wait, teleoperation is refused" : "");
+    setAttr(chip, "data-state", s.state);
+    const mode = $("#mode-chip");
+    setText(mode, `mode ${s.mode}`);
+    setAttr(mode, "data-mode", s.mode);
     const faults = $("#faults");
     const items = [...(s.trips || []), ...(s.faults || [])];
-    faults.textContent = items.length ? items.map((t) => t.message).join(" · ") : "no faults";
-    faults.title = items.length ? items.map((t) => `${t.code}: ${t.message}`).join("\n") : "no trips, no driver faults";
+    setText(faults, items.length ? items.map((t) => t.message).join(" · ") : "no faults");
+    setAttr(faults, "title", items.length ? items.map((t) => `${t.code}: ${t.message}`).join("\n") : "no trips, no driver faults");
     faults.classList.toggle("bad", items.length > 0);
     $("#estop").classList.toggle("latched", s.state === "estop");
   }

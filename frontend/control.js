@@ -1,6 +1,6 @@
 // Control mode (open, single, dual loop) and the gains of eqs 29-34 (a preset or values).
 import { get } from "./api.js";
-import { $, $$, fmt, h, num } from "./util.js";
+import { $, $$, fmt, h, num, setAttr } from "./util.js";
 import { cableResiduals } from "./jobs.js";
 
 const GAINS = {
@@ -216,6 +216,6 @@ export class ControlPanel {
   }
 
   onFrame(s) {
-    for (const b of $$("#mode-switch button")) b.setAttribute("aria-pressed", String(b.dataset.mode === s.mode));
+    for (const b of $$("#mode-switch button")) setAttr(b, "aria-pressed", String(b.dataset.mode === s.mode));
   }
 }

@@ -2,7 +2,7 @@
 // angles over a bounded history (uPlot) and the measured angles as numbers, loop statistics. Fed
 // by telemetry snapshots; in replay mode (replay.js) by the recording's frames instead, while the
 // live history keeps growing behind them for the return to live.
-import { $, deg, fmt, h, mm, StampRate } from "./util.js";
+import { $, deg, fmt, h, mm, setClass, setText, StampRate } from "./util.js";
 
 const HISTORY_S = 30;                 // s of angle history kept
 const JOINT_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"];
@@ -49,12 +49,14 @@ export class TensionBars {
       const t = measured[j];
       const r = this.rows[j];
       const cls = classes ? classes[j] : "nominal";
-      r.row.className = `tbar ${cls}${j % 6 === 0 && j > 0 ? " group-start" : ""}`;
+      setClass(r.row, `tbar ${cls}${j % 6 === 0 && j > 0 ? " group-start" : ""}`);
       r.row.dataset.value = t === null ? "" : t.toFixed(3);
-      r.fill.style.width = `${this.x(t ?? 0)}%`;
-      r.val.textContent = t === null ? "–" : t.toFixed(1);
+      const width = `${this.x(t ?? 0).toFixed(1)}%`;                 // 0.1 % of a bar: a fifth of a pixel
+      if (r.fill.style.width !== width) r.fill.style.width = width;
+      setText(r.val, t === null ? "–" : t.toFixed(1));
       const d = desired ? desired[j] : null;
-      r.desired.style.left = d === null || d === undefined ? "-10px" : `calc(${this.x(d)}% - 1px)`;
+      const left = d === null || d === undefined ? "-10px" : `calc(${this.x(d).toFixed(1)}% - 1px)`;
+      if (r.desired.style.left !== left) r.desired.style.left = left;
     }
   }
 }
@@ -183,7 +185,7 @@ export class Dashboard {
     stamp.dataset.tick = String(s.tick);
     this.readout.forEach((pair, i) => pair.forEach((el, k) => {
       const v = s.measured_angles[i][k];
-      el.textContent = v === null ? "–" : (deg(v) + 0).toFixed(1).replace(/^-(0\.0)$/, "$1");
+      setText(el, v === null ? "–" : (deg(v) + 0).toFixed(1).replace(/^-(0\.0)$/, "$1"));
       el.dataset.value = v === null ? "" : String(v);
     }));
     this.alpha.draw();
@@ -239,6 +241,14 @@ export class Dashboard {
       replayAt === null ? ["telemetry", `${this.fps.toFixed(0)} Hz`] : ["replay at", replayAt],
       ["table", `${fmt(mm(s.table_measured), 1)} mm`],
     ];
-    $("#loop-stats").replaceChildren(...rows.flatMap(([k, v]) => [h("dt", { text: k }), h("dd", { text: v })]));
+    const list = $("#loop-stats");
+    if (list.children.length !== 2 * rows.length) {
+      list.replaceChildren(...rows.flatMap(([k, v]) => [h("dt", { text: k }), h("dd", { text: v })]));
+      return;
+    }
+    rows.forEach(([k, v], i) => {                 // in place: only what changed is laid out again
+      setText(list.children[2 * i], k);
+      setText(list.children[2 * i + 1], v);
+    });
   }
 }

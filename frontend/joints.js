@@ -1,6 +1,6 @@
 // Joint targets: 12 sliders with numeric entry inside the joint limits, applied as one synchronised
 // move; home (the straight arm); jogging the sliding table. Degrees and millimetres here, SI on the wire.
-import { $, deg, fmt, h, mm, num, rad } from "./util.js";
+import { $, deg, fmt, h, mm, num, rad, setText } from "./util.js";
 
 export class JointsPanel {
   constructor(app) {
@@ -135,11 +135,11 @@ export class JointsPanel {
     for (let i = 0; i < 6; i++) for (let k = 0; k < 2; k++) {
       const v = s.measured_angles[i][k];
       const cell = this.inputs[i][k].meas;
-      cell.textContent = v === null ? "–" : deg(v).toFixed(1);
+      setText(cell, v === null ? "–" : deg(v).toFixed(1));
       const target = num(this.inputs[i][k].number);
       cell.classList.toggle("off", v !== null && Number.isFinite(target) && Math.abs(deg(v) - target) > 0.5);
     }
-    $("#table-measured").textContent = `${fmt(mm(s.table_measured), 1)} mm`;
+    setText($("#table-measured"), `${fmt(mm(s.table_measured), 1)} mm`);
     if (!this.tableEdited && document.activeElement !== $("#table-target")) {
       $("#table-target").value = mm(s.table_desired).toFixed(0);
     }

@@ -33,6 +33,22 @@ export function h(tag, attrs = {}, ...children) {
   return el;
 }
 
+/**
+ * Write an element's text, class or attribute only when it differs: the page then lays out and
+ * repaints only for what changed, not for each telemetry frame (20 a second) rewriting the same.
+ */
+export function setText(el, text) {
+  if (el.textContent !== text) el.textContent = text;
+}
+
+export function setClass(el, className) {
+  if (el.className !== className) el.className = className;
+}
+
+export function setAttr(el, name, value) {
+  if (el.getAttribute(name) !== value) el.setAttribute(name, value);
+}
+
 export function fmt(v, digits = 1) {
   return v === null || v === undefined || !Number.isFinite(v) ? "–" : v.toFixed(digits);
 }

@@ -171,6 +171,31 @@ def test_the_telemetry_rate_reads_true_through_a_blocked_page(console):
     assert chip and 0.7 * nominal <= float(chip.group(1)) <= 1.3 * nominal, (page.inner_text("#conn"), nominal)
 
 
+def test_a_resting_console_rewrites_only_what_changes(console, console_server):
+    """The header, the mode switch and the tension bars' names are written only when they change:
+    rewriting the same text 20 times a second (each telemetry frame) cost the page a layout, a
+    repaint and a composite each time, most of its CPU at rest in a browser without a GPU."""
+    ensure_running_at_home(console_server)
+    page = console
+    counts = page.evaluate("""() => new Promise((done) => {
+        const watched = ["#loop-state", "#mode-chip", "#faults", "#mode-switch", "#loop-stats"];
+        const counts = Object.fromEntries(watched.map((sel) => [sel, 0]));
+        const observers = watched.map((sel) => {
+            const o = new MutationObserver((records) => { counts[sel] += records.length; });
+            o.observe(document.querySelector(sel), { subtree: true, childList: true, characterData: true, attributes: true });
+            return o;
+        });
+        const ticks = [];
+        const id = setInterval(() => ticks.push(window.csrConsole.snap.tick), 100);
+        setTimeout(() => { observers.forEach((o) => o.disconnect()); clearInterval(id);
+                           done({ ...counts, frames: new Set(ticks).size }); }, 2000); })""")
+    assert counts.pop("frames") >= 10, "the console got no telemetry while it was watched"
+    loop_stats = counts.pop("#loop-stats")
+    assert counts == {"#loop-state": 0, "#mode-chip": 0, "#faults": 0, "#mode-switch": 0}, counts
+    # the Loop card's figures do change (ticks, period): in place, 8 rows a draw at 10 Hz at most
+    assert 0 < loop_stats <= 2 * 8 * 21, loop_stats
+
+
 def test_plan_and_run_a_short_tip_path(console, console_server, artifacts):
     ensure_running_at_home(console_server)
     page = console
