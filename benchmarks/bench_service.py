@@ -17,10 +17,13 @@ Prints, side by side on this machine:
   2. load: ``--clients`` WebSocket clients streaming telemetry at 50 Hz, ``--rest-rate`` REST
      requests/s (reads, and a small joint move every 2 s);
   3. load + experiment: the same, and an experiment job computing in its subprocess;
-  4. load + experiment + browser: the same, and the console open in headless Chromium (when
+  4. load + experiment + browser: the same, and the console in headless Chromium (when
      Chromium and Playwright are installed), as an operator's browser runs: at ``--browser-nice``
-     (0), without the privilege to raise its own priority; the console's page's own tick → page
-     latency is printed beside (its first listener on the telemetry socket stamps each frame).
+     (0), without the privilege to raise its own priority; twice: *opening* (from 3 s after its
+     first frame: its processes starting, the scene's shaders compiled in software) and *open*
+     (from 20 s after it, as an operator has it for hours; an experiment started again if the
+     first one has ended). The console's page's own tick → page latency is printed beside (its
+     first listener on the telemetry socket stamps each frame).
 
 For each: period error p50/p99/max (between consecutive ticks' starts), tick compute p99, late
 ticks (more than a period late) and overruns in the phase, recorder drops, tick → client latency
@@ -52,6 +55,9 @@ from benchmarks._service import (Counters, Load, bare_loop, chromium_launcher, p
                                  start_server)
 
 CHROMIUM = os.environ.get("CSR_CHROMIUM", "/usr/bin/chromium")
+CONSOLE_OPENING = "+ console opening in Chromium"     # from 3 s after its first frame: processes, shaders
+CONSOLE_OPEN = "+ console open in Chromium"           # from CONSOLE_SETTLE_S: as an operator has it
+CONSOLE_SETTLE_S = 20.0                               # s after its first frame: its start-up long over
 TARGET_P99 = 0.5e-3
 TARGET_RATIO = 3.0
 TARGET_LATENCY = 10e-3
@@ -185,7 +191,7 @@ def main() -> None:
     reference, idle_reference = bare_hogs["error_p99"], bare["error_p99"]
 
     phases: dict[str, dict] = {}
-    console_latency = None                   # (p50, p99 s, frames/s) of the console's page, beside Chromium
+    console_latency = {}                     # phase: (p50, p99 s, frames/s) of the console's page in it
     env = {"CSR_LOOP_RATE_HZ": str(rate), "CSR_LOOP_PRIORITY": str(args.priority),
            "CSR_TELEMETRY_RATE_HZ": str(min(50.0, rate)), "CSR_IDLE_POLLERS": str(args.idle_pollers).lower()}
     with start_server(env) as server:
@@ -212,12 +218,13 @@ def main() -> None:
             print(row(name, phases[name], reference))
             frames_per_client = load.frames / args.clients / args.seconds
 
-            start_experiment(server)
+            experiment = start_experiment(server)
             time.sleep(2.0)                                   # its subprocess up and computing
             load.reset()
             before = Counters.read(server)
             time.sleep(args.seconds)
-            phases["+ experiment job"] = phase_figures(server, args.seconds, before, load.latencies, load.service_latencies)
+            phases["+ experiment job"] = phase_figures(server, args.seconds, before, load.latencies,
+                                                       load.service_latencies)
             print(row("+ experiment job", phases["+ experiment job"], reference))
 
             if not args.no_browser:
@@ -225,18 +232,26 @@ def main() -> None:
                     if isinstance(console, str):
                         print(f"{'+ console in Chromium':<30} skipped: {console}")
                     else:
+                        def window(name: str) -> None:
+                            load.reset()
+                            console.take_latencies()
+                            before = Counters.read(server)
+                            time.sleep(args.seconds)
+                            phases[name] = phase_figures(server, args.seconds, before, load.latencies,
+                                                         load.service_latencies)
+                            in_page = np.asarray(console.take_latencies(), dtype=float)
+                            print(row(name, phases[name], reference))
+                            if len(in_page):
+                                console_latency[name] = (float(np.median(in_page)), float(np.percentile(in_page, 99)),
+                                                         len(in_page) / args.seconds)
+
                         time.sleep(3.0)
-                        load.reset()
-                        console.take_latencies()
-                        before = Counters.read(server)
-                        time.sleep(args.seconds)
-                        phases["+ console in Chromium"] = phase_figures(server, args.seconds, before,
-                                                                        load.latencies, load.service_latencies)
-                        in_page = np.asarray(console.take_latencies(), dtype=float)
-                        print(row("+ console in Chromium", phases["+ console in Chromium"], reference))
-                        if len(in_page):
-                            console_latency = (float(np.median(in_page)), float(np.percentile(in_page, 99)),
-                                               len(in_page) / args.seconds)
+                        window(CONSOLE_OPENING)
+                        time.sleep(max(CONSOLE_SETTLE_S - 3.0 - args.seconds, 0.0))
+                        if server.get(f"/api/jobs/{experiment}")["state"] not in ("queued", "running"):
+                            start_experiment(server)                  # the same load: an experiment computing
+                            time.sleep(2.0)
+                        window(CONSOLE_OPEN)
         finally:
             load.stop()
         state = server.get("/api/state")["snapshot"]
@@ -252,10 +267,9 @@ def main() -> None:
     for name, f in phases.items():
         print(row(name, f, baselines[name]))
     print(f"{'':30} (idle against the bare loop with hogs: {phases['idle']['error_p99'] / reference:.1f}x)")
-    if console_latency is not None:
-        print(f"the console's own page beside Chromium's rendering: tick → page latency p50 "
-              f"{console_latency[0] * 1e3:.1f} ms, p99 {console_latency[1] * 1e3:.1f} ms "
-              f"({console_latency[2]:.1f} frames/s)")
+    for name, (p50, p99, fps) in console_latency.items():
+        print(f"the console's own page ({name.lstrip('+ ')}): tick → page latency p50 {p50 * 1e3:.1f} ms, "
+              f"p99 {p99 * 1e3:.1f} ms ({fps:.1f} frames/s)")
     print(f"telemetry: {frames_per_client:.1f} frames/s per client in the load phase; REST errors: "
           f"{len(load.errors)}{' (' + load.errors[0] + ')' if load.errors else ''}")
     print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")
