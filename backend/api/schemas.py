@@ -134,6 +134,9 @@ class CommandResponse(BaseModel):
     accepted: bool = True
     message: str = ""
     tick: int | None = Field(None, description="tick of the snapshot when the command was queued")
+    reference_id: int | None = Field(None, description="a move's or a hold's reference: it is done when a "
+                                     "snapshot (/api/state) has reference_id at least this and reference_done "
+                                     "(a snapshot read just after the command may still be from before it)")
 
 
 class GainsModel(Request):

@@ -47,10 +47,19 @@ STRAIGHT = [[0.0, 0.0]] * 6
 
 
 def _move(c, op, table: float, angles=STRAIGHT, timeout: float = 15.0) -> dict:
-    """Move to ``angles`` (rad) with the table at ``table`` (m); the snapshot at rest there."""
+    """Move to ``angles`` (rad) with the table at ``table`` (m); the snapshot at rest there (the
+    first one of the move's reference that is done: one read just after the command may be from
+    before it, the robot at rest where it was)."""
     r = c.post("/api/commands/joint-target", headers=op, json={"angles": angles, "table": table})
     assert r.status_code == 200, r.text
-    return _at_rest(c, timeout)
+    ref = r.json()["reference_id"]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        snap = _snap(c)
+        if snap["reference_id"] >= ref and snap["reference_done"]:
+            return snap
+        time.sleep(0.05)
+    raise AssertionError(f"the move (reference {ref}) did not end")
 
 
 def _tip(snap, key="desired") -> np.ndarray:

@@ -34,6 +34,29 @@ def test_scripted_move_to_arrives(server, op):
         assert listed[0]["id"] == job["id"]
 
 
+def test_a_move_answers_with_its_reference_and_a_script_waits_on_it(server, op):
+    """A move's and a hold's answer carry the reference they started, and the snapshots show it:
+    a script waits for that id with reference_done, not for reference_done alone (a snapshot read
+    just after the command may be from before it, the robot at rest where it was)."""
+    with server.client() as c:
+        wait_running(c, op)
+        before = snapshot(c)["reference_id"]
+        target = np.full((6, 2), 0.03)
+        r = c.post("/api/commands/joint-target", headers=op, json={"angles": target.tolist()})
+        assert r.status_code == 200, r.text
+        move = r.json()["reference_id"]
+        assert move > before
+        r = c.post("/api/commands/hold", headers=op)
+        assert r.status_code == 200, r.text
+        held = r.json()["reference_id"]
+        assert held > move
+        deadline = time.monotonic() + 10
+        while not ((snap := snapshot(c))["reference_id"] >= held and snap["reference_done"]):
+            assert time.monotonic() < deadline, snap["reference_id"]
+            time.sleep(0.05)
+        assert snap["reference_id"] == held
+
+
 def test_invalid_target_is_a_422_naming_the_joint_and_nothing_moves(server, op):
     with server.client() as c:
         before = snapshot(c)

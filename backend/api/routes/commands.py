@@ -32,9 +32,10 @@ from model.tip_ik import solve_tip_ik
 router = APIRouter(prefix="/api", tags=["commands"], route_class=StrictJsonRoute)
 
 
-def _ok(runtime, message: str = "") -> CommandResponse:
+def _ok(runtime, message: str = "", reference_id: int | None = None) -> CommandResponse:
     snap = runtime.loop.snapshot
-    return CommandResponse(accepted=True, message=message, tick=None if snap is None else snap.tick)
+    return CommandResponse(accepted=True, message=message, tick=None if snap is None else snap.tick,
+                           reference_id=reference_id)
 
 
 @router.post("/commands/mode", response_model=CommandResponse, summary="set the control mode")
@@ -50,8 +51,8 @@ def joint_target(body: JointTargetRequest, runtime: RuntimeDep, lease: Operator)
     """A synchronised smooth move to ``angles`` (rad) or ``angles_deg``; ``table`` in m."""
     require_running(runtime, "move")
     require_robot_free(runtime, "move")
-    runtime.loop.set_joint_target(np.asarray(body.radians()), body.table)
-    return _ok(runtime, "moving")
+    ref = runtime.loop.set_joint_target(np.asarray(body.radians()), body.table)
+    return _ok(runtime, "moving", ref)
 
 
 @router.post("/commands/tip-target", response_model=CommandResponse, summary="move the tip to a point",
@@ -72,14 +73,14 @@ def tip_target(body: TipTargetRequest, runtime: RuntimeDep, lease: Operator) -> 
     except ValueError as exc:
         raise HTTPException(422,
                             [{"loc": ["body", "position"], "msg": str(exc), "type": "unreachable"}]) from None
-    runtime.loop.set_joint_target(angles, None if body.table is None else table)
-    return _ok(runtime, "moving the tip")
+    ref = runtime.loop.set_joint_target(angles, None if body.table is None else table)
+    return _ok(runtime, "moving the tip", ref)
 
 
 @router.post("/commands/hold", response_model=CommandResponse, summary="stop smoothly where the reference is")
 def hold(runtime: RuntimeDep, lease: Operator) -> CommandResponse:
-    runtime.loop.hold()
-    return _ok(runtime, "holding")
+    ref = runtime.loop.hold()
+    return _ok(runtime, "holding", ref)
 
 
 @router.post("/commands/estop", response_model=CommandResponse, summary="emergency stop (token, no lease)",
