@@ -2,7 +2,7 @@
 // angles over a bounded history (uPlot) and the measured angles as numbers, loop statistics. Fed
 // by telemetry snapshots; in replay mode (replay.js) by the recording's frames instead, while the
 // live history keeps growing behind them for the return to live.
-import { $, deg, fmt, h, mm, setClass, setText, StampRate } from "./util.js";
+import { $, deg, fmt, h, mm, setClass, setStyle, setText, StampRate } from "./util.js";
 
 const HISTORY_S = 30;                 // s of angle history kept
 const JOINT_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"];
@@ -51,12 +51,10 @@ export class TensionBars {
       const cls = classes ? classes[j] : "nominal";
       setClass(r.row, `tbar ${cls}${j % 6 === 0 && j > 0 ? " group-start" : ""}`);
       r.row.dataset.value = t === null ? "" : t.toFixed(3);
-      const width = `${this.x(t ?? 0).toFixed(1)}%`;                 // 0.1 % of a bar: a fifth of a pixel
-      if (r.fill.style.width !== width) r.fill.style.width = width;
+      setStyle(r.fill, "width", `${this.x(t ?? 0).toFixed(1)}%`);      // 0.1 % of a bar: a fifth of a pixel
       setText(r.val, t === null ? "–" : t.toFixed(1));
       const d = desired ? desired[j] : null;
-      const left = d === null || d === undefined ? "-10px" : `calc(${this.x(d).toFixed(1)}% - 1px)`;
-      if (r.desired.style.left !== left) r.desired.style.left = left;
+      setStyle(r.desired, "left", d === null || d === undefined ? "-10px" : `calc(${this.x(d).toFixed(1)}% - 1px)`);
     }
   }
 }
@@ -156,9 +154,13 @@ export class Dashboard {
     this.replaying = false;
     this.t0 = null;
     this.lastDraw = 0;
-    this.fps = 0;              // Hz, telemetry frames received, by their stamps
-    this.rate = new StampRate(1.0);
+    this.rate = new StampRate(1.0);     // of the live telemetry frames, by their stamps
     this.latest = null;
+  }
+
+  /** Hz, the live telemetry frames received, counted by their stamps. */
+  get fps() {
+    return this.rate.hz;
   }
 
   /** A live telemetry frame: counted and kept in the live history; drawn unless a replay is shown. */
@@ -166,7 +168,7 @@ export class Dashboard {
     this.latest = s;
     // the rate the service sends at, from the frames' stamps: a burst after a blocked main thread
     // reads as what it is, not as 0 Hz and then 130 Hz
-    this.fps = this.rate.add(s.sent_time ?? s.wall_time ?? performance.now() / 1000);
+    this.rate.add(s.sent_time ?? s.wall_time ?? performance.now() / 1000);
     const now = performance.now();
     if (this.t0 === null || s.time < this.t0) this.t0 = s.time;
     const t = s.time - this.t0;

@@ -49,6 +49,10 @@ export function setAttr(el, name, value) {
   if (el.getAttribute(name) !== value) el.setAttribute(name, value);
 }
 
+export function setStyle(el, property, value) {
+  if (el.style[property] !== value) el.style[property] = value;
+}
+
 export function fmt(v, digits = 1) {
   return v === null || v === undefined || !Number.isFinite(v) ? "–" : v.toFixed(digits);
 }
@@ -98,12 +102,12 @@ export class StampRate {
     this._count = 0;
   }
 
-  /** Count one item stamped `stamp` (s); returns the rate of the last full window (Hz). */
+  /** Count one item stamped `stamp` (s); `hz` is then the rate of the last full window. */
   add(stamp) {
     if (this._start === null || stamp < this._start || stamp - this._start > 10 * this.window) {
       this._start = stamp;
       this._count = 0;
-      return this.hz;
+      return;
     }
     this._count += 1;
     const span = stamp - this._start;
@@ -112,6 +116,5 @@ export class StampRate {
       this._start = stamp;
       this._count = 0;
     }
-    return this.hz;
   }
 }

@@ -33,14 +33,15 @@ def _snap(c) -> dict:
     return c.get("/api/state").json()["snapshot"]
 
 
-def _at_rest(c, timeout: float = 3.0) -> dict:
+def _at_rest(c, timeout: float = 3.0, reference: int = 0) -> dict:
+    """The first snapshot at rest whose reference is ``reference`` or a later one."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         snap = _snap(c)
-        if snap["reference_done"]:
+        if snap["reference_id"] >= reference and snap["reference_done"]:
             return snap
         time.sleep(0.05)
-    raise AssertionError("the robot did not come to rest")
+    raise AssertionError(f"the robot did not come to rest (reference {reference})")
 
 
 STRAIGHT = [[0.0, 0.0]] * 6
@@ -52,14 +53,7 @@ def _move(c, op, table: float, angles=STRAIGHT, timeout: float = 15.0) -> dict:
     before it, the robot at rest where it was)."""
     r = c.post("/api/commands/joint-target", headers=op, json={"angles": angles, "table": table})
     assert r.status_code == 200, r.text
-    ref = r.json()["reference_id"]
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        snap = _snap(c)
-        if snap["reference_id"] >= ref and snap["reference_done"]:
-            return snap
-        time.sleep(0.05)
-    raise AssertionError(f"the move (reference {ref}) did not end")
+    return _at_rest(c, timeout, r.json()["reference_id"])
 
 
 def _tip(snap, key="desired") -> np.ndarray:
