@@ -135,6 +135,7 @@ class ControlLoop:
         self._tension_up: tuple[float, np.ndarray, ControlMode] | None = None   # (start, E0, mode)
         self._slack_armed = True
         self._pending_mode: ControlMode | None = None
+        self._gains_posted: ControlGains | None = None   # set by a command, taken up at the next tick
         self._ramp_end: float | None = None
         self._before_tick: Callable[[], None] | None = None
         self.last_compute = 0.0                # s the last tick took, sense to publish
@@ -154,8 +155,10 @@ class ControlLoop:
 
     @property
     def gains(self) -> ControlGains:
-        """The gains in use."""
-        return self.controller.gains
+        """The gains in use, or those a command set that the next tick takes up: a read right
+        after :meth:`set_gains` returns what was set, never the gains it replaced."""
+        posted = self._gains_posted
+        return posted if posted is not None else self.controller.gains
 
     @property
     def limits(self) -> SupervisorLimits:
@@ -346,7 +349,14 @@ class ControlLoop:
         self._post(lambda: self._apply_mode(mode))
 
     def set_gains(self, gains: ControlGains) -> None:
-        self._post(lambda: self.controller.set_gains(gains))
+        """Use ``gains`` from the next tick (:attr:`gains` reads them at once)."""
+        self._gains_posted = gains
+        self._post(lambda: self._apply_gains(gains))
+
+    def _apply_gains(self, gains: ControlGains) -> None:
+        self.controller.set_gains(gains)
+        if self._gains_posted is gains:     # a later command's gains stay posted until their turn
+            self._gains_posted = None
 
     def set_payload(self, payload: Payload | None) -> RobotParams:
         """Declare what the arm carries at its tip (None: nothing): the inverse dynamics and the

@@ -353,6 +353,21 @@ def test_a_continuation_is_refused_once_another_command_issued_a_reference(robot
     assert loop.snapshot.reference_id == move == loop.last_reference_id  # the move is what runs
 
 
+def test_gains_read_right_after_a_command_are_the_ones_it_set(robot):
+    """Gains cross to the loop thread and are taken up at its next tick; a read in between (a
+    GET /api/gains right after a PUT) returns the gains set, never those they replace."""
+    driver, loop = robot
+    before = loop.gains
+    first = before.model_copy(update={"k_pp": before.k_pp * 2})
+    second = before.model_copy(update={"k_pp": before.k_pp * 3})
+    loop.set_gains(first)
+    assert loop.gains == first and loop.controller.gains == before      # queued, read as set
+    loop.set_gains(second)
+    assert loop.gains == second
+    loop.run_for(loop.period)
+    assert loop.controller.gains == second == loop.gains                # both applied, in order
+
+
 def test_an_old_frame_trips_only_when_it_stays_old():
     """One old frame (the loop woke before the device after a stall of both) does not stop the
     robot; a frame that stays old for debounce_ticks ticks does, and names the channel."""
