@@ -141,6 +141,10 @@ class Settings(BaseSettings):
     viser_port: int = Field(0, ge=0, le=65535, description="loopback port of the viser server behind the "
                             "console's /scene/ (browsers reach it through the API's port, with the token "
                             "and the lease checked there); 0: any free port")
+    scene_software_fps: float = Field(24.0, ge=0.0, le=240.0, description="the most frames per second "
+                                      "the 3D view draws where the browser renders WebGL in software (no "
+                                      "GPU: SwiftShader, llvmpipe), leaving CPU to the control service on "
+                                      "the same machine; 0: no cap. A view's ?maxFps=N sets its own cap")
     foxglove_port: int | None = Field(8765, ge=0, le=65535, description="loopback port of the Foxglove "
                                       "WebSocket server with the recording channels live (others connect to "
                                       "ws://<host>:<port>/foxglove, where Host and Origin are checked); 0: any "

@@ -101,6 +101,25 @@ def chromium_launcher(directory: Path, chromium: str, nice: int) -> Path:
     return launcher
 
 
+def processes_cpu_s(name: str) -> float:
+    """CPU time (user + system, s) used so far by the live processes whose program's file name
+    contains ``name`` (e.g. every process of Chromium: browser, renderers, GPU)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            program = (proc / "cmdline").read_bytes().split(b"\0", 1)[0]
+            if name.encode() not in Path(program.decode(errors="replace")).name.encode():
+                continue
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick          # utime, stime (fields 14, 15)
+    return total
+
+
 def bare_loop(rate_hz: float, seconds: float, priority: int = 80, hogs: int = 0, spin: float = 0.0,
               wake_latency_us: int | None = None, idle_pollers: bool = False) -> dict:
     """The bare ``SCHED_FIFO`` loop's period error (s): p50, p99, max, and its scheduling policy.

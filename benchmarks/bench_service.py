@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._service import (Counters, Load, bare_loop, chromium_launcher, phase_figures, start_experiment,
-                                 start_server)
+from benchmarks._service import (Counters, Load, bare_loop, chromium_launcher, phase_figures, processes_cpu_s,
+                                 start_experiment, start_server)
 
 CHROMIUM = os.environ.get("CSR_CHROMIUM", "/usr/bin/chromium")
 CONSOLE_OPENING = "+ console opening in Chromium"     # from 3 s after its first frame: processes, shaders
@@ -192,6 +192,7 @@ def main() -> None:
 
     phases: dict[str, dict] = {}
     console_latency = {}                     # phase: (p50, p99 s, frames/s) of the console's page in it
+    browser_cpus = {}                        # phase: CPUs all of Chromium's processes used in it
     env = {"CSR_LOOP_RATE_HZ": str(rate), "CSR_LOOP_PRIORITY": str(args.priority),
            "CSR_TELEMETRY_RATE_HZ": str(min(50.0, rate)), "CSR_IDLE_POLLERS": str(args.idle_pollers).lower()}
     with start_server(env) as server:
@@ -236,7 +237,9 @@ def main() -> None:
                             load.reset()
                             console.take_latencies()
                             before = Counters.read(server)
+                            browser_cpu = processes_cpu_s("chrom")
                             time.sleep(args.seconds)
+                            browser_cpus[name] = (processes_cpu_s("chrom") - browser_cpu) / args.seconds
                             phases[name] = phase_figures(server, args.seconds, before, load.latencies,
                                                          load.service_latencies)
                             in_page = np.asarray(console.take_latencies(), dtype=float)
@@ -269,7 +272,7 @@ def main() -> None:
     print(f"{'':30} (idle against the bare loop with hogs: {phases['idle']['error_p99'] / reference:.1f}x)")
     for name, (p50, p99, fps) in console_latency.items():
         print(f"the console's own page ({name.lstrip('+ ')}): tick → page latency p50 {p50 * 1e3:.1f} ms, "
-              f"p99 {p99 * 1e3:.1f} ms ({fps:.1f} frames/s)")
+              f"p99 {p99 * 1e3:.1f} ms ({fps:.1f} frames/s); Chromium used {browser_cpus[name]:.2f} CPUs")
     print(f"telemetry: {frames_per_client:.1f} frames/s per client in the load phase; REST errors: "
           f"{len(load.errors)}{' (' + load.errors[0] + ')' if load.errors else ''}")
     print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")

@@ -26,7 +26,7 @@ GIZMO = "/teleop/gizmo"
 @pytest.fixture(scope="module")
 def scene_server(tmp_path_factory):
     srv = ServerProcess(tmp_path_factory.mktemp("scene") / "var", "--viser-port", str(free_port()),
-                        "--foxglove-port", str(free_port()))
+                        "--foxglove-port", str(free_port()), "--scene-software-fps", "12")
     srv.viser_port = httpx.get(srv.url + "/api/health").json()["viser_port"]
     yield srv
     assert srv.stop() in (0, -15), srv.log()
@@ -138,6 +138,17 @@ def test_only_a_session_bound_to_the_current_lease_can_add_waypoints(scene_serve
     with srv.client() as c:
         c.put("/api/console/scene/mode", headers=op, json={"mode": "view"})
         c.put("/api/console/waypoints", headers=op, json={"waypoints": []})
+
+
+def test_the_scene_page_sets_its_software_rendering_ahead_of_viser(scene_server):
+    """viser's page comes with its rendering without a GPU (frontend/scene-software.js) inlined
+    before viser's own code, carrying the frame cap of --scene-software-fps (what the browser
+    does with it: tests/ui/test_console.py)."""
+    for path in ("/scene/", _session(scene_server, scene_server.auth())):
+        page = httpx.get(scene_server.url + path).text
+        ours = page.index('<script data-config="{&quot;software_fps&quot;: 12.0}">')
+        assert "window.__csrSceneRendering" in page[ours:page.index("</script>", ours)]
+        assert ours < page.index("<script data-p="), "it must run before viser's code"
 
 
 def test_the_scene_session_endpoint_needs_the_token(scene_server):

@@ -47,6 +47,40 @@ def test_console_loads_and_the_3d_scene_renders(console, console_server, artifac
     assert robot > 300, f"no robot in the scene ({robot} blue pixels)"
 
 
+_COUNT_FRAMES = """(ms) => new Promise((done) => {
+    let n = 0; const t0 = performance.now();
+    const frame = () => { n++; if (performance.now() - t0 < ms) requestAnimationFrame(frame); else done(n); };
+    requestAnimationFrame(frame);
+})"""
+
+
+def test_without_a_gpu_the_3d_view_renders_lighter(console, console_server):
+    """Headless Chromium renders WebGL in software (SwiftShader), on the CPUs the control service
+    may share: the 3D view's WebGL has no multisampling there (a frame costs about half) and its
+    animation frames are capped at scene_software_fps (24/s); a view's URL sets its own
+    (?maxFps=0: the browser's own frames, ?antialias=1: multisampled)."""
+    attributes = "document.querySelector('canvas').getContext('webgl2').getContextAttributes().antialias"
+    scene = console.query_selector("#scene").content_frame()
+    pace = scene.evaluate("window.__csrSceneRendering")
+    assert pace["software"] and pace["capHz"] == 24 and pace["antialias"] is False, pace   # e.g. SwiftShader
+    assert scene.evaluate(attributes) is False                      # the context viser draws with
+    frames = scene.evaluate(_COUNT_FRAMES, 2000)
+    assert 2 <= frames <= 2 * 24 + 2, frames                        # at most 24 a second, yet drawing
+    page = console.context.new_page()
+    try:
+        page.goto(f"{console_server.url}/scene/?maxFps=0&antialias=1")
+        page.wait_for_function("document.querySelector('canvas') !== null", timeout=60_000)
+        assert page.evaluate("window.__csrSceneRendering.capHz") == 0
+        assert "[native code]" in page.evaluate("requestAnimationFrame.toString()")   # not wrapped
+        assert page.evaluate(attributes) is True
+        page.goto(f"{console_server.url}/scene/?maxFps=5")
+        page.wait_for_function("window.__csrSceneRendering !== undefined")
+        assert page.evaluate("window.__csrSceneRendering.capHz") == 5
+        assert page.evaluate(_COUNT_FRAMES, 2000) <= 2 * 5 + 2
+    finally:
+        page.close()
+
+
 def test_layers_show_the_joint_frames(console, console_server, artifacts):
     page = console
     page.click("#layers-toggle")

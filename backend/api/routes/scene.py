@@ -14,6 +14,9 @@ session, :mod:`backend.scene.sessions`):
 
 from __future__ import annotations
 
+import html
+import json
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated
 
@@ -26,6 +29,7 @@ from backend.api.guard import StrictJsonRoute
 from backend.api.wsproxy import relay
 from backend.api.schemas import Request
 from backend.auth import LeaseError
+from backend.config import REPO_ROOT
 
 router = APIRouter(tags=["console"], route_class=StrictJsonRoute)
 SessionId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_\-]{16,64}$", description="scene session id")]
@@ -69,10 +73,20 @@ def scene_session(runtime: RuntimeDep, _: Authenticated, lease_id: LeaseId,
     return SceneSessionOut(session=session.id, path=f"/scene/s/{session.id}/", acts_for_lease=lease_id is not None)
 
 
-def _viser_page() -> bytes:
+SOFTWARE_RENDERING_SCRIPT = REPO_ROOT / "frontend" / "scene-software.js"
+
+
+@lru_cache(maxsize=4)
+def _viser_page(software_fps: float) -> bytes:
+    """viser's client page with ``frontend/scene-software.js`` ahead of viser's code: where the
+    browser renders WebGL in software, no multisampling and at most ``software_fps`` frames/s."""
     import viser
 
-    return (Path(viser.__file__).parent / "client" / "build" / "index.html").read_bytes()
+    page = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_text(encoding="utf-8")
+    config = html.escape(json.dumps({"software_fps": software_fps}), quote=True)
+    script = f'<script data-config="{config}">\n{SOFTWARE_RENDERING_SCRIPT.read_text(encoding="utf-8")}</script>'
+    head = page.index("<head>") + len("<head>")
+    return (page[:head] + script + page[head:]).encode("utf-8")
 
 
 def _page(runtime) -> HTMLResponse:
@@ -80,7 +94,8 @@ def _page(runtime) -> HTMLResponse:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "the 3D scene is not running (csr serve --no-viser)")
     # framed by the console, possibly from another of this machine's names (?sceneHost=): no
     # X-Frame-Options; a session page acts only for whoever knows its unguessable id
-    return HTMLResponse(_viser_page(), headers={"Cache-Control": "no-cache", "Referrer-Policy": "no-referrer"})
+    return HTMLResponse(_viser_page(runtime.settings.scene_software_fps),
+                        headers={"Cache-Control": "no-cache", "Referrer-Policy": "no-referrer"})
 
 
 @router.get("/scene/", response_class=HTMLResponse, include_in_schema=False)

@@ -1,0 +1,85 @@
+// The 3D view's rendering without a GPU: inlined by the service into viser's page (/scene/...)
+// ahead of viser's own code (backend/api/routes/scene.py).
+//
+// Without a GPU the browser renders WebGL in software (SwiftShader, llvmpipe) on the same CPUs
+// that may run the control service. viser draws on demand: once per scene update (12/s while
+// the robot moves), and every display frame while the camera is dragged. Measured here (Chromium,
+// SwiftShader, 1280x800): a frame costs the GPU process ~80 ms of CPU with 4x multisampling,
+// ~46 ms without. So where the renderer is software, the view's WebGL contexts are made without
+// multisampling (edges a little jagged) and its animation frames are capped at `software_fps`
+// per second (a dragged camera turns at that rate); with a GPU nothing changes. On the page's
+// URL `?maxFps=N` sets the cap for that view on any renderer (0: none), `?antialias=1` (or 0)
+// its multisampling.
+//
+// window.__csrSceneRendering reports {renderer, software, capHz, antialias} for the console and tests.
+(() => {
+  const config = JSON.parse(document.currentScript.dataset.config || "{}");
+  const renderer = (() => {
+    try {
+      const canvas = document.createElement("canvas");
+      const gl = canvas.getContext("webgl");
+      if (!gl) return "";
+      const info = gl.getExtension("WEBGL_debug_renderer_info");
+      const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+      const lose = gl.getExtension("WEBGL_lose_context");
+      if (lose) lose.loseContext();            // one probe context, given back at once
+      return name;
+    } catch (err) {
+      return "";
+    }
+  })();
+  const software = /swiftshader|llvmpipe|softpipe|software/i.test(renderer);
+  const query = new URLSearchParams(location.search);
+  const asked = query.get("maxFps");
+  let capHz = software ? Number(config.software_fps || 0) : 0;
+  if (asked !== null && asked !== "" && Number.isFinite(Number(asked)) && Number(asked) >= 0) {
+    capHz = Number(asked);
+  }
+  const askedAntialias = query.get("antialias");
+  const antialias = askedAntialias === null ? !software : askedAntialias !== "0";
+  window.__csrSceneRendering = { renderer, software, capHz, antialias };
+  if (!antialias) {
+    const getContext = HTMLCanvasElement.prototype.getContext;
+    HTMLCanvasElement.prototype.getContext = function (type, attributes) {
+      if (/webgl/i.test(String(type))) attributes = { ...(attributes || {}), antialias: false };
+      return getContext.call(this, type, attributes);
+    };
+  }
+  if (!(capHz > 0)) return;
+
+  // Every callback asked for in one frame runs together at the first display frame at least
+  // 1/capHz after the last batch ran; the frames in between draw nothing.
+  const nativeRequest = window.requestAnimationFrame.bind(window);
+  const interval = 1000 / capHz;
+  const pending = new Map();
+  let nextId = 0;
+  let hooked = false;
+  let due = 0;                                   // ms (rAF clock) the next batch may run at
+  const pump = (now) => {
+    if (now + 1 < due) {                         // 1 ms early still counts: display frames jitter
+      nativeRequest(pump);
+      return;
+    }
+    due = now - due < interval ? due + interval : now + interval;   // on time: keep the rate
+    hooked = false;
+    const batch = [...pending.values()];
+    pending.clear();
+    for (const callback of batch) {
+      try {
+        callback(now);
+      } catch (err) {
+        setTimeout(() => { throw err; });        // reported as the page's error, the batch goes on
+      }
+    }
+  };
+  window.requestAnimationFrame = (callback) => {
+    const id = ++nextId;
+    pending.set(id, callback);
+    if (!hooked) {
+      hooked = true;
+      nativeRequest(pump);
+    }
+    return id;
+  };
+  window.cancelAnimationFrame = (id) => { pending.delete(id); };
+})();
