@@ -70,11 +70,19 @@ class App {
       return;
     }
     // ?sceneDpr=0.5 renders the 3D view at a lower resolution (a weak GPU, or software WebGL);
+    // ?sceneMaxFps=N and ?sceneAntialias=1|0 set its frame cap and multisampling
+    // (frontend/scene-software.js: without a GPU, 24 frames/s and none);
     // ?sceneHost=<another name of this machine> loads it from another site, which the browser
     // renders in a process of its own: with software WebGL the panels then stay responsive
     const params = new URLSearchParams(location.search);
-    const dpr = params.get("sceneDpr");
-    this.sceneQuery = dpr && /^\d*\.?\d+$/.test(dpr) ? `?fixedDpr=${dpr}` : "";
+    const sceneParams = new URLSearchParams();
+    const number = /^\d*\.?\d+$/;
+    for (const [ours, viewParam] of [["sceneDpr", "fixedDpr"], ["sceneMaxFps", "maxFps"], ["sceneAntialias", "antialias"]]) {
+      const value = params.get(ours);
+      if (value && number.test(value)) sceneParams.set(viewParam, value);
+    }
+    const query = sceneParams.toString();
+    this.sceneQuery = query ? `?${query}` : "";
     const host = params.get("sceneHost");
     this.sceneOrigin = host && /^[A-Za-z0-9.-]+$/.test(host)
       ? `${location.protocol}//${host}${location.port ? ":" + location.port : ""}` : "";

@@ -23,7 +23,7 @@ import pytest
 from consolehelpers import (ensure_running_at_home, link_pixels, measured_deg, operator_headers,
                             retry_once_after_environment_trip, scene_canvas, set_all_joints, set_joint, shot, snapshot,
                             take_control, tip_of, wait_for)
-from uihelpers import OPERATOR, TOKEN
+from uihelpers import OPERATOR, TOKEN, open_console
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -54,11 +54,11 @@ _COUNT_FRAMES = """(ms) => new Promise((done) => {
 })"""
 
 
-def test_without_a_gpu_the_3d_view_renders_lighter(console, console_server):
+def test_without_a_gpu_the_3d_view_renders_lighter(console, console_server, browser):
     """Headless Chromium renders WebGL in software (SwiftShader), on the CPUs the control service
     may share: the 3D view's WebGL has no multisampling there (a frame costs about half) and its
     animation frames are capped at scene_software_fps (24/s); a view's URL sets its own
-    (?maxFps=0: the browser's own frames, ?antialias=1: multisampled)."""
+    (?maxFps=0: the browser's own frames, ?antialias=1: multisampled), passed on by the console's."""
     attributes = "document.querySelector('canvas').getContext('webgl2').getContextAttributes().antialias"
     scene = console.query_selector("#scene").content_frame()
     pace = scene.evaluate("window.__csrSceneRendering")
@@ -68,17 +68,25 @@ def test_without_a_gpu_the_3d_view_renders_lighter(console, console_server):
     assert 2 <= frames <= 2 * 24 + 2, frames                        # at most 24 a second, yet drawing
     page = console.context.new_page()
     try:
-        page.goto(f"{console_server.url}/scene/?maxFps=0&antialias=1")
-        page.wait_for_function("document.querySelector('canvas') !== null", timeout=60_000)
+        page.goto(f"{console_server.url}/scene/?maxFps=0")
+        page.wait_for_function("window.__csrSceneRendering !== undefined")
         assert page.evaluate("window.__csrSceneRendering.capHz") == 0
         assert "[native code]" in page.evaluate("requestAnimationFrame.toString()")   # not wrapped
-        assert page.evaluate(attributes) is True
-        page.goto(f"{console_server.url}/scene/?maxFps=5")
-        page.wait_for_function("window.__csrSceneRendering !== undefined")
-        assert page.evaluate("window.__csrSceneRendering.capHz") == 5
-        assert page.evaluate(_COUNT_FRAMES, 2000) <= 2 * 5 + 2
     finally:
         page.close()
+    # the console passes its ?sceneMaxFps and ?sceneAntialias on to its view (here a view only:
+    # not signed in, so this page takes no lease from the module's console)
+    page = open_console(browser, console_server, signed_in=False)
+    try:
+        page.goto(f"{console_server.url}/?sceneMaxFps=5&sceneAntialias=1")
+        page.wait_for_function("document.querySelector('#scene').src.includes('/scene/')")
+        assert "maxFps=5&antialias=1" in page.get_attribute("#scene", "src")
+        view = page.query_selector("#scene").content_frame()
+        view.wait_for_function("document.querySelector('canvas') !== null", timeout=60_000)
+        assert view.evaluate("window.__csrSceneRendering.capHz") == 5 and view.evaluate(attributes) is True
+        assert view.evaluate(_COUNT_FRAMES, 2000) <= 2 * 5 + 2
+    finally:
+        page.context.close()
 
 
 def test_layers_show_the_joint_frames(console, console_server, artifacts):
