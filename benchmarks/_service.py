@@ -102,16 +102,16 @@ def chromium_launcher(directory: Path, chromium: str, nice: int) -> Path:
 
 
 def processes_cpu_s(name: str) -> float:
-    """CPU time (user + system, s) used so far by the live processes whose program's file name
-    contains ``name`` (e.g. every process of Chromium: browser, renderers, GPU)."""
+    """CPU time (user + system, s) used so far by the live processes whose name (``comm``)
+    contains ``name`` (e.g. every process of Chromium: browser, renderers, GPU; they rewrite
+    their command lines, so those are not read)."""
     tick = os.sysconf("SC_CLK_TCK")
     total = 0.0
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
-            program = (proc / "cmdline").read_bytes().split(b"\0", 1)[0]
-            if name.encode() not in Path(program.decode(errors="replace")).name.encode():
+            if name not in (proc / "comm").read_text():
                 continue
             fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
         except (OSError, IndexError):
