@@ -1,7 +1,7 @@
 """Benchmark of the service: the control loop's timing under the web side's load, beside the
 bare machine's limit.
 
-Run: ``.venv/bin/python -m benchmarks.bench_service [--seconds 15] [--loop-rate 500]``.
+Run: ``.venv/bin/python -m benchmarks.bench_service [--seconds 15] [--loop-rate 500] [--runs 5]``.
 
 Prints, side by side on this machine:
 
@@ -37,11 +37,17 @@ host's own jitter drifts by several times within minutes here, so both bare loop
 service and again after it: each phase's row is printed as it ends against the first, and again
 at the end against the mean of both (the verdict's baselines). Targets: p99 ≤ 0.5 ms and ≤ 3× the
 bare loop's in every phase; latency p99 ≤ 10 ms; recorder drops 0.
+
+The host's speed drifts too (the same tick's compute p99 by 2× within half an hour here), so one
+run is one draw: ``--runs N`` repeats the whole sequence and judges the targets on each figure's
+median over the runs (recorder drops summed), printing the least and greatest and how many runs
+met every target; ``--json FILE`` keeps every run's figures.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import tempfile
@@ -136,22 +142,76 @@ def row(name: str, f: dict, bare_p99: float | None) -> str:
     return text
 
 
+def misses(f: dict, ratio: float) -> list[str]:
+    """What one phase's figures ``f`` miss of the targets, its p99 being ``ratio`` times the bare
+    loop's; [] when every target is met."""
+    bad = []
+    if f["error_p99"] > TARGET_P99:
+        bad.append(f"p99 {f['error_p99'] * 1e3:.2f} ms > {TARGET_P99 * 1e3:g} ms")
+    if ratio > TARGET_RATIO:
+        bad.append(f"{ratio:.1f}x the bare loop > {TARGET_RATIO:g}x")
+    if f.get("recorder_dropped", 0):
+        bad.append(f"{f['recorder_dropped']} recorder drops")
+    if f.get("latency_p99", 0) > TARGET_LATENCY:
+        bad.append(f"latency p99 {f['latency_p99'] * 1e3:.1f} ms > {TARGET_LATENCY * 1e3:g} ms")
+    return bad
+
+
 def verdict(phases: dict, baselines: dict) -> list[str]:
     """Each phase against the targets; ``baselines``: the bare loop's p99 (s) for each phase."""
     out = []
     for name, f in phases.items():
-        bare_p99 = baselines[name]
-        bad = []
-        if f["error_p99"] > TARGET_P99:
-            bad.append(f"p99 {f['error_p99'] * 1e3:.2f} ms > {TARGET_P99 * 1e3:g} ms")
-        if f["error_p99"] > TARGET_RATIO * bare_p99:
-            bad.append(f"{f['error_p99'] / bare_p99:.1f}x the bare loop > {TARGET_RATIO:g}x")
-        if f.get("recorder_dropped", 0):
-            bad.append(f"{f['recorder_dropped']} recorder drops")
-        if f.get("latency_p99", 0) > TARGET_LATENCY:
-            bad.append(f"latency p99 {f['latency_p99'] * 1e3:.1f} ms > {TARGET_LATENCY * 1e3:g} ms")
+        bad = misses(f, f["error_p99"] / baselines[name])
         out.append(f"  {name}: " + ("targets met" if not bad else "NOT met: " + "; ".join(bad)))
     return out
+
+
+SUMMARY_FIGURES = ("error_p99", "ratio", "latency_p99", "service_latency_p99")   # medians over the runs
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Each phase's figures over ``runs`` (:func:`one_run`'s): for each of :data:`SUMMARY_FIGURES`
+    its median, least and greatest; the recorder drops summed; ``runs_met`` how many runs met
+    every target in the phase; ``median_misses`` what the medians miss (the verdict)."""
+    out = {}
+    for name in runs[0]["phases"]:
+        rows = [r["phases"][name] | {"ratio": r["phases"][name]["error_p99"] / r["baselines"][name]}
+                for r in runs if name in r["phases"]]
+        phase = {"runs": len(rows), "runs_met": sum(not r["misses"][name] for r in runs if name in r["misses"]),
+                 "recorder_dropped": int(sum(f.get("recorder_dropped", 0) for f in rows))}
+        for key in SUMMARY_FIGURES:
+            values = [f[key] for f in rows if key in f]
+            if values:
+                phase[key] = {"median": float(np.median(values)), "min": float(min(values)),
+                              "max": float(max(values))}
+        median = {key: v["median"] for key, v in phase.items() if isinstance(v, dict)}
+        median["recorder_dropped"] = phase["recorder_dropped"]
+        phase["median_misses"] = misses(median, median["ratio"])
+        out[name] = phase
+    return out
+
+
+def print_summary(summary: dict, runs: int) -> None:
+    """The medians over the runs (least-greatest beside), and the verdict on them."""
+    def cell(phase: dict, key: str, form: str, scale: float = 1e3) -> str:
+        v = phase.get(key)
+        if v is None:
+            return "-"
+        low, mid, high = (form.format(v[k] * scale) for k in ("min", "median", "max"))
+        return f"{mid} ({low}-{high})"
+
+    print(f"\nover {runs} runs, median (least-greatest):")
+    print(f"{'':30} {'period error p99 ms':>24} {'ratio to bare':>20} {'latency p99 ms':>20} {'of it service':>20} "
+          f"{'drops':>6} {'runs met':>9}")
+    for name, phase in summary.items():
+        ms = "{:.1f}"
+        print(f"{name:<30} {cell(phase, 'error_p99', '{:.3f}'):>24} {cell(phase, 'ratio', '{:.1f}x', 1.0):>20} "
+              f"{cell(phase, 'latency_p99', ms):>20} {cell(phase, 'service_latency_p99', ms):>20} "
+              f"{phase['recorder_dropped']:>6} {phase['runs_met']:>4} of {phase['runs']}")
+    print("targets on the medians (p99 <= 0.5 ms, <= 3x the bare loop, latency p99 <= 10 ms, no drops):")
+    for name, phase in summary.items():
+        bad = phase["median_misses"]
+        print(f"  {name}: " + ("targets met" if not bad else "NOT met: " + "; ".join(bad)))
 
 
 def main() -> None:
@@ -168,13 +228,36 @@ def main() -> None:
                     "processes of their own, as browsers are (0: in the benchmark's process)")
     ap.add_argument("--idle-pollers", action="store_true", help="the service's loop process (and the bare loop "
                     "beside it) keeps its CPUs from halting by idle-priority pollers (Settings.idle_pollers)")
+    ap.add_argument("--runs", type=int, default=1, help="run the whole sequence this many times and judge the "
+                    "targets on each figure's median over the runs (this host's speed drifts by up to 2x "
+                    "within minutes: one run is one draw)")
+    ap.add_argument("--json", metavar="FILE", help="write every run's figures and the summary to FILE")
     args = ap.parse_args()
-    rate = args.loop_rate
+    if args.runs < 1:
+        ap.error(f"--runs must be at least 1, not {args.runs}")
 
     where = (f"in {args.client_processes} processes of their own" if args.client_processes > 0
              else "in the benchmark's process")
-    print(f"service benchmark: loop at {rate:g} Hz, {args.seconds:g} s per phase, {os.cpu_count()} CPUs, "
-          f"{args.clients} WebSocket clients {where}")
+    print(f"service benchmark: loop at {args.loop_rate:g} Hz, {args.seconds:g} s per phase, {os.cpu_count()} CPUs, "
+          f"{args.clients} WebSocket clients {where}" + (f", {args.runs} runs" if args.runs > 1 else ""))
+    runs = []
+    for k in range(args.runs):
+        if args.runs > 1:
+            print(f"\n--- run {k + 1} of {args.runs} ({time.strftime('%H:%M:%S')})")
+        runs.append(one_run(args))
+    summary = summarise(runs) if args.runs > 1 else None
+    if summary is not None:
+        print_summary(summary, args.runs)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "runs": runs, "summary": summary}, indent=1))
+
+
+def one_run(args) -> dict:
+    """One sequence (the bare loops, the service's phases, the bare loops again), printed as it
+    goes; returns its figures: ``phases`` (name: :func:`phase_figures`), ``baselines`` (name: the
+    bare loop's p99, s), ``console`` (name: the console page's latency p50, p99 s and frames/s),
+    ``browser_cpus`` (name: CPUs Chromium used), ``verdict`` (name: what missed, [] if none)."""
+    rate = args.loop_rate
     bare = bare_loop(rate, args.seconds, args.priority)
     bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
     bare_wake = bare_loop(rate, args.seconds, args.priority, wake_latency_us=0, idle_pollers=args.idle_pollers)
@@ -279,6 +362,9 @@ def main() -> None:
     print("targets (p99 <= 0.5 ms, <= 3x the bare loop in the same state of the machine, latency p99 <= 10 ms, "
           "no drops):")
     print("\n".join(verdict(phases, baselines)))
+    return {"phases": phases, "baselines": baselines, "console": console_latency, "browser_cpus": browser_cpus,
+            "misses": {name: misses(f, f["error_p99"] / baselines[name]) for name, f in phases.items()},
+            "trips": [t["code"] for t in state["trips"]], "rest_errors": len(load.errors)}
 
 
 if __name__ == "__main__":
