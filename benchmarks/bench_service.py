@@ -157,13 +157,10 @@ def misses(f: dict, ratio: float) -> list[str]:
     return bad
 
 
-def verdict(phases: dict, baselines: dict) -> list[str]:
-    """Each phase against the targets; ``baselines``: the bare loop's p99 (s) for each phase."""
-    out = []
-    for name, f in phases.items():
-        bad = misses(f, f["error_p99"] / baselines[name])
-        out.append(f"  {name}: " + ("targets met" if not bad else "NOT met: " + "; ".join(bad)))
-    return out
+def verdict(missed: dict[str, list[str]]) -> str:
+    """One line per phase: ``missed`` maps each phase to its :func:`misses`."""
+    return "\n".join(f"  {name}: " + ("targets met" if not bad else "NOT met: " + "; ".join(bad))
+                     for name, bad in missed.items())
 
 
 SUMMARY_FIGURES = ("error_p99", "ratio", "latency_p99", "service_latency_p99")   # medians over the runs
@@ -184,9 +181,8 @@ def summarise(runs: list[dict]) -> dict:
             if values:
                 phase[key] = {"median": float(np.median(values)), "min": float(min(values)),
                               "max": float(max(values))}
-        median = {key: v["median"] for key, v in phase.items() if isinstance(v, dict)}
-        median["recorder_dropped"] = phase["recorder_dropped"]
-        phase["median_misses"] = misses(median, median["ratio"])
+        median = {key: phase[key]["median"] for key in SUMMARY_FIGURES if key in phase}
+        phase["median_misses"] = misses(median | {"recorder_dropped": phase["recorder_dropped"]}, median["ratio"])
         out[name] = phase
     return out
 
@@ -200,18 +196,16 @@ def print_summary(summary: dict, runs: int) -> None:
         low, mid, high = (form.format(v[k] * scale) for k in ("min", "median", "max"))
         return f"{mid} ({low}-{high})"
 
+    ms = "{:.1f}"
     print(f"\nover {runs} runs, median (least-greatest):")
     print(f"{'':30} {'period error p99 ms':>24} {'ratio to bare':>20} {'latency p99 ms':>20} {'of it service':>20} "
           f"{'drops':>6} {'runs met':>9}")
     for name, phase in summary.items():
-        ms = "{:.1f}"
         print(f"{name:<30} {cell(phase, 'error_p99', '{:.3f}'):>24} {cell(phase, 'ratio', '{:.1f}x', 1.0):>20} "
               f"{cell(phase, 'latency_p99', ms):>20} {cell(phase, 'service_latency_p99', ms):>20} "
               f"{phase['recorder_dropped']:>6} {phase['runs_met']:>4} of {phase['runs']}")
     print("targets on the medians (p99 <= 0.5 ms, <= 3x the bare loop, latency p99 <= 10 ms, no drops):")
-    for name, phase in summary.items():
-        bad = phase["median_misses"]
-        print(f"  {name}: " + ("targets met" if not bad else "NOT met: " + "; ".join(bad)))
+    print(verdict({name: phase["median_misses"] for name, phase in summary.items()}))
 
 
 def main() -> None:
@@ -256,7 +250,8 @@ def one_run(args) -> dict:
     """One sequence (the bare loops, the service's phases, the bare loops again), printed as it
     goes; returns its figures: ``phases`` (name: :func:`phase_figures`), ``baselines`` (name: the
     bare loop's p99, s), ``console`` (name: the console page's latency p50, p99 s and frames/s),
-    ``browser_cpus`` (name: CPUs Chromium used), ``verdict`` (name: what missed, [] if none)."""
+    ``browser_cpus`` (name: CPUs Chromium used), ``misses`` (name: what missed, [] if none),
+    ``trips`` and ``rest_errors``."""
     rate = args.loop_rate
     bare = bare_loop(rate, args.seconds, args.priority)
     bare_hogs = bare_loop(rate, args.seconds, args.priority, hogs=2)
@@ -361,10 +356,10 @@ def one_run(args) -> dict:
     print(f"loop state at the end: {state['state']}; trips: {[t['code'] for t in state['trips']] or 'none'}")
     print("targets (p99 <= 0.5 ms, <= 3x the bare loop in the same state of the machine, latency p99 <= 10 ms, "
           "no drops):")
-    print("\n".join(verdict(phases, baselines)))
+    missed = {name: misses(f, f["error_p99"] / baselines[name]) for name, f in phases.items()}
+    print(verdict(missed))
     return {"phases": phases, "baselines": baselines, "console": console_latency, "browser_cpus": browser_cpus,
-            "misses": {name: misses(f, f["error_p99"] / baselines[name]) for name, f in phases.items()},
-            "trips": [t["code"] for t in state["trips"]], "rest_errors": len(load.errors)}
+            "misses": missed, "trips": [t["code"] for t in state["trips"]], "rest_errors": len(load.errors)}
 
 
 if __name__ == "__main__":
