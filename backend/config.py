@@ -141,10 +141,15 @@ class Settings(BaseSettings):
     viser_port: int = Field(0, ge=0, le=65535, description="loopback port of the viser server behind the "
                             "console's /scene/ (browsers reach it through the API's port, with the token "
                             "and the lease checked there); 0: any free port")
-    scene_software_fps: float = Field(24.0, ge=0.0, le=240.0, description="the most frames per second "
+    scene_software_fps: float = Field(6.0, ge=0.0, le=240.0, description="the most frames per second "
                                       "the 3D view draws where the browser renders WebGL in software (no "
-                                      "GPU: SwiftShader, llvmpipe), leaving CPU to the control service on "
-                                      "the same machine; 0: no cap. A view's ?maxFps=N sets its own cap")
+                                      "GPU: SwiftShader, llvmpipe) while the scene moves by itself (the robot; "
+                                      "its updates come at 12/s), leaving CPU to the control service on the "
+                                      "same machine; 0: no cap. A view's ?maxFps=N sets its own cap")
+    scene_software_interactive_fps: float = Field(24.0, ge=0.0, le=240.0, description="the same while the "
+                                                  "operator moves the camera (a button held, the wheel, a key, "
+                                                  "a touch) and for 0.5 s after; never below scene_software_fps; "
+                                                  "0: no cap then")
     foxglove_port: int | None = Field(8765, ge=0, le=65535, description="loopback port of the Foxglove "
                                       "WebSocket server with the recording channels live (others connect to "
                                       "ws://<host>:<port>/foxglove, where Host and Origin are checked); 0: any "

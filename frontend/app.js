@@ -71,7 +71,7 @@ class App {
     }
     // ?sceneDpr=0.5 renders the 3D view at a lower resolution (a weak GPU, or software WebGL);
     // ?sceneMaxFps=N and ?sceneAntialias=1|0 set its frame cap and multisampling
-    // (frontend/scene-software.js: without a GPU, 24 frames/s and none);
+    // (frontend/scene-software.js: without a GPU, 6 frames/s (24 while the camera moves) and none);
     // ?sceneHost=<another name of this machine> loads it from another site, which the browser
     // renders in a process of its own: with software WebGL the panels then stay responsive
     const params = new URLSearchParams(location.search);

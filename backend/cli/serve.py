@@ -27,7 +27,10 @@ def configure(parser: argparse.ArgumentParser):
                         help="loopback port of the viser server behind /scene/ (default: any free one)")
     parser.add_argument("--no-viser", dest="viser", action="store_const", const=False, help="no 3D scene server")
     parser.add_argument("--scene-software-fps", dest="scene_software_fps", type=float, metavar="FPS",
-                        help="most frames/s the 3D view draws in a browser without a GPU (default 24; 0: no cap)")
+                        help="most frames/s the 3D view draws in a browser without a GPU while the robot "
+                             "moves it (default 6; 0: no cap)")
+    parser.add_argument("--scene-software-interactive-fps", dest="scene_software_interactive_fps", type=float,
+                        metavar="FPS", help="the same while the camera is being moved (default 24; 0: no cap)")
     parser.add_argument("--foxglove-port", dest="foxglove_port", type=int, help="Foxglove WebSocket port (8765)")
     parser.add_argument("--no-foxglove", dest="no_foxglove", action="store_true", help="no Foxglove server")
     parser.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
@@ -45,7 +48,8 @@ def configure(parser: argparse.ArgumentParser):
             return 0
         overrides = {k: getattr(args, k) for k in ("host", "port", "driver", "sim_preset", "sim_seed", "data_dir",
                                                      "viser_port", "viser", "foxglove_port", "can_emulate",
-                                                     "can_config", "loop_rate_hz", "robot_params", "scene_software_fps")
+                                                     "can_config", "loop_rate_hz", "robot_params", "scene_software_fps",
+                                                     "scene_software_interactive_fps")
                      if getattr(args, k) is not None}
         if args.config:
             overrides["config_file"] = args.config

@@ -26,7 +26,8 @@ GIZMO = "/teleop/gizmo"
 @pytest.fixture(scope="module")
 def scene_server(tmp_path_factory):
     srv = ServerProcess(tmp_path_factory.mktemp("scene") / "var", "--viser-port", str(free_port()),
-                        "--foxglove-port", str(free_port()), "--scene-software-fps", "12")
+                        "--foxglove-port", str(free_port()), "--scene-software-fps", "12",
+                        "--scene-software-interactive-fps", "30")
     srv.viser_port = httpx.get(srv.url + "/api/health").json()["viser_port"]
     yield srv
     assert srv.stop() in (0, -15), srv.log()
@@ -142,11 +143,12 @@ def test_only_a_session_bound_to_the_current_lease_can_add_waypoints(scene_serve
 
 def test_the_scene_page_sets_its_software_rendering_ahead_of_viser(scene_server):
     """viser's page comes with its rendering without a GPU (frontend/scene-software.js) inlined
-    before viser's own code, carrying the frame cap of --scene-software-fps (what the browser
-    does with it: tests/ui/test_console.py)."""
+    before viser's own code, carrying the frame caps of --scene-software-fps and
+    --scene-software-interactive-fps (what the browser does with them: tests/ui/test_console.py)."""
     for path in ("/scene/", _session(scene_server, scene_server.auth())):
         page = httpx.get(scene_server.url + path).text
-        ours = page.index('<script data-config="{&quot;software_fps&quot;: 12.0}">')
+        ours = page.index('<script data-config="{&quot;software_fps&quot;: 12.0, '
+                          '&quot;software_interactive_fps&quot;: 30.0}">')
         assert "window.__csrSceneRendering" in page[ours:page.index("</script>", ours)]
         assert ours < page.index("<script data-p="), "it must run before viser's code"
 

@@ -57,15 +57,29 @@ _COUNT_FRAMES = """(ms) => new Promise((done) => {
 def test_without_a_gpu_the_3d_view_renders_lighter(console, console_server, browser):
     """Headless Chromium renders WebGL in software (SwiftShader), on the CPUs the control service
     may share: the 3D view's WebGL has no multisampling there (a frame costs about half) and its
-    animation frames are capped at scene_software_fps (24/s); a view's URL sets its own
-    (?maxFps=0: the browser's own frames, ?antialias=1: multisampled), passed on by the console's."""
+    animation frames are capped at scene_software_fps (6/s) while the scene moves by itself, at
+    scene_software_interactive_fps (24/s) while the operator moves the camera; a view's URL sets
+    its own (?maxFps=0: the browser's own frames, ?antialias=1: multisampled), passed on by the
+    console's."""
     attributes = "document.querySelector('canvas').getContext('webgl2').getContextAttributes().antialias"
     scene = console.query_selector("#scene").content_frame()
     pace = scene.evaluate("window.__csrSceneRendering")
-    assert pace["software"] and pace["capHz"] == 24 and pace["antialias"] is False, pace   # e.g. SwiftShader
+    assert pace["software"] and pace["antialias"] is False, pace   # e.g. SwiftShader
+    assert (pace["capHz"], pace["interactiveHz"]) == (6, 24), pace
     assert scene.evaluate(attributes) is False                      # the context viser draws with
     frames = scene.evaluate(_COUNT_FRAMES, 2000)
-    assert 2 <= frames <= 2 * 24 + 2, frames                        # at most 24 a second, yet drawing
+    assert 2 <= frames <= 2 * 6 + 2, frames                         # at most 6 a second, yet drawing
+    # a button held down on the view (as a camera drag starts; here a synthetic event that moves
+    # nothing) lifts the cap to 24/s for as long as the input goes on and half a second after
+    frames = scene.evaluate("""(ms) => {
+        const held = setInterval(() => window.dispatchEvent(new PointerEvent("pointermove", {buttons: 1})), 100);
+        window.dispatchEvent(new PointerEvent("pointerdown", {buttons: 1}));
+        return (""" + _COUNT_FRAMES + """)(ms).finally(() => clearInterval(held));
+    }""", 2000)
+    assert 2 * 6 + 2 < frames <= 2 * 24 + 2, frames
+    time.sleep(0.6)                                                 # the input's half second is over
+    frames = scene.evaluate(_COUNT_FRAMES, 2000)
+    assert 2 <= frames <= 2 * 6 + 2, frames                         # back to 6 a second
     page = console.context.new_page()
     try:
         page.goto(f"{console_server.url}/scene/?maxFps=0")

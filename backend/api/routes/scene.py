@@ -77,13 +77,15 @@ SOFTWARE_RENDERING_SCRIPT = REPO_ROOT / "frontend" / "scene-software.js"
 
 
 @lru_cache(maxsize=4)
-def _viser_page(software_fps: float) -> bytes:
+def _viser_page(software_fps: float, software_interactive_fps: float) -> bytes:
     """viser's client page with ``frontend/scene-software.js`` ahead of viser's code: where the
-    browser renders WebGL in software, no multisampling and at most ``software_fps`` frames/s."""
+    browser renders WebGL in software, no multisampling and at most ``software_fps`` frames/s
+    (``software_interactive_fps`` while the camera is being moved)."""
     import viser
 
     page = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_text(encoding="utf-8")
-    config = html.escape(json.dumps({"software_fps": software_fps}), quote=True)
+    config = html.escape(json.dumps({"software_fps": software_fps,
+                                     "software_interactive_fps": software_interactive_fps}), quote=True)
     script = f'<script data-config="{config}">\n{SOFTWARE_RENDERING_SCRIPT.read_text(encoding="utf-8")}</script>'
     head = page.index("<head>") + len("<head>")
     return (page[:head] + script + page[head:]).encode("utf-8")
@@ -94,7 +96,8 @@ def _page(runtime) -> HTMLResponse:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "the 3D scene is not running (csr serve --no-viser)")
     # framed by the console, possibly from another of this machine's names (?sceneHost=): no
     # X-Frame-Options; a session page acts only for whoever knows its unguessable id
-    return HTMLResponse(_viser_page(runtime.settings.scene_software_fps),
+    return HTMLResponse(_viser_page(runtime.settings.scene_software_fps,
+                                    runtime.settings.scene_software_interactive_fps),
                         headers={"Cache-Control": "no-cache", "Referrer-Policy": "no-referrer"})
 
 
