@@ -60,8 +60,18 @@
   const idleInterval = 1000 / capHz;
   const interactiveInterval = interactiveHz > 0 ? 1000 / interactiveHz : 0;
   const AFTER_INPUT_MS = 500;                    // the camera's damping goes on after the input
+  const FRAME_MS = 8;                            // a wait ends this much early: the next display frame is due
   let interactingUntil = -Infinity;              // ms (performance.now, the rAF clock)
-  const interacting = () => { interactingUntil = performance.now() + AFTER_INPUT_MS; };
+  let timer = null;                              // the wait for the next batch, when one is pending
+  const interacting = () => {
+    const started = performance.now() >= interactingUntil;
+    interactingUntil = performance.now() + AFTER_INPUT_MS;
+    if (started && timer !== null) {             // the camera moves: do not wait out the slow rate
+      clearTimeout(timer);
+      timer = null;
+      nativeRequest(pump);
+    }
+  };
   const listen = { capture: true, passive: true };
   window.addEventListener("pointerdown", interacting, listen);
   window.addEventListener("pointermove", (ev) => { if (ev.buttons) interacting(); }, listen);
@@ -76,7 +86,14 @@
     const interval = now < interactingUntil ? interactiveInterval : idleInterval;
     const due = last + interval;
     if (now + 1 < due) {                         // 1 ms early still counts: display frames jitter
-      nativeRequest(pump);
+      // wait on a timer, not frame by frame: every display frame asked for costs the page a
+      // frame's work (its compositing), even when nothing is drawn
+      const wait = due - now - FRAME_MS;
+      if (wait > 0) {
+        timer = setTimeout(() => { timer = null; nativeRequest(pump); }, wait);
+      } else {
+        nativeRequest(pump);
+      }
       return;
     }
     last = now - due < interval ? due : now;     // on time: keep the rate; late: start again from now
