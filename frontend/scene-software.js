@@ -64,8 +64,9 @@
   let interactingUntil = -Infinity;              // ms (performance.now, the rAF clock)
   let timer = null;                              // the wait for the next batch, when one is pending
   const interacting = () => {
-    const started = performance.now() >= interactingUntil;
-    interactingUntil = performance.now() + AFTER_INPUT_MS;
+    const now = performance.now();
+    const started = now >= interactingUntil;
+    interactingUntil = now + AFTER_INPUT_MS;
     if (started && timer !== null) {             // the camera moves: do not wait out the slow rate
       clearTimeout(timer);
       timer = null;
