@@ -180,7 +180,17 @@ class TelemetryHub:
         self._aio = aio
 
     def detach(self) -> None:
-        self._aio = None
+        """No more frames: every client's sender ends (:meth:`next_frame` returns None). Any thread
+        may call it: the clients' events are set on the asyncio loop, whose objects they are."""
+        aio, self._aio = self._aio, None
+        if aio is None:
+            return
+        try:
+            aio.call_soon_threadsafe(self._end_all)
+        except RuntimeError:            # the asyncio loop is closed: nothing waits there any more
+            self._end_all()
+
+    def _end_all(self) -> None:
         for client in list(self._clients):
             client.slot = None
             client.event.set()          # next_frame returns None: the sender ends

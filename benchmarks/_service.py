@@ -202,10 +202,16 @@ def start_server(env: dict | None = None, *args: str, timeout: float = 180.0):
 
 
 # =============================================================================== the web side's load
-# One process of telemetry clients: argv url, count; prints "latency service_latency" (s) per frame.
+# One process of telemetry clients: argv url, count. Prints "received latency service_latency" (s)
+# per frame, in batches every FLUSH_S: a write per frame would wake the benchmark's reader thread
+# a thousand times a second and load the CPUs the service is measured on (a browser does no such
+# thing). The receipt is timed when the frame arrives, whenever its line is written.
 CLIENT_PROCESS = r"""
 import asyncio, sys, time
 import websockets
+
+FLUSH_S = 0.1
+lines = []
 
 def after(text, key):
     start = text.find(key) + len(key)
@@ -221,10 +227,18 @@ async def client(url):
             received = time.time()
             published = after(text, '"wall_time":')
             sent = after(text, '"sent_time":')
-            sys.stdout.write("%.6f %.6f\n" % (received - published, sent - published))
+            lines.append("%.6f %.6f %.6f\n" % (received, received - published, sent - published))
+
+async def flush():
+    while True:
+        await asyncio.sleep(FLUSH_S)
+        if lines:
+            sys.stdout.write("".join(lines))
+            sys.stdout.flush()
+            lines.clear()
 
 async def main():
-    await asyncio.gather(*(client(sys.argv[1]) for _ in range(int(sys.argv[2]))))
+    await asyncio.gather(flush(), *(client(sys.argv[1]) for _ in range(int(sys.argv[2]))))
 
 try:
     asyncio.run(main())
@@ -256,6 +270,7 @@ class Load:
         self.frames = 0
         self.requests = 0
         self.errors: list[str] = []
+        self._reset_at = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started = threading.Event()
@@ -267,6 +282,7 @@ class Load:
         return self
 
     def reset(self) -> None:
+        self._reset_at = time.time()          # the client processes' frames received before it are not counted
         self.latencies = []
         self.service_latencies = []
         self.frames = 0
@@ -295,7 +311,9 @@ class Load:
 
     def _read_client_process(self, proc: subprocess.Popen) -> None:
         for line in proc.stdout:
-            total, service = line.split()
+            received, total, service = line.split()
+            if float(received) < self._reset_at:
+                continue
             self.latencies.append(float(total))
             self.service_latencies.append(float(service))
             self.frames += 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -133,6 +134,26 @@ def test_slow_clients_drop_frames_and_never_block(monkeypatch):
     got, last, slow = asyncio.run(scenario())
     assert got == list(range(1, 51))
     assert last == 50 and slow.dropped == 49
+
+
+def test_shutting_the_telemetry_down_from_another_thread_ends_every_stream_at_once():
+    import threading
+
+    import backend.telemetry as telemetry
+
+    async def scenario():
+        hub = telemetry.TelemetryHub(loop_rate_hz=500.0, telemetry_rate_hz=50.0)
+        hub.attach(asyncio.get_running_loop())
+        clients = [hub.add_client(None) for _ in range(3)]
+        # the service's shut-down runs in a worker thread while the asyncio loop idles
+        threading.Timer(0.1, hub.detach).start()
+        t0 = time.monotonic()
+        ended = await asyncio.wait_for(asyncio.gather(*(hub.next_frame(c) for c in clients)), 5.0)
+        return ended, time.monotonic() - t0, hub.attached
+
+    ended, took, attached = asyncio.run(scenario())
+    assert ended == [None, None, None] and not attached
+    assert took < 1.0, took          # woken by the detach itself, not by whatever next wakes the loop
 
 
 # ----------------------------------------------------------------------------- job store
