@@ -13,6 +13,10 @@ otherwise (``_deg``, ``_mm``, ``_N``).
   prefixed ``desired/``;
 - :func:`cables`: ``foxglove.SceneUpdate`` (protobuf), one line strip per cable through its holes
   in the measured pose, coloured as the console's scene colours it;
+
+  these two, written with every recorded snapshot, are encoded by hand
+  (:mod:`backend.recording.protobuf_wire`, the SDK's bytes exactly; ~5x faster than building
+  the SDK's objects);
 - :func:`scene`: ``foxglove.SceneUpdate`` of the tip path and the obstacles;
 - :func:`angles` and :func:`tensions`: JSON for the Plot panel (:func:`angles_schema`,
   :func:`tensions_schema`).
@@ -31,6 +35,7 @@ from foxglove.messages import (Color, FrameTransform, FrameTransforms, KeyValueP
                                LinePrimitiveLineType, Point3, Pose, Quaternion, SceneEntity, SceneEntityDeletion,
                                SceneEntityDeletionType, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
 
+from backend.recording import protobuf_wire as wire
 from backend.telemetry import tension_classes, to_json
 from model._kinematics_kernels import forward_chain
 from model._per_params import per_params
@@ -151,7 +156,8 @@ class _Robot:
     origins: list           # Vector3 of each joint's origin (constant)
     holes_local: np.ndarray  # (13, 18, 3) m: P holes on Link_0..Link_6, then D holes on Link_0..Link_5
     hole_link: np.ndarray    # (13,) the link (0..6) of each row of ``holes_local``
-    cable_rows: tuple        # per cable, the rows of its polyline in the flattened (13 * 18, 3) holes
+    cable_order: np.ndarray  # the rows of every cable's polyline in the flattened (13 * 18, 3) holes, cable by cable
+    cable_ends: tuple        # (19,) where each cable's rows start in ``cable_order`` (and the last ends)
     lengths: np.ndarray      # (7,) m
 
 
@@ -171,7 +177,8 @@ def _robot(params: RobotParams) -> _Robot:
         for i in range(1, int(CABLE_JOINT[j]) + 1):       # D_ij is row 7 + (i - 1), P_ij row i
             r += [(N_JOINTS + i) * N_CABLES + j, i * N_CABLES + j]
         rows.append(np.array(r))
-    return _Robot(urdf, chain, frames, origins, holes, link, tuple(rows), params.link_length_array())
+    return _Robot(urdf, chain, frames, origins, holes, link, np.concatenate(rows),
+                  tuple(np.cumsum([0] + [len(r) for r in rows]).tolist()), params.link_length_array())
 
 
 def chain(params: RobotParams) -> Chain:
@@ -251,6 +258,14 @@ def transforms(snap, params: RobotParams, stamp_ns: int) -> bytes:
 def cable_points(angles, table: float, params: RobotParams) -> list[np.ndarray]:
     """Each cable's polyline (2 t_j + 1, 3) m, world frame, through the hole centres P_0j, D_1j,
     P_1j, ..., D_tj, P_tj of the pose ``angles`` (6, 2) rad with the table at ``table`` m."""
+    points = _cable_points_flat(angles, table, params)
+    ends = _robot(params).cable_ends
+    return [points[start:end] for start, end in zip(ends[:-1], ends[1:])]
+
+
+def _cable_points_flat(angles, table: float, params: RobotParams) -> np.ndarray:
+    """Every cable's polyline of :func:`cable_points`, one after the other: (sum of 2 t_j + 1, 3) m;
+    cable j's are rows ``cable_ends[j]:cable_ends[j + 1]`` of ``_robot(params)``."""
     robot = _robot(params)
     rot, centres = np.empty((N_JOINTS + 1, 3, 3)), np.empty((N_JOINTS + 1, 3))
     # a writable copy: numba would compile another specialisation for a read-only array (the snapshot's)
@@ -259,10 +274,11 @@ def cable_points(angles, table: float, params: RobotParams) -> list[np.ndarray]:
     origins[:, 0] += table
     link = robot.hole_link
     holes = (robot.holes_local @ rot[link].transpose(0, 2, 1) + origins[link, None, :]).reshape(-1, 3)
-    return [holes[rows] for rows in robot.cable_rows]
+    return holes[robot.cable_order]
 
 
 _colour_cache: dict[tuple, Color] = {}
+_colour_fields_cache: dict[tuple, bytes] = {}
 
 
 def _colour(rgb, alpha: float = 1.0) -> Color:
@@ -272,6 +288,17 @@ def _colour(rgb, alpha: float = 1.0) -> Color:
         if len(_colour_cache) > 4096:
             _colour_cache.clear()
         c = _colour_cache[key] = Color(r=key[0] / 255.0, g=key[1] / 255.0, b=key[2] / 255.0, a=alpha)
+    return c
+
+
+def _colour_fields(rgb, alpha: float = 1.0) -> bytes:
+    """The encoded ``Color`` of ``rgb`` (0-255) and ``alpha``, as :func:`_colour` makes it."""
+    key = (int(rgb[0]), int(rgb[1]), int(rgb[2]), alpha)
+    c = _colour_fields_cache.get(key)
+    if c is None:
+        if len(_colour_fields_cache) > 4096:
+            _colour_fields_cache.clear()
+        c = _colour_fields_cache[key] = wire.doubles((key[0] / 255.0, key[1] / 255.0, key[2] / 255.0, alpha))
     return c
 
 
@@ -289,20 +316,28 @@ def cables(snap, params: RobotParams, tension_window: tuple[float, float], stamp
     :func:`backend.telemetry.tension_classes` with ``tension_window`` (T_min, T_max) N), with
     metadata ``tension_N`` and ``class``. Empty when the measured pose has a non-finite value."""
     if not _finite(snap.measured_angles, snap.table_measured):
-        return SceneUpdate().encode()
-    ts = _timestamp(stamp_ns)
+        return b""                                           # an empty SceneUpdate
+    stamp = wire.submessage(1, wire.timestamp(stamp_ns))
     t = np.asarray(snap.measured_tensions, dtype=float)
     classes = tension_classes(t, *tension_window)
     colours = _tension_colours(t, *tension_window, classes)
-    entities = []
-    for name, pts, rgb, tension, cls in zip(CABLE_NAMES, cable_points(snap.measured_angles, snap.table_measured,
-                                                                       params), colours.tolist(), t.tolist(), classes):
-        line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=CABLE_THICKNESS_PX, scale_invariant=True,
-                             points=[Point3(x=x, y=y, z=z) for x, y, z in pts.tolist()], color=_colour(rgb))
-        entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id=name, lines=[line],
-                                    metadata=[KeyValuePair(key="tension_N", value=repr(tension)),
-                                              KeyValuePair(key="class", value=cls)]))
-    return SceneUpdate(entities=entities).encode()
+    ends = _robot(params).cable_ends
+    points, at = wire.points(5, _cable_points_flat(snap.measured_angles, snap.table_measured, params))
+    at = at[list(ends)].tolist()                             # where each cable's points start in ``points``
+    out = []
+    for j, (fields, rgb, tension, cls) in enumerate(zip(_CABLE_FIELDS, colours.tolist(), t.tolist(), classes)):
+        line = _CABLE_LINE + points[at[j]:at[j + 1]] + wire.submessage(6, _colour_fields(rgb))
+        metadata = (wire.submessage(6, _TENSION_KEY + wire.string(2, repr(tension)))
+                    + wire.submessage(6, _CLASS_KEY + wire.string(2, cls)))
+        out.append(wire.submessage(2, stamp + fields + metadata + wire.submessage(11, line)))
+    return b"".join(out)                 # SceneUpdate: its entities, field 2
+
+
+# the constant fields of /csr/cables' entities: frame and id (SceneEntity 2, 3), the line's width and
+# scale invariance (LinePrimitive 3, 4; its type, LINE_STRIP, is 0: left out), the metadata's keys
+_CABLE_FIELDS = tuple(wire.string(2, WORLD_FRAME) + wire.string(3, name) for name in CABLE_NAMES)
+_CABLE_LINE = wire.double(3, CABLE_THICKNESS_PX) + wire.key(4, wire.VARINT) + b"\x01"
+_TENSION_KEY, _CLASS_KEY = wire.string(1, "tension_N"), wire.string(1, "class")
 
 
 def scene(path_points, obstacles: Iterable, stamp_ns: int) -> bytes:

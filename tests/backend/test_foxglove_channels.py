@@ -182,6 +182,76 @@ def test_the_cables_run_through_their_holes_coloured_as_the_scene_colours_them(r
         np.testing.assert_allclose(cable_colours(msg.entities[j])[3], by_class[classes[j]], atol=1e-9)
 
 
+# The messages as the Foxglove SDK's own classes build them (what the hand encoding replaced): the reference.
+def _sdk_transforms(snap, params, stamp_ns: int) -> bytes:
+    from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
+
+    urdf = fox.chain(params)
+    ts = Timestamp(*divmod(stamp_ns, 10 ** 9))
+    out = []
+    for angles, table, prefix in ((snap.measured_angles, snap.table_measured, ""),
+                                  (snap.desired_angles, snap.table_desired, "desired/")):
+        if not (np.isfinite(angles).all() and np.isfinite(table)):
+            continue
+        out.append(FrameTransform(timestamp=ts, parent_frame_id="world", child_frame_id=prefix + urdf.root,
+                                  translation=Vector3(x=float(table), y=0.0, z=0.0),
+                                  rotation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)))
+        for parent, child, (x, y, z), (qx, qy, qz, qw) in zip(urdf.parents, urdf.children, urdf.origin_xyz.tolist(),
+                                                               fox.joint_rotations(urdf, angles).tolist()):
+            out.append(FrameTransform(timestamp=ts, parent_frame_id=prefix + parent, child_frame_id=prefix + child,
+                                      translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))
+    return FrameTransforms(transforms=out).encode()
+
+
+def _sdk_cables(snap, params, window, stamp_ns: int) -> bytes:
+    from foxglove.messages import (Color, KeyValuePair, LinePrimitive, LinePrimitiveLineType, Point3, SceneEntity,
+                                   SceneUpdate, Timestamp)
+
+    if not (np.isfinite(snap.measured_angles).all() and np.isfinite(snap.table_measured)):
+        return SceneUpdate().encode()
+    ts = Timestamp(*divmod(stamp_ns, 10 ** 9))
+    t = np.asarray(snap.measured_tensions, dtype=float)
+    classes = tension_classes(t, *window)
+    entities = []
+    for j, (pts, rgb, cls) in enumerate(zip(fox.cable_points(snap.measured_angles, snap.table_measured, params),
+                                            tension_colours(t, *window, classes).tolist(), classes)):
+        r, g, b = (int(c) / 255.0 for c in rgb)
+        line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True,
+                             points=[Point3(x=x, y=y, z=z) for x, y, z in pts.tolist()],
+                             color=Color(r=r, g=g, b=b, a=1.0))
+        entities.append(SceneEntity(timestamp=ts, frame_id="world", id=f"C{j + 1}", lines=[line],
+                                    metadata=[KeyValuePair(key="tension_N", value=repr(t[j].item())),
+                                              KeyValuePair(key="class", value=cls)]))
+    return SceneUpdate(entities=entities).encode()
+
+
+def test_the_hand_encoded_messages_are_the_sdks_byte_for_byte(rng):
+    """/tf and /csr/cables, encoded by hand (backend.recording.protobuf_wire), are the bytes the
+    Foxglove SDK's classes make of the same snapshot: random poses, and the edges where fields are
+    left out (the straight arm's exact zeros, -0.0, a table at 0, a stamp on a whole second, a
+    non-finite pose, tensions of every class, an as-built robot)."""
+    lim = P.joint_limit_array() * 0.95
+    window = (0.5, P.max_tension)
+    d = P.disc_offset
+    as_built = RobotParams(disc_geometry=DiscGeometry(
+        offsets=tuple(tuple(d + rng.uniform(-3e-4, 3e-4, 2)) for _ in range(6)),
+        radii=tuple(tuple(P.hole_circle_radius + rng.uniform(-2e-4, 2e-4, 2)) for _ in range(6)),
+        clockings=tuple(tuple(rng.uniform(-0.02, 0.02, 2)) for _ in range(6))))
+    tensions = np.linspace(5.0, 0.7 * P.max_tension, N_CABLES)
+    tensions[[0, 5, 9, 13, 17]] = [np.nan, 0.2, 0.85 * P.max_tension, P.max_tension, 1.2 * P.max_tension]
+    cases = [(rng.uniform(lim[..., 0], lim[..., 1], size=(6, 2)), rng.uniform(lim[..., 0], lim[..., 1], size=(6, 2)),
+              *rng.uniform(0.0, 0.3, size=2), rng.uniform(0.0, P.max_tension, N_CABLES), P, STAMP) for _ in range(20)]
+    straight = np.zeros((6, 2))
+    cases += [(straight, straight, 0.0, 0.0, None, P, STAMP),                   # exact zeros everywhere
+              (-straight, straight, -0.0, 0.1, tensions, P, 1_700_000_000_000_000_000),   # -0.0, whole second
+              (straight + [[0.2, 0.0]] * 6, straight, 0.05, 0.0, tensions, as_built, 0),   # one axis only, stamp 0
+              (np.full((6, 2), np.nan), straight, 0.1, 0.1, None, P, STAMP)]             # a non-finite pose
+    for measured, desired, tm, td, t, params, stamp in cases:
+        snap = make_snapshot(measured, desired, tm, td, t)
+        assert fox.transforms(snap, params, stamp) == _sdk_transforms(snap, params, stamp)
+        assert fox.cables(snap, params, window, stamp) == _sdk_cables(snap, params, window, stamp)
+
+
 def test_the_scene_replaces_what_it_showed_with_the_path_and_the_obstacles():
     scene_update = _sdk_class("/csr/scene")
     path = np.column_stack([np.linspace(0.7, 0.8, 50), np.linspace(0.0, 0.02, 50), np.zeros(50)])
