@@ -5,8 +5,9 @@ Run: ``.venv/bin/python -m benchmarks.bench_recording [--seconds 30]``.
 
 The snapshots are a lockstep run of the simulated prototype robot in dual loop following a
 continuous motion of every joint and the table (every 5th tick of the 500 Hz loop: 100 Hz).
-Each variant records them into a job recording of its own in a temporary directory, paced at
-100 Hz as the recorder thread runs, all in the same run (at each sample the variants take it in a
+Each variant records them into a job recording of its own in a temporary directory, paced as
+the recorder thread reads the loop process's ring (the 4 snapshots of every 40 ms at once,
+``RING_WAKE_S``), all in the same run (at each sample the variants take it in a
 random order, so the machine's load is the same for each): the timed work per sample is
 :class:`~backend.recording.Recorder`'s own (the messages built and written, and the checkpoint
 when one is due), as in its thread.
@@ -34,6 +35,7 @@ from mcap.reader import make_reader
 
 from backend.control.loop import ControlLoop, LoopConfig
 from backend.recording import Recorder
+from backend.recording.recorder import RING_WAKE_S
 from benchmarks._timing import summary_us
 from drivers.sim.driver import SimDriver
 from model.params import RobotParams
@@ -66,7 +68,7 @@ VARIANTS = (("before", False, 25.0), ("after", True, 25.0), ("after, cables 10 H
 
 
 def record(snaps: list, params: RobotParams, directory: Path) -> dict:
-    """Record ``snaps`` with every variant, paced at 100 Hz: at each sample the variants' recorders
+    """Record ``snaps`` with every variant, paced as the recorder thread is: at each sample the variants' recorders
     take it in a random order (the same machine load for all, no variant always warming the caches
     for the next). Per variant: the per-sample work (s), checkpoints, counts, file size."""
     window = (0.5, params.max_tension)
@@ -84,10 +86,12 @@ def record(snaps: list, params: RobotParams, directory: Path) -> dict:
     clock = time.perf_counter
     start = time.monotonic()
     wall0 = time.time()
+    batch = max(1, int(round(RING_WAKE_S * RATE_HZ)))     # the recorder thread's snapshots per wake-up
     for k, snap in enumerate(snaps):
-        delay = start + k / RATE_HZ - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        if k % batch == 0:
+            delay = start + k / RATE_HZ - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
         for v in order.permutation(len(VARIANTS)):
             rec = recorders[v]
             t0 = clock()

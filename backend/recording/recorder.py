@@ -25,6 +25,11 @@ ROBOT_MODEL_METADATA = "robot_model"
 #: Hz: ``/csr/cables`` comes with every ``round(rate_hz / cables_rate_hz)``-th recorded snapshot
 #: (the costliest message: 144 points); ``/tf``, ``/csr/angles`` and ``/csr/tensions`` with every one
 CABLES_RATE_HZ = 25.0
+#: s between the recorder's wake-ups when it reads the loop process's ring (which holds seconds): it
+#: records the 4 snapshots since at once. Waking for each one cost the server's recorder thread a
+#: third more CPU (0.06-0.09 -> 0.04-0.06 of a CPU at 100 Hz); a live Foxglove viewer gets them up
+#: to this much later.
+RING_WAKE_S = 0.04
 
 
 class Recorder:
@@ -40,17 +45,20 @@ class Recorder:
 
     def __init__(self, loop, directory: Path, *, rate_hz: float = 100.0, flush_s: float = 0.5,
                  record_motion: bool = True, motion_idle_s: float = 1.5, live=None, robot_params=None,
-                 foxglove_channels: bool = True, tension_window=None, cables_rate_hz: float = CABLES_RATE_HZ):
+                 foxglove_channels: bool = True, tension_window=None, cables_rate_hz: float = CABLES_RATE_HZ,
+                 ring_wake_s: float = RING_WAKE_S):
         """``robot_params``: the controller's robot model, written into every file (metadata
         ``robot_model``) so that a recording says what its corrected readings were corrected by
         (``csr calibrate --from-recording`` turns them back into the raw ones), and the URDF and
         kinematics of the Foxglove channels (``foxglove_channels``; without the model, or False:
         only the snapshot and the events). ``tension_window()``: (T_min, T_max) N of the cables'
-        colours (default: the loop's supervisor limits, as the console's)."""
+        colours (default: the loop's supervisor limits, as the console's). ``ring_wake_s``: from the
+        loop process's ring, the recorder wakes this often (s) and records every snapshot since."""
         self.loop = loop
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.rate_hz = rate_hz
+        self.ring_wake_s = ring_wake_s
         self.flush_s = flush_s
         self.record_motion = record_motion
         self.motion_idle_s = motion_idle_s
@@ -240,7 +248,8 @@ class Recorder:
         return True
 
     def _run(self) -> None:
-        period = 1.0 / self.rate_hz
+        # from the ring every snapshot since the last wake-up is there: wake less often than the rate
+        period = 1.0 / self.rate_hz if self._cursor is None else max(1.0 / self.rate_hz, self.ring_wake_s)
         next_t = time.monotonic()
         while not self._stop.is_set():
             next_t += period

@@ -213,6 +213,58 @@ def _snap(tick: int) -> Snapshot:
                     table_measured=0.0, reference_done=True, stats=LoopStats(0.002))
 
 
+def test_the_recorder_wakes_for_a_batch_of_the_rings_records_and_records_every_one(tmp_path):
+    """From the loop process's ring the recorder wakes every RING_WAKE_S (not for each snapshot at
+    its 100 Hz) and records every 5th tick of the 500 Hz loop since, in order, none lost."""
+    import threading
+    from types import SimpleNamespace
+
+    from mcap.reader import make_reader
+
+    from backend.recording.recorder import RING_WAKE_S, Recorder
+
+    ring = SnapshotRing.create(4096)
+    reads = []
+
+    def read_since(cursor, limit=None):
+        reads.append(time.monotonic())
+        return ring.read_since(cursor, limit)
+
+    loop = SimpleNamespace(read_since=read_since, ring=ring, config=SimpleNamespace(rate_hz=500.0), snapshot=None)
+    recorder = Recorder(loop, tmp_path, rate_hz=100.0, record_motion=False)
+    stop = threading.Event()
+
+    def loop_thread():                                   # 500 Hz, as the loop process publishes
+        tick, t0 = 0, time.monotonic()
+        while not stop.is_set():
+            tick += 1
+            ring.write(_snap(tick), time.time())
+            time.sleep(max(t0 + tick * 0.002 - time.monotonic(), 0.0))
+
+    writer = threading.Thread(target=loop_thread)
+    try:
+        recorder.start()
+        name = recorder.begin("job-1", {"kind": "test"})
+        writer.start()
+        time.sleep(1.5)
+        stop.set()
+        writer.join()
+        time.sleep(2 * RING_WAKE_S)                      # its last wake-up takes what came before the stop
+        recorder.end("job-1", "done")
+    finally:
+        stop.set()
+        recorder.stop()
+        ring.close()
+        ring.unlink()
+    with open(tmp_path / name, "rb") as f:
+        ticks = [json.loads(m.data)["tick"] for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/csr/snapshot"]
+    assert len(ticks) >= 100 and recorder.dropped == 0
+    assert all(b - a == 5 for a, b in zip(ticks, ticks[1:])), ticks       # every 5th tick, none missing
+    wakes = np.diff(reads)
+    # a batch of snapshots per wake-up (RING_WAKE_S), not one wake-up per snapshot (every 10 ms)
+    assert np.median(wakes) > 2.5 / 100.0 and np.median(wakes) > 0.8 * RING_WAKE_S, np.median(wakes)
+
+
 def test_a_reader_that_falls_behind_loses_records_counted_and_the_writer_never_waits():
     ring = SnapshotRing.create(64)
     reader = SnapshotRing.attach(ring.name)
