@@ -12,11 +12,9 @@ otherwise (``_deg``, ``_mm``, ``_N``).
   pose, one transform per URDF joint plus ``world`` -> the URDF's root, the commanded tree's frames
   prefixed ``desired/``;
 - :func:`cables`: ``foxglove.SceneUpdate`` (protobuf), one line strip per cable through its holes
-  in the measured pose, coloured as the console's scene colours it;
-
-  these two, written with every recorded snapshot, are encoded by hand
-  (:mod:`backend.recording.protobuf_wire`, the SDK's bytes exactly; ~5x faster than building
-  the SDK's objects);
+  in the measured pose, coloured as the console's scene colours it, encoded by hand
+  (:mod:`backend.recording.protobuf_wire`: the SDK's bytes exactly, in a third of the time of
+  building the SDK's objects for its ~170 points);
 - :func:`scene`: ``foxglove.SceneUpdate`` of the tip path and the obstacles;
 - :func:`angles` and :func:`tensions`: JSON for the Plot panel (:func:`angles_schema`,
   :func:`tensions_schema`).

@@ -257,7 +257,8 @@ def test_the_recorder_wakes_for_a_batch_of_the_rings_records_and_records_every_o
         ring.close()
         ring.unlink()
     with open(tmp_path / name, "rb") as f:
-        ticks = [json.loads(m.data)["tick"] for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/csr/snapshot"]
+        ticks = [json.loads(m.data)["tick"] for _, ch, m in make_reader(f).iter_messages()
+                 if ch.topic == "/csr/snapshot"]
     assert len(ticks) >= 100 and recorder.dropped == 0
     assert all(b - a == 5 for a, b in zip(ticks, ticks[1:])), ticks       # every 5th tick, none missing
     wakes = np.diff(reads)
