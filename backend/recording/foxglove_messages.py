@@ -275,29 +275,28 @@ def _cable_points_flat(angles, table: float, params: RobotParams) -> np.ndarray:
     return holes[robot.cable_order]
 
 
-_colour_cache: dict[tuple, Color] = {}
-_colour_fields_cache: dict[tuple, bytes] = {}
+_colour_cache: dict[tuple, tuple[Color, bytes]] = {}
+
+
+def _colour_pair(rgb, alpha: float) -> tuple[Color, bytes]:
+    """The ``Color`` of ``rgb`` (0-255) and ``alpha``, as the SDK's object and as its encoded fields."""
+    key = (int(rgb[0]), int(rgb[1]), int(rgb[2]), alpha)
+    pair = _colour_cache.get(key)
+    if pair is None:
+        if len(_colour_cache) > 4096:
+            _colour_cache.clear()
+        r, g, b = key[0] / 255.0, key[1] / 255.0, key[2] / 255.0
+        pair = _colour_cache[key] = (Color(r=r, g=g, b=b, a=alpha), wire.doubles((r, g, b, alpha)))
+    return pair
 
 
 def _colour(rgb, alpha: float = 1.0) -> Color:
-    key = (int(rgb[0]), int(rgb[1]), int(rgb[2]), alpha)
-    c = _colour_cache.get(key)
-    if c is None:
-        if len(_colour_cache) > 4096:
-            _colour_cache.clear()
-        c = _colour_cache[key] = Color(r=key[0] / 255.0, g=key[1] / 255.0, b=key[2] / 255.0, a=alpha)
-    return c
+    return _colour_pair(rgb, alpha)[0]
 
 
 def _colour_fields(rgb, alpha: float = 1.0) -> bytes:
     """The encoded ``Color`` of ``rgb`` (0-255) and ``alpha``, as :func:`_colour` makes it."""
-    key = (int(rgb[0]), int(rgb[1]), int(rgb[2]), alpha)
-    c = _colour_fields_cache.get(key)
-    if c is None:
-        if len(_colour_fields_cache) > 4096:
-            _colour_fields_cache.clear()
-        c = _colour_fields_cache[key] = wire.doubles((key[0] / 255.0, key[1] / 255.0, key[2] / 255.0, alpha))
-    return c
+    return _colour_pair(rgb, alpha)[1]
 
 
 def _tension_colours(tensions, t_min: float, t_max: float, classes) -> np.ndarray:
